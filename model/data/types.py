@@ -38,6 +38,8 @@ class Scene:
     K: np.ndarray  # (3, 3) float64 intrinsics of `image`
     objects: list[ObjectAnnotation]
     depth_map: np.ndarray | None = None  # (H, W) float32 object-level depth, 0 = no object
+    # (H, W) uint8: 1 + index of the object seen at each pixel, 0 = none (synthetic scenes only)
+    instance_mask: np.ndarray | None = None
     image_id: str = ""
 
 
