@@ -1,0 +1,226 @@
+"""3D Query heads and box decoding (DESIGN sections 2.2 and 2.3).
+
+The final-layer hidden state of the 3D Query, F_3D (B, n_embd), feeds one small MLP per box
+quantity. The heads predict in a normalised "head space"; `decode_boxes` turns head space into a
+metric box with model/geometry.py and `encode_targets` is its exact inverse (the training targets).
+
+Frame: the heads see the letterboxed HR canvas, so (u, v) and h are in that canvas: `K` and
+`image_size` passed here are the canvas intrinsics and size (model/inference.py maps results back
+to the original image; a letterbox is a 2D similarity, so the 3D box is the same).
+
+Head space (the L1 losses are taken here; `depth_prior`, `size_prior`, `height_prior`, the
+virtual camera `virtual_fx`/`virtual_width` come from the config):
+
+- `uv`: (u / W, v / H), the projected 3D centre in normalised canvas coordinates.
+- `depth`: log(d_v / depth_prior), d_v the virtual depth (depth_mode "metric": log(Z / prior)).
+- `height`: log(h / H_img / height_prior), h = f_y · H / Z, the pixel height that the object's
+  height H projects to at its centre depth (the pinhole form that makes Z2 exact; the visible
+  2D box is taller or shorter by the object's rotation and perspective).
+- `size`: log((L, H, W) / size_prior).
+- `rotation`: 6D (first two rows of R; allocentric or egocentric) or Euler (yaw, pitch, roll)
+  of the egocentric R (model/geometry.py `euler_to_matrix`).
+- `xyz` (depth_mode "direct_xyz"): (X / depth_prior, Y / depth_prior, log(Z / depth_prior)).
+
+Decoding (section 2.3): Z1 = virtual_to_real_depth(d_v), Z2 = height_depth(H, h, f_y),
+Z = (Z1 + Z2) / 2. h is unusable, and Z = Z1 alone, where h or Z2 is non-finite or h is below
+`min_height_px` canvas pixels. X, Y by back-projection of (u, v) at Z; R = allocentric →
+egocentric(rotation_6d_to_matrix(x6), (u, v), K).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor, nn
+
+from model import geometry
+from model.config import LLMI3DConfig
+
+
+def head_keys(config: LLMI3DConfig) -> tuple[str, ...]:
+    """The head-space quantities the config's depth mode predicts (and the losses it takes)."""
+    if config.depth_mode == "direct_xyz":
+        return ("xyz", "size", "rotation")
+    if config.depth_mode in ("virtual", "metric"):
+        return ("uv", "depth", "size", "rotation")
+    return ("uv", "depth", "height", "size", "rotation")  # "virtual+height", "height"
+
+
+def head_dims(config: LLMI3DConfig) -> dict[str, int]:
+    dims = {"uv": 2, "depth": 1, "height": 1, "size": 3, "rotation": config.rotation_dim, "xyz": 3}
+    return {k: dims[k] for k in head_keys(config)}
+
+
+def _initial_bias(key: str, config: LLMI3DConfig) -> list[float]:
+    """Head outputs at init: the image centre, the priors, and the identity rotation."""
+    if key == "uv":
+        return [0.5, 0.5]
+    if key == "rotation" and config.rotation_dim == 6:
+        return [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # first two rows of I
+    return [0.0] * head_dims(config)[key]
+
+
+class BoxHeads(nn.Module):
+    """One 2-layer MLP per head-space quantity on F_3D."""
+
+    def __init__(self, config: LLMI3DConfig) -> None:
+        super().__init__()
+        self.config = config
+        d = config.n_embd
+        self.heads = nn.ModuleDict()
+        for key, out in head_dims(config).items():
+            mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, out))
+            nn.init.normal_(mlp[2].weight, std=0.01)  # start near the priors, not at them
+            with torch.no_grad():
+                mlp[2].bias.copy_(torch.tensor(_initial_bias(key, config)))
+            self.heads[key] = mlp
+
+    def forward(self, f_3d: Tensor) -> dict[str, Tensor]:
+        """f_3d (B, n_embd) → {key: (B, dim)} head-space values."""
+        return {key: mlp(f_3d) for key, mlp in self.heads.items()}
+
+
+def _image_wh(image_size: tuple[float, float] | Tensor, like: Tensor) -> tuple[Tensor, Tensor]:
+    """(width, height) as tensors broadcastable against `like`'s leading dims."""
+    size = torch.as_tensor(image_size, dtype=like.dtype, device=like.device)
+    if size.shape[-1:] != (2,):
+        raise ValueError(f"image_size must be (width, height) or (..., 2), got {tuple(size.shape)}")
+    return size[..., 0], size[..., 1]
+
+
+def _check_K(K: Tensor) -> None:
+    if not isinstance(K, Tensor) or K.shape[-2:] != (3, 3):
+        shape = tuple(K.shape) if isinstance(K, Tensor) else type(K).__name__
+        raise ValueError(f"K must be a tensor of shape (..., 3, 3), got {shape}")
+
+
+def decode_boxes(
+    head_out: Mapping[str, Tensor],
+    K: Tensor,
+    image_size: tuple[float, float] | Tensor,
+    config: LLMI3DConfig,
+) -> dict[str, Tensor]:
+    """Head space → boxes (section 2.3).
+
+    head_out: {key: (B, dim)}; K (B, 3, 3) and image_size (width, height) of the frame the heads
+    predict in. Returns center (B, 3), size (B, 3), rotation (B, 3, 3), center_2d (B, 2) pixels
+    of that frame, depth (B,) = Z, metres.
+    """
+    _check_K(K)
+    missing = [k for k in head_keys(config) if k not in head_out]
+    if missing:
+        raise ValueError(f"head outputs lack {missing} for depth_mode {config.depth_mode!r}")
+    dtype = K.dtype
+    out = {k: v.to(dtype) for k, v in head_out.items()}
+    fx, fy = K[..., 0, 0], K[..., 1, 1]
+    prior = config.depth_prior
+    size = out["size"].exp() * torch.tensor(
+        config.size_prior, dtype=dtype, device=K.device
+    )  # (B, 3)
+
+    if config.depth_mode == "direct_xyz":
+        xyz = out["xyz"]
+        z = xyz[..., 2].exp() * prior  # (B,)
+        center = torch.stack([xyz[..., 0] * prior, xyz[..., 1] * prior, z], dim=-1)  # (B, 3)
+        uv_px = geometry.project_points(center[..., None, :], K)[..., 0, :]  # (B, 2)
+    else:
+        width, height = _image_wh(image_size, K)
+        uv_px = out["uv"] * torch.stack([width, height], dim=-1).expand_as(out["uv"])  # (B, 2)
+        log_d = out["depth"][..., 0]  # (B,)
+        if config.depth_mode == "metric":
+            z = log_d.exp() * prior
+        else:
+            d_v = log_d.exp() * prior  # virtual depth
+            z1 = geometry.virtual_to_real_depth(
+                d_v, fx, width, config.virtual_fx, config.virtual_width
+            )
+            z = z1
+            if config.depth_mode in ("virtual+height", "height"):
+                h_px = out["height"][..., 0].exp() * config.height_prior * height  # canvas px
+                z2 = geometry.height_depth(size[..., 1], h_px, fy)  # Z2 = H / h · f_y
+                usable = (
+                    torch.isfinite(h_px)
+                    & (h_px >= config.min_height_px)
+                    & torch.isfinite(z2)
+                    & (z2 > 0)
+                )
+                z2_safe = torch.where(usable, z2, z1)
+                fused = (z1 + z2_safe) / 2 if config.depth_mode == "virtual+height" else z2_safe
+                z = torch.where(usable, fused, z1)
+        center = geometry.back_project(uv_px, z, K)  # (B, 3)
+
+    rot = out["rotation"]
+    if config.rotation == "euler":
+        rotation = geometry.euler_to_matrix(rot[..., 0], rot[..., 1], rot[..., 2])  # egocentric
+    else:
+        rotation = geometry.rotation_6d_to_matrix(rot)  # (B, 3, 3)
+        if config.rotation == "6d_allocentric":
+            rotation = geometry.allocentric_to_egocentric(rotation, uv_px, K)
+    return {
+        "center": center,
+        "size": size,
+        "rotation": rotation,
+        "center_2d": uv_px,
+        "depth": center[..., 2],
+    }
+
+
+def encode_targets(
+    boxes: Mapping[str, Tensor],
+    K: Tensor,
+    image_size: tuple[float, float] | Tensor,
+    config: LLMI3DConfig,
+) -> dict[str, Tensor]:
+    """Boxes → head space: the exact inverse of `decode_boxes` (the training targets).
+
+    boxes: center (B, 3) with Z > 0, size (B, 3) > 0, rotation (B, 3, 3); K and image_size of
+    the frame the heads predict in. Returns {key: (B, dim)} for `head_keys(config)`.
+    """
+    _check_K(K)
+    center, size, rotation = boxes["center"], boxes["size"], boxes["rotation"]
+    dtype = K.dtype
+    center, size, rotation = center.to(dtype), size.to(dtype), rotation.to(dtype)
+    if center.shape[-1:] != (3,) or size.shape[-1:] != (3,) or rotation.shape[-2:] != (3, 3):
+        raise ValueError(
+            "boxes need center (..., 3), size (..., 3), rotation (..., 3, 3); got "
+            f"{tuple(center.shape)}, {tuple(size.shape)}, {tuple(rotation.shape)}"
+        )
+    z = center[..., 2]
+    if not bool(torch.all(z > 0)) or not bool(torch.all(size > 0)):
+        raise ValueError(
+            f"boxes must be in front of the camera with positive size, got Z={z.tolist()}, "
+            f"size={size.tolist()}"
+        )
+    fx, fy = K[..., 0, 0], K[..., 1, 1]
+    prior = config.depth_prior
+    uv_px = geometry.project_points(center[..., None, :], K)[..., 0, :]  # (B, 2)
+    size_prior = torch.tensor(config.size_prior, dtype=dtype, device=K.device)
+    all_targets: dict[str, Tensor] = {"size": (size / size_prior).log()}
+    if config.depth_mode == "direct_xyz":
+        all_targets["xyz"] = torch.stack(
+            [center[..., 0] / prior, center[..., 1] / prior, (z / prior).log()], dim=-1
+        )
+    else:
+        width, height = _image_wh(image_size, K)
+        all_targets["uv"] = uv_px / torch.stack([width, height], dim=-1).expand_as(uv_px)
+        if config.depth_mode == "metric":
+            log_d = (z / prior).log()
+        else:
+            d_v = geometry.real_to_virtual_depth(
+                z, fx, width, config.virtual_fx, config.virtual_width
+            )
+            log_d = (d_v / prior).log()
+        all_targets["depth"] = log_d[..., None]
+        h_px = fy * size[..., 1] / z  # the inverse of Z2 = H / h · f_y
+        all_targets["height"] = (h_px / height / config.height_prior).log()[..., None]
+    if config.rotation == "euler":
+        yaw, pitch, roll = geometry.matrix_to_euler(rotation)
+        all_targets["rotation"] = torch.stack([yaw, pitch, roll], dim=-1)
+    elif config.rotation == "6d_allocentric":
+        all_targets["rotation"] = geometry.matrix_to_rotation_6d(
+            geometry.egocentric_to_allocentric(rotation, uv_px, K)
+        )
+    else:
+        all_targets["rotation"] = geometry.matrix_to_rotation_6d(rotation)
+    return {k: all_targets[k] for k in head_keys(config)}

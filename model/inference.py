@@ -1,0 +1,664 @@
+"""The model-facing inference API: batched 3D grounding and step-wise VQA (DESIGN sections 2, 7).
+
+`Grounder` wraps an `LLMI3D` for serving (docs/ARCHITECTURE.md, "Model-facing inference API"):
+
+- `prepare(item)`: CPU only, thread-safe, touches no model state. Validates the prompt, draws the
+  visual prompt (box / point) on a copy of the image, letterboxes it to the HR and LR canvases
+  (cv2.INTER_AREA), maps K into the HR canvas and tokenizes the chat prompt.
+- `ground(batch)`: one forward pass for the whole batch; boxes come back in the original image's
+  pixels and camera (a letterbox is a 2D similarity: the 3D box is the same, (u, v) maps back).
+- `start` / `step` / `answer`: greedy VQA generation with one KV cache per `Generation`; `step`
+  stacks the live caches (`KVCache.stack`), runs one batched decoding step and splits them back,
+  so sessions join and leave between steps (continuous batching). When a generation emits
+  `<pos>`, its next input is the 3D Query and that step's hidden state gives the box.
+- `prepare_training(sample)`: the same path as `prepare` plus head-space targets, the
+  object-level depth map target and the text labels (model/llmi3d.py `loss`).
+
+With `box_decoding="text"` (the Text3D baseline) the box is generated as text after `<pos>` and
+parsed (model/text3d.py); `ground` then runs the generation loop.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import cv2
+import numpy as np
+import torch
+from torch import Tensor
+
+from model import geometry
+from model.config import CONFIGS, LLMI3DConfig
+from model.data.types import GroundingSample, ObjectAnnotation
+from model.decoder import KVCache
+from model.heads import decode_boxes, encode_targets, head_dims
+from model.llmi3d import IGNORE_INDEX, LLMI3D
+from model.lora import merge_lora
+from model.text3d import format_box_text, parse_box_text
+from model.tokenizer import StreamDecoderLike, Tokenizer, tokenizer_from_dict
+from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
+
+logger = logging.getLogger(__name__)
+
+CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
+Task = Literal["ground", "vqa"]
+
+
+@dataclass(frozen=True)
+class GroundingInput:
+    image: np.ndarray  # (H, W, 3) uint8 RGB, as uploaded
+    K: np.ndarray  # (3, 3) float64 intrinsics of `image`
+    text: str  # caption (task "ground") or question (task "vqa")
+    box_2d: tuple[float, float, float, float] | None = None  # x1, y1, x2, y2, image pixels
+    point_2d: tuple[float, float] | None = None  # x, y, image pixels
+    task: Task = "ground"
+    history: tuple[tuple[str, str], ...] = ()  # earlier (user, assistant) turns
+
+
+@dataclass(frozen=True)
+class Box3DPrediction:
+    label: str
+    center_2d: tuple[float, float]  # (u, v) image pixels
+    depth: float  # Z, metres
+    center: tuple[float, float, float]  # (X, Y, Z) camera frame, metres
+    size: tuple[float, float, float]  # (length, height, width) metres
+    rotation: tuple[tuple[float, float, float], ...]  # (3, 3) R: object axes -> camera axes
+
+
+@dataclass(frozen=True, eq=False)
+class TrainingTargets:
+    """What `LLMI3D.loss` compares against, for one prepared input."""
+
+    head: dict[str, np.ndarray]  # {key: (dim,)} head space (model/heads.py)
+    depth_map: np.ndarray | None  # (h, w) float32 log virtual depth, NaN where no object
+    text_labels: np.ndarray  # (T,) int64: next-token target per position, IGNORE_INDEX elsewhere
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedInput:
+    """Model-ready inputs for one prompt: letterboxed canvases, canvas K, token ids."""
+
+    hr_image: np.ndarray  # (S_hr, S_hr, 3) uint8, letterboxed (visual prompt drawn)
+    lr_image: np.ndarray  # (S_lr, S_lr, 3) uint8, letterboxed
+    K: np.ndarray  # (3, 3) float64 intrinsics of the HR canvas
+    K_image: np.ndarray  # (3, 3) float64 intrinsics of the original image
+    image_size: tuple[int, int]  # (width, height) of the original image
+    letterbox: tuple[float, float, float, float]  # (sx, sy, pad_x, pad_y): canvas = s·image + pad
+    token_ids: np.ndarray  # (T,) int64
+    task: Task
+    label: str  # the caption (ground) or the question (vqa)
+    targets: TrainingTargets | None = None
+
+    def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
+        """(..., 2) HR-canvas pixels → original image pixels."""
+        sx, sy, pad_x, pad_y = self.letterbox
+        return (np.asarray(uv_canvas, dtype=np.float64) - (pad_x, pad_y)) / (sx, sy)
+
+
+@dataclass
+class StepEvent:
+    text_delta: str  # decoded UTF-8 text this step (may be "")
+    done: bool
+    answer: str | None  # full answer text when done
+    detection: Box3DPrediction | None  # when <pos> was emitted and the 3D Query decoded
+
+
+@dataclass(eq=False)
+class Generation:
+    """One VQA answer being generated: its own KV cache and the token to feed next."""
+
+    item: PreparedInput
+    cache: KVCache  # one row, real positions only
+    pending: int  # the token chosen last, not yet fed (or emitted)
+    stream: StreamDecoderLike
+    tokens: list[int] = field(default_factory=list)  # emitted tokens
+    text: list[str] = field(default_factory=list)  # streamed answer pieces
+    box_text: list[int] = field(default_factory=list)  # Text3D: bytes after <pos>
+    after_pos: bool = False
+    done: bool = False
+    answer: str | None = None
+    detection: Box3DPrediction | None = None
+
+    @property
+    def length(self) -> int:
+        """Positions in the cache = the RoPE position of the next input."""
+        return self.cache.length
+
+
+# --------------------------------------------------------------------------------------------
+# Preparation (CPU, no model state)
+# --------------------------------------------------------------------------------------------
+
+
+def letterbox(image: np.ndarray, side: int) -> tuple[np.ndarray, tuple[float, float, int, int]]:
+    """Resize (INTER_AREA) to fit a side×side canvas, centred, zero padding.
+
+    Returns the canvas and (sx, sy, pad_x, pad_y) with canvas pixel = (sx u + pad_x, sy v + pad_y).
+    """
+    height, width = image.shape[:2]
+    scale = side / max(width, height)
+    new_w, new_h = max(1, round(width * scale)), max(1, round(height * scale))
+    resized = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA)
+    pad_x, pad_y = (side - new_w) // 2, (side - new_h) // 2
+    canvas = np.zeros((side, side, 3), dtype=np.uint8)
+    canvas[pad_y : pad_y + new_h, pad_x : pad_x + new_w] = resized.reshape(new_h, new_w, 3)
+    return canvas, (new_w / width, new_h / height, pad_x, pad_y)
+
+
+def _check_K(K: np.ndarray) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"K must be a finite (3, 3) matrix, got {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], (0.0, 0.0, 1.0)) or K[1, 0] != 0:
+        raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    return K
+
+
+def _check_image(image: np.ndarray) -> None:
+    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
+        shape = getattr(image, "shape", type(image).__name__)
+        raise ValueError(f"image must be an (H, W, 3) uint8 RGB array, got {shape}")
+    if image.dtype != np.uint8 or min(image.shape[:2]) < 1:
+        raise ValueError(f"image must be non-empty uint8 RGB, got {image.dtype} {image.shape}")
+
+
+def _text_bytes(tokenizer: Tokenizer, text: str, what: str, limit: int) -> list[int]:
+    if not isinstance(text, str):
+        raise ValueError(f"{what} must be a str, got {type(text).__name__}")
+    n = len(text.encode("utf-8"))
+    if n > limit:
+        raise ValueError(f"{what} is {n} UTF-8 bytes, longer than this model's limit of {limit}")
+    return tokenizer.encode(text)
+
+
+@dataclass(frozen=True)
+class _Canvas:
+    hr: np.ndarray
+    lr: np.ndarray
+    K: np.ndarray
+    letterbox: tuple[float, float, float, float]
+
+
+def _prepare_canvas(
+    image: np.ndarray,
+    K: np.ndarray,
+    box_2d: Sequence[float] | None,
+    point_2d: Sequence[float] | None,
+    config: LLMI3DConfig,
+) -> _Canvas:
+    _check_image(image)
+    K = _check_K(K)
+    if box_2d is not None:
+        check_box(image, box_2d)
+    if point_2d is not None:
+        check_point(image, point_2d)
+    drawn = image
+    if box_2d is not None:
+        drawn = draw_box_prompt(drawn, box_2d)
+    if point_2d is not None:
+        drawn = draw_point_prompt(drawn, point_2d)
+    hr, (sx, sy, pad_x, pad_y) = letterbox(drawn, config.hr_size)
+    lr, _ = letterbox(drawn, config.lr_size)
+    K_canvas = geometry.letterbox_intrinsics(
+        geometry.scale_intrinsics(torch.from_numpy(K), sx, sy), 1.0, pad_x, pad_y
+    ).numpy()
+    return _Canvas(hr=hr, lr=lr, K=K_canvas, letterbox=(sx, sy, float(pad_x), float(pad_y)))
+
+
+def _prompt_ids(
+    tokenizer: Tokenizer,
+    config: LLMI3DConfig,
+    text: str,
+    history: Sequence[tuple[str, str]],
+) -> list[int]:
+    """<bos> <image>×N [history turns] "USER: {text}\\nASSISTANT: " as ids."""
+    ids = [tokenizer.bos_id, *([tokenizer.image_id] * config.n_img_tokens)]
+    for turn in history:
+        if len(turn) != 2:
+            raise ValueError(f"history turns must be (user, assistant) pairs, got {turn!r}")
+        user, assistant = turn
+        ids += tokenizer.encode(f"USER: {user}\nASSISTANT: {assistant}\n")
+    ids += tokenizer.encode("USER: ")
+    ids += _text_bytes(tokenizer, text, "prompt text", config.max_text_bytes)
+    ids += tokenizer.encode("\nASSISTANT: ")
+    return ids
+
+
+def _check_length(n_tokens: int, reserve: int, config: LLMI3DConfig) -> None:
+    if n_tokens + reserve > config.max_seq_len:
+        raise ValueError(
+            f"prompt with history is {n_tokens} tokens; with {reserve} reserved for the answer it "
+            f"exceeds this model's context of {config.max_seq_len} tokens"
+        )
+
+
+def _box_tail_ids(tokenizer: Tokenizer, config: LLMI3DConfig, task: Task) -> list[int]:
+    """The inference-time tail after the prompt (see model/llmi3d.py's layout table)."""
+    if task == "vqa":
+        return []
+    if config.box_decoding == "query":
+        return [tokenizer.pos_id, tokenizer.query_id]
+    return [tokenizer.pos_id]
+
+
+def prepare_input(
+    item: GroundingInput, config: LLMI3DConfig, tokenizer: Tokenizer
+) -> PreparedInput:
+    """`Grounder.prepare` without a Grounder (thread-safe, CPU only)."""
+    if item.task not in ("ground", "vqa"):
+        raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
+    if not item.text.strip() and item.box_2d is None and item.point_2d is None:
+        raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
+    canvas = _prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
+    ids = _prompt_ids(tokenizer, config, item.text, item.history)
+    ids += _box_tail_ids(tokenizer, config, item.task)
+    generates = item.task == "vqa" or config.box_decoding == "text"
+    _check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
+    height, width = item.image.shape[:2]
+    return PreparedInput(
+        hr_image=canvas.hr,
+        lr_image=canvas.lr,
+        K=canvas.K,
+        K_image=_check_K(item.K),
+        image_size=(width, height),
+        letterbox=canvas.letterbox,
+        token_ids=np.asarray(ids, dtype=np.int64),
+        task=item.task,
+        label=item.text,
+    )
+
+
+def _object_depth_canvas(
+    objects: Sequence[ObjectAnnotation],
+    depth_map: np.ndarray | None,
+    image_size: tuple[int, int],
+    canvas: _Canvas,
+    side: int,
+) -> np.ndarray:
+    """Object-level metric depth on the HR canvas (side, side), 0 where no object.
+
+    From the scene's depth map when it has one (nearest-neighbour letterbox), else painted from
+    the objects' 2D boxes, far to near so the nearer object wins where boxes overlap.
+    """
+    sx, sy, pad_x, pad_y = canvas.letterbox
+    width, height = image_size
+    new_w, new_h = round(width * sx), round(height * sy)
+    out = np.zeros((side, side), dtype=np.float32)
+    px, py = int(pad_x), int(pad_y)
+    if depth_map is not None:
+        if depth_map.shape != (height, width):
+            raise ValueError(f"depth_map must be {(height, width)}, got {depth_map.shape}")
+        resized = cv2.resize(
+            depth_map.astype(np.float32), (new_w, new_h), interpolation=cv2.INTER_NEAREST
+        )
+        out[py : py + new_h, px : px + new_w] = resized
+        return out
+    for obj in sorted(objects, key=lambda o: -float(o.center[2])):
+        if float(obj.center[2]) <= 0:
+            continue
+        x1, y1, x2, y2 = (float(v) for v in obj.bbox_2d)
+        c1, r1 = math.floor(x1 * sx + pad_x), math.floor(y1 * sy + pad_y)
+        c2, r2 = math.ceil(x2 * sx + pad_x), math.ceil(y2 * sy + pad_y)
+        out[max(r1, 0) : max(r2, 0), max(c1, 0) : max(c2, 0)] = float(obj.center[2])
+    return out
+
+
+def prepare_training_input(
+    sample: GroundingSample, config: LLMI3DConfig, tokenizer: Tokenizer
+) -> PreparedInput:
+    """Inputs + targets for one sample, through the same canvas/tokenizer path as `prepare`."""
+    scene = sample.scene
+    if not 0 <= sample.target < len(scene.objects):
+        raise ValueError(
+            f"target {sample.target} is not an object index (0..{len(scene.objects) - 1})"
+        )
+    task: Task = "vqa" if sample.kind == "vqa" else "ground"
+    if task == "vqa" and sample.answer is None:
+        raise ValueError("a vqa sample needs an answer")
+    canvas = _prepare_canvas(scene.image, scene.K, sample.box_2d, sample.point_2d, config)
+    obj = sample.object
+    K_canvas = torch.from_numpy(canvas.K)[None]  # (1, 3, 3) float64
+    boxes = {
+        "center": torch.as_tensor(np.asarray(obj.center, dtype=np.float64))[None],
+        "size": torch.as_tensor(np.asarray(obj.size, dtype=np.float64))[None],
+        "rotation": torch.as_tensor(np.asarray(obj.rotation, dtype=np.float64))[None],
+    }
+    canvas_size = (float(config.hr_size), float(config.hr_size))
+    head = {
+        k: v[0].numpy() for k, v in encode_targets(boxes, K_canvas, canvas_size, config).items()
+    }
+
+    prompt = _prompt_ids(tokenizer, config, sample.text, ())
+    answer = tokenizer.encode(sample.answer) if task == "vqa" else []
+    if config.box_decoding == "query":
+        generated = [*answer, tokenizer.pos_id]  # supervised next tokens
+        ids = [*prompt, *generated, tokenizer.query_id]
+    else:
+        box_text = tokenizer.encode(format_box_text(head, config))
+        generated = [*answer, tokenizer.pos_id, *box_text, tokenizer.eos_id]
+        ids = [*prompt, *generated]
+    if task == "ground":
+        generated = [] if config.box_decoding == "query" else generated[1:]  # <pos> is an input
+    _check_length(len(ids), 0, config)
+    labels = np.full(len(ids), IGNORE_INDEX, dtype=np.int64)
+    # Position t predicts ids[t + 1]: the generated span ends one before the tail's last input.
+    end = len(ids) - 1 if config.box_decoding == "query" else len(ids)
+    start = end - len(generated)
+    labels[start - 1 : end - 1] = generated
+
+    depth_canvas = _object_depth_canvas(
+        scene.objects,
+        scene.depth_map,
+        (scene.image.shape[1], scene.image.shape[0]),
+        canvas,
+        config.hr_size,
+    )
+    grid = cv2.resize(
+        depth_canvas, (config.hr_grid, config.hr_grid), interpolation=cv2.INTER_NEAREST
+    )
+    fx = float(canvas.K[0, 0])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d_v = grid * (config.virtual_fx / fx) * (config.hr_size / config.virtual_width)
+        depth_target = np.where(grid > 0, np.log(d_v), np.nan).astype(np.float32)
+
+    height, width = scene.image.shape[:2]
+    return PreparedInput(
+        hr_image=canvas.hr,
+        lr_image=canvas.lr,
+        K=canvas.K,
+        K_image=_check_K(scene.K),
+        image_size=(width, height),
+        letterbox=canvas.letterbox,
+        token_ids=np.asarray(ids, dtype=np.int64),
+        task=task,
+        label=sample.text,
+        targets=TrainingTargets(head=head, depth_map=depth_target, text_labels=labels),
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Grounder
+# --------------------------------------------------------------------------------------------
+
+
+class Grounder:
+    """Batched 3D grounding and step-wise VQA over one `LLMI3D` (see the module docstring)."""
+
+    def __init__(
+        self,
+        model: LLMI3D,
+        name: str | None = None,
+        device: str | torch.device = "cpu",
+        num_threads: int | None = None,
+    ) -> None:
+        if num_threads is not None:
+            if isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1:
+                raise ValueError(f"num_threads must be a positive int, got {num_threads!r}")
+            torch.set_num_threads(num_threads)
+        self.device = torch.device(device)
+        self.model = model.to(self.device)
+        self.config: LLMI3DConfig = model.config
+        self.tokenizer: Tokenizer = model.tokenizer
+        self.name = name or f"llmi3d-{self.config.name}"
+
+    @classmethod
+    def from_pretrained(
+        cls, name_or_path: str, device: str = "cpu", num_threads: int | None = None
+    ) -> Grounder:
+        """A registry name (`tiny`, `small`: seeded random init; a name with a shipped checkpoint
+        `model/checkpoints/<name>.safetensors`: its weights) or a path to a .safetensors file.
+
+        The model is put in eval mode with LoRA merged, ready to serve.
+        """
+        path = Path(name_or_path)
+        shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
+        if name_or_path.endswith(".safetensors") or path.is_file():
+            model, name = _load_checkpoint(path)
+        elif shipped.is_file():
+            model, name = _load_checkpoint(shipped)
+        elif name_or_path in ("tiny", "small"):
+            config = LLMI3DConfig.from_name(name_or_path)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(config.seed)
+                model = LLMI3D(config)
+            name = f"llmi3d-{config.name}"
+        elif name_or_path in CONFIGS:
+            raise FileNotFoundError(
+                f"model {name_or_path!r} has no checkpoint at {shipped}; train one "
+                "(`llmi3d train`), pass a .safetensors path, or use 'tiny' / 'small' "
+                "(random init)"
+            )
+        else:
+            known = sorted({*CONFIGS, *(p.stem for p in CHECKPOINT_DIR.glob("*.safetensors"))})
+            raise ValueError(f"unknown model {name_or_path!r}: not a file and not one of {known}")
+        model.eval()
+        merge_lora(model)
+        for p in model.parameters():
+            p.requires_grad_(False)
+        return cls(model, name=name, device=device, num_threads=num_threads)
+
+    # ------------------------------------------------------------------------- preparation
+
+    def prepare(self, item: GroundingInput) -> PreparedInput:
+        """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""
+        return prepare_input(item, self.config, self.tokenizer)
+
+    def prepare_training(self, sample: GroundingSample) -> PreparedInput:
+        """Inputs + targets (head space, depth map, text labels) for `LLMI3D.loss`."""
+        return prepare_training_input(sample, self.config, self.tokenizer)
+
+    # ------------------------------------------------------------------------- grounding
+
+    def ground(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
+        """One box per input, in the original image's pixels and camera frame."""
+        if not batch:
+            return []
+        for item in batch:
+            if item.task != "ground":
+                raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
+        if self.config.box_decoding == "text":
+            return self._ground_text(batch)
+        with torch.inference_mode():
+            b = self.model.collate(batch)
+            heads = self.model(b)["heads"]
+            boxes = self._decode(heads, b.K)
+        return [self._prediction(item, boxes, i, item.label) for i, item in enumerate(batch)]
+
+    def _decode(self, heads: dict[str, Tensor], K: Tensor) -> dict[str, np.ndarray]:
+        side = float(self.config.hr_size)
+        boxes = decode_boxes(heads, K.to(torch.float64), (side, side), self.config)
+        return {k: v.detach().cpu().numpy() for k, v in boxes.items()}
+
+    @staticmethod
+    def _prediction(
+        item: PreparedInput, boxes: dict[str, np.ndarray], i: int, label: str
+    ) -> Box3DPrediction:
+        center = boxes["center"][i]
+        uv = item.to_image_pixels(boxes["center_2d"][i])
+        return Box3DPrediction(
+            label=label,
+            center_2d=(float(uv[0]), float(uv[1])),
+            depth=float(center[2]),
+            center=(float(center[0]), float(center[1]), float(center[2])),
+            size=tuple(float(s) for s in boxes["size"][i]),  # type: ignore[arg-type]
+            rotation=tuple(tuple(float(r) for r in row) for row in boxes["rotation"][i]),
+        )
+
+    def _ground_text(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
+        live = self.start(batch)
+        while not all(g.done for g in live):
+            self.step([g for g in live if not g.done])
+        out = []
+        for g in live:
+            if g.detection is None:
+                logger.warning("Text3D box text did not parse; returning the prior box")
+                g.detection = self._prior_box(g.item)
+            out.append(g.detection)
+        return out
+
+    def _prior_box(self, item: PreparedInput) -> Box3DPrediction:
+        """The box the heads' initial biases decode to (image centre, prior depth and size)."""
+        zeros = {k: torch.zeros(1, v) for k, v in head_dims(self.config).items()}
+        zeros["uv"] = torch.full((1, 2), 0.5)
+        if self.config.rotation_dim == 6:
+            zeros["rotation"] = torch.tensor([[1.0, 0, 0, 0, 1, 0]])
+        boxes = self._decode(zeros, torch.from_numpy(item.K)[None])
+        return self._prediction(item, boxes, 0, item.label)
+
+    # ------------------------------------------------------------------------- generation
+
+    def start(self, batch: list[PreparedInput]) -> list[Generation]:
+        """Batched prefill of the prompts; each Generation owns its cache and first token."""
+        if not batch:
+            return []
+        for item in batch:
+            if item.task != "vqa" and self.config.box_decoding == "query":
+                raise ValueError(f"start() takes task 'vqa' inputs, got {item.task!r}")
+        with torch.inference_mode():
+            b = self.model.collate(batch)
+            x, _ = self.model.embed_inputs(b)  # (B, T, C)
+            hidden, cache = self.model.decoder(x, b.positions, b.key_mask, use_cache=True)
+            rows = torch.arange(b.batch_size, device=hidden.device)
+            last = hidden[rows, b.lengths - 1][:, None]  # (B, 1, C)
+            first = self.model.decoder.logits(last)[:, 0].argmax(-1).tolist()  # (B,)
+        assert cache is not None
+        return [
+            Generation(
+                item=item,
+                cache=row_cache,
+                pending=int(token),
+                stream=self.tokenizer.stream_decoder(),
+                after_pos=item.task == "ground",  # Text3D ground: the prompt ends with <pos>
+            )
+            for item, row_cache, token in zip(batch, cache.split(), first, strict=True)
+        ]
+
+    def step(self, live: list[Generation]) -> list[StepEvent]:
+        """One decoding step for every generation in `live`, one batched forward; an event each."""
+        for g in live:
+            if g.done:
+                raise ValueError("step() got a generation that has already finished")
+        tok = self.tokenizer
+        text_mode = self.config.box_decoding == "text"
+        events: dict[int, StepEvent] = {}
+        feed: list[tuple[int, Generation, bool]] = []  # (index, generation, feeds the 3D Query)
+        for i, g in enumerate(live):
+            token = g.pending
+            if token == tok.eos_id:
+                delta = g.stream.flush()
+                g.text.append(delta)
+                events[i] = self._finish(g, delta)
+                continue
+            g.tokens.append(token)
+            query_step = False
+            if token == tok.pos_id and not g.after_pos:
+                delta = g.stream.flush()
+                g.after_pos = True
+                query_step = not text_mode  # the next input is the 3D Query
+            elif g.after_pos:  # Text3D: the box text is parsed at the end, not streamed
+                g.box_text.append(token)
+                delta = ""
+            else:
+                delta = g.stream.feed(token)
+            # prepare() reserved max_new_tokens + 1 positions, so the query step always fits.
+            go_on = query_step or (
+                len(g.tokens) < self.config.max_new_tokens and g.length < self.config.max_seq_len
+            )
+            if not go_on:
+                delta += g.stream.flush()
+            g.text.append(delta)
+            if go_on:
+                feed.append((i, g, query_step))
+                events[i] = StepEvent(delta, False, None, None)
+            else:
+                events[i] = self._finish(g, delta)
+        if feed:
+            self._decode_step(feed, events)
+        return [events[i] for i in range(len(live))]
+
+    def _decode_step(
+        self, feed: list[tuple[int, Generation, bool]], events: dict[int, StepEvent]
+    ) -> None:
+        model, device = self.model, self.device
+        with torch.inference_mode():
+            ids = torch.tensor([[g.pending] for _, g, _ in feed], dtype=torch.long, device=device)
+            x = model.decoder.embed(ids)  # (n, 1, C)
+            is_query = torch.tensor([q for _, _, q in feed], device=device)[
+                :, None, None
+            ]  # (n, 1, 1)
+            x = torch.where(is_query, model.query_embedding.to(x.dtype), x)  # (n, 1, C)
+            past = KVCache.stack([g.cache for _, g, _ in feed])
+            key_mask = torch.cat([past.key_mask, past.key_mask.new_ones(len(feed), 1)], dim=1)
+            positions = torch.tensor(
+                [[g.length] for _, g, _ in feed], dtype=torch.long, device=device
+            )
+            hidden, cache = model.decoder(x, positions, key_mask, cache=past)  # (n, 1, C)
+            assert cache is not None
+            next_tokens = model.decoder.logits(hidden)[:, 0].argmax(-1).tolist()  # (n,)
+            query_rows = [j for j, (_, _, q) in enumerate(feed) if q]
+            boxes = None
+            if query_rows:
+                heads = model.heads(hidden[query_rows, 0])  # {key: (q, dim)}
+                K = torch.from_numpy(np.stack([feed[j][1].item.K for j in query_rows])).to(device)
+                boxes = self._decode(heads, K)
+        for j, ((i, g, is_q), row_cache, token) in enumerate(
+            zip(feed, cache.split(), next_tokens, strict=True)
+        ):
+            g.cache = row_cache
+            g.pending = int(token)
+            if is_q:
+                assert boxes is not None
+                answer = "".join(g.text).strip()
+                g.detection = self._prediction(
+                    g.item, boxes, query_rows.index(j), answer or g.item.label
+                )
+                events[i] = self._finish(g, events[i].text_delta)
+
+    def _finish(self, g: Generation, delta: str) -> StepEvent:
+        """Mark `g` done; `delta` is this step's text (already in g.text)."""
+        g.done = True
+        g.answer = "".join(g.text)
+        if self.config.box_decoding == "text" and g.after_pos and g.detection is None:
+            g.detection = self._parse_box(g)
+        return StepEvent(text_delta=delta, done=True, answer=g.answer, detection=g.detection)
+
+    def _parse_box(self, g: Generation) -> Box3DPrediction | None:
+        text = self.tokenizer.decode(g.box_text)
+        try:
+            heads = parse_box_text(text, self.config)
+        except ValueError as err:
+            logger.info("Text3D box text did not parse: %s", err)
+            return None
+        boxes = self._decode(heads, torch.from_numpy(g.item.K)[None])
+        label = "".join(g.text).strip() or g.item.label
+        return self._prediction(g.item, boxes, 0, label)
+
+    def answer(self, item: PreparedInput) -> tuple[str, Box3DPrediction | None]:
+        """Generate a whole answer (no streaming): start + step until done."""
+        (g,) = self.start([item])
+        while not g.done:
+            self.step([g])
+        return g.answer or "", g.detection
+
+
+def _load_checkpoint(path: Path) -> tuple[LLMI3D, str]:
+    from model.checkpoint import load_checkpoint, load_state_dict_strict
+
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    state, card = load_checkpoint(path)
+    if not isinstance(card, dict) or not isinstance(card.get("config"), dict):
+        raise ValueError(f"model card of {path} has no 'config' dict")
+    config = LLMI3DConfig.from_dict(card["config"])
+    tokenizer = tokenizer_from_dict(card["tokenizer"]) if "tokenizer" in card else None
+    model = LLMI3D(config, tokenizer=tokenizer)
+    load_state_dict_strict(model, state)
+    name = card.get("name") or f"llmi3d-{config.name}"
+    return model, str(name)
