@@ -1,0 +1,125 @@
+"""``llmi3d serve``: run the service with uvicorn (DESIGN sections 4 and 7).
+
+Every ``Settings`` field is a flag (``--max-batch-size``, ``--api-keys``, ...). Flags are
+exported as ``LLMI3D_*`` environment variables before uvicorn imports the app factory, so the
+command line overrides the environment and every worker process sees the same settings. With no
+``--model`` (and no ``LLMI3D_MODEL``) the shipped ``default`` checkpoint is served, or ``tiny``
+(random weights) with a warning when the checkpoint is missing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+from pathlib import Path
+from typing import Any, get_args
+
+from pydantic import ValidationError
+
+from service.settings import Settings
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "model" / "checkpoints"
+_HELP = {
+    "model": "registry name (tiny, small, default) or a .safetensors checkpoint path",
+    "host": "interface to bind (0.0.0.0 for all)",
+    "port": "TCP port",
+    "workers": "uvicorn processes, each with its own model and batcher",
+    "api_keys": "comma-separated API keys; empty = no auth",
+}
+
+
+def add_serve_command(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "serve",
+        help="serve the model over HTTP (POST /ground, WebSocket /chat)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    for name, field in Settings.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        help_text = _HELP.get(name, "") + f" (env LLMI3D_{name.upper()}, default {field.default!r})"
+        if field.annotation is bool:
+            parser.add_argument(
+                flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text
+            )
+        else:
+            choices = get_args(field.annotation) if name == "log_level" else None
+            parser.add_argument(
+                flag,
+                dest=name,
+                default=None,
+                choices=choices or None,
+                metavar=name.upper(),
+                help=help_text,
+            )
+    parser.set_defaults(func=run)
+
+
+def export_settings(args: argparse.Namespace) -> Settings:
+    """Put the given flags into the environment as ``LLMI3D_*``; return the validated settings."""
+    environ = os.environ
+    for name in Settings.model_fields:
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        if isinstance(value, bool):
+            value = "true" if value else "false"
+        environ[f"LLMI3D_{name.upper()}"] = str(value)
+    if "LLMI3D_MODEL" not in environ:
+        environ["LLMI3D_MODEL"] = default_model()
+    return Settings()
+
+
+def default_model() -> str:
+    if (DEFAULT_CHECKPOINT / "default.safetensors").is_file():
+        return "default"
+    logger.warning(
+        "no shipped checkpoint at %s; serving the random-weight 'tiny' model instead",
+        DEFAULT_CHECKPOINT / "default.safetensors",
+    )
+    return "tiny"
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        settings = export_settings(args)
+    except ValidationError as exc:
+        for error in exc.errors(include_url=False):
+            field = ".".join(map(str, error["loc"]))
+            logger.error("invalid setting %s: %s", field, error["msg"])
+        return 2
+    logger.info("serving %r on http://%s:%d", settings.model, settings.host, settings.port)
+    run_uvicorn(
+        "service.main:create_app",
+        factory=True,
+        host=settings.host,
+        port=settings.port,
+        workers=settings.workers,
+        log_level=settings.log_level,
+        timeout_graceful_shutdown=max(1, round(settings.drain_timeout_s)),
+        ws_max_size=settings.ws_max_message_bytes,
+    )
+    return 0
+
+
+def run_uvicorn(app: Any, **options: Any) -> None:
+    """``uvicorn.run`` that returns normally after a graceful SIGTERM shutdown.
+
+    uvicorn re-raises the signal it shut down on once it is done; with this process's own
+    SIGTERM handler in place that re-raise is absorbed, so a drained server exits 0 (what
+    Docker and Kubernetes expect from a clean stop) instead of dying by the signal.
+    """
+    import uvicorn
+
+    stopped: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: stopped.append(signum))
+    try:
+        uvicorn.run(app, **options)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if stopped:
+        logger.info("stopped by SIGTERM after a graceful shutdown")

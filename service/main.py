@@ -1,0 +1,162 @@
+"""The FastAPI app factory and its lifespan (DESIGN sections 4-6). Wiring only.
+
+``create_app`` builds the app; its lifespan loads the Grounder in a background thread (liveness
+answers at once, readiness is 503 until the model is loaded and warmed up), starts the one
+inference worker, and on shutdown turns readiness off and drains the worker. uvicorn's graceful
+shutdown (SIGTERM) first lets in-flight HTTP requests finish, then runs this shutdown.
+
+    uvicorn --factory service.main:create_app      # or: llmi3d serve
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import importlib
+import inspect
+import logging
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import TYPE_CHECKING, Any
+
+import anyio
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+
+from service.errors import install_error_handlers
+from service.metrics import Metrics
+from service.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
+from service.routes import demo, ground, health
+from service.settings import Settings
+from service.worker import InferenceWorker
+
+if TYPE_CHECKING:
+    from model.inference import Grounder
+
+logger = logging.getLogger(__name__)
+
+# Hooks other modules (the chat router) register through ``setup(app)``: called with the app
+# once the worker runs (before readiness turns on) and before the worker drains.
+Hook = Callable[[FastAPI], Any]
+
+
+def create_app(settings: Settings | None = None, grounder: Grounder | None = None) -> FastAPI:
+    """The service app. ``grounder`` skips loading (tests inject a shared or fake one)."""
+    settings = settings or Settings()
+    app = FastAPI(
+        title="LLMI3D grounding service",
+        version="0.1.0",
+        summary="3D grounding from a single image: POST /ground, WebSocket /chat.",
+        lifespan=_lifespan,
+    )
+    app.state.settings = settings
+    app.state.metrics = Metrics()
+    app.state.grounder = grounder
+    app.state.worker = None
+    app.state.status = "loading"  # loading -> ready -> draining, or loading -> failed
+    app.state.ready = False
+    app.state.max_prompt_chars = settings.max_prompt_chars
+    app.state.startup_hooks: list[Hook] = []
+    app.state.shutdown_hooks: list[Hook] = []
+
+    install_error_handlers(app)
+    app.add_middleware(BodySizeLimitMiddleware)
+    app.add_middleware(RequestContextMiddleware)  # added last = outermost
+    app.include_router(ground.router)
+    app.include_router(health.router)
+    app.include_router(health.metrics_router)
+    app.include_router(demo.router)
+    demo.mount_static(app)
+    _include_chat(app)
+    app.openapi = functools.partial(_openapi, app)  # type: ignore[method-assign]
+    return app
+
+
+def _include_chat(app: FastAPI) -> None:
+    try:
+        chat = importlib.import_module("service.routes.chat")
+    except ModuleNotFoundError as exc:
+        if exc.name != "service.routes.chat":
+            raise
+        logger.warning("WebSocket /chat is unavailable: service.routes.chat is not installed")
+        return
+    except Exception:  # the app serves /ground without the chat module; say why it is missing
+        logger.exception("WebSocket /chat is unavailable: service.routes.chat failed to import")
+        return
+    app.include_router(chat.router)
+    if hasattr(chat, "setup"):
+        chat.setup(app)
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    if app.openapi_schema is None:
+        schema = get_openapi(
+            title=app.title, version=app.version, summary=app.summary, routes=app.routes
+        )
+        # /ground reads its body itself (JSON or multipart): publish the models it accepts.
+        schema.setdefault("components", {}).setdefault("schemas", {}).update(
+            ground.openapi_schemas()
+        )
+        app.openapi_schema = schema
+    return app.openapi_schema
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    loader = asyncio.create_task(_load(app), name="llmi3d-load-model")
+    try:
+        yield
+    finally:
+        state = app.state
+        state.ready = False
+        state.status = "draining"
+        state.metrics.ready.set(0)
+        if not loader.done():
+            loader.cancel()  # the loading thread itself finishes in the background
+        await _run_hooks(app, state.shutdown_hooks)
+        worker: InferenceWorker | None = state.worker
+        if worker is not None:
+            timeout = state.settings.drain_timeout_s
+            finished = await anyio.to_thread.run_sync(worker.drain, timeout)
+            logger.info("drain %s", "complete" if finished else f"cut short after {timeout} s")
+
+
+async def _load(app: FastAPI) -> None:
+    state, settings = app.state, app.state.settings
+    try:
+        if state.grounder is None:
+            from model.inference import Grounder
+
+            logger.info("loading model %r on %s", settings.model, settings.device)
+            load = functools.partial(
+                Grounder.from_pretrained, settings.model, device=settings.device
+            )
+            state.grounder = await anyio.to_thread.run_sync(load)
+        grounder = state.grounder
+        state.max_prompt_chars = min(settings.max_prompt_chars, grounder.config.max_text_bytes)
+        worker = InferenceWorker(grounder, settings, state.metrics)
+        worker.start()
+        state.worker = worker
+        await anyio.to_thread.run_sync(worker.wait_ready)
+        await _run_hooks(app, state.startup_hooks)
+    except asyncio.CancelledError:
+        raise
+    except Exception:
+        state.status = "failed"
+        logger.exception("loading model %r failed; the server stays unready", settings.model)
+        return
+    if state.status == "loading":
+        state.status = "ready"
+        state.ready = True
+        state.metrics.ready.set(1)
+        logger.info("ready: serving %s", grounder.name)
+
+
+async def _run_hooks(app: FastAPI, hooks: list[Hook]) -> None:
+    for hook in hooks:
+        try:
+            result = hook(app)
+            if inspect.isawaitable(result):
+                await result
+        except Exception:
+            logger.exception("lifespan hook %r failed", hook)

@@ -1,0 +1,98 @@
+"""Service settings: one pydantic-settings class, env prefix ``LLMI3D_`` (DESIGN sections 4 and 6).
+
+Every limit the HTTP and WebSocket APIs enforce lives here with a safe default. ``llmi3d serve``
+exports its flags as ``LLMI3D_*`` variables before uvicorn imports the app factory, so the command
+line overrides the environment. Tests pass ``create_app(settings=Settings(...))``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+from fastapi.requests import HTTPConnection
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
+
+# Base64 makes 3 bytes into 4 characters; a JSON body also carries the prompt, camera and keys.
+BODY_SLACK_BYTES = 64 * 1024
+
+
+class Settings(BaseSettings):
+    """Server configuration; every field is also the environment variable ``LLMI3D_<NAME>``."""
+
+    model_config = SettingsConfigDict(env_prefix="LLMI3D_", extra="ignore", frozen=True)
+
+    model: str = "default"  # registry name or checkpoint path for Grounder.from_pretrained
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)  # 0 = any free port
+    workers: int = Field(1, ge=1)  # uvicorn processes; each loads its own model
+    device: str = "cpu"
+    threads: int = Field(0, ge=0)  # torch intra-op threads of the worker; 0 = torch default
+    log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
+
+    # --- batcher (DESIGN section 6) ---
+    max_batch_size: int = Field(8, ge=1, le=1024)
+    max_wait_ms: float = Field(5.0, ge=0, le=10_000)  # from the batch's first item
+    max_queue: int = Field(256, ge=1)  # waiting + being-decoded requests; full -> 503
+    request_timeout_s: float = Field(30.0, gt=0)  # per-request deadline -> 504
+    drain_timeout_s: float = Field(30.0, ge=0)  # shutdown: time to finish accepted work
+
+    # --- input limits (DESIGN section 4) ---
+    max_image_bytes: int = Field(20 * 1024 * 1024, ge=1024)
+    max_image_pixels: int = Field(40_000_000, ge=1)
+    max_prompt_chars: int = Field(2000, ge=1)  # capped at the model's max_text_bytes on load
+    allow_image_urls: bool = False  # server-side http(s) fetching (SSRF risk), off by default
+    image_url_timeout_s: float = Field(10.0, gt=0)
+
+    # --- auth: comma-separated keys; empty = no auth ---
+    api_keys: Annotated[list[str], NoDecode] = []
+
+    # --- WebSocket /chat (DESIGN section 5) ---
+    chat_idle_timeout_s: float = Field(300.0, gt=0)
+    chat_max_sessions: int = Field(64, ge=1)
+    chat_max_new_tokens: int = Field(64, ge=1)
+    ws_max_message_bytes: int = Field(0, ge=0)  # 0 = derived: an image data URL + slack
+
+    @field_validator("api_keys", mode="before")
+    @classmethod
+    def _split_keys(cls, value: object) -> object:
+        if isinstance(value, str):
+            return [key.strip() for key in value.split(",") if key.strip()]
+        return value
+
+    @field_validator("api_keys")
+    @classmethod
+    def _check_keys(cls, keys: list[str]) -> list[str]:
+        for key in keys:
+            if any(c.isspace() or not c.isprintable() for c in key):
+                raise ValueError("API keys must be printable characters without spaces")
+        return keys
+
+    @field_validator("max_wait_ms", "request_timeout_s", "drain_timeout_s", "image_url_timeout_s")
+    @classmethod
+    def _finite(cls, value: float) -> float:
+        if not math.isfinite(value):
+            raise ValueError(f"must be finite, got {value}")
+        return value
+
+    @model_validator(mode="after")
+    def _derive(self) -> Settings:
+        if self.ws_max_message_bytes == 0:
+            # frozen model: derived fields are set once here, through object.__setattr__
+            object.__setattr__(self, "ws_max_message_bytes", self.max_body_bytes)
+        return self
+
+    @property
+    def max_body_bytes(self) -> int:
+        """Largest request body: a base64 data URL of the largest image, plus JSON slack."""
+        return math.ceil(self.max_image_bytes * 4 / 3) + BODY_SLACK_BYTES
+
+    @property
+    def max_wait_s(self) -> float:
+        return self.max_wait_ms / 1000.0
+
+
+def get_settings(connection: HTTPConnection) -> Settings:
+    """FastAPI dependency (HTTP and WebSocket): the settings the running app was built with."""
+    return connection.app.state.settings
