@@ -1,10 +1,10 @@
 """The `llmi3d` command line: one parser, subcommands registered beside the code they run.
 
-    llmi3d serve   [--model NAME_OR_PATH] [--host] [--port] [--workers]     (service/cli.py)
-    llmi3d ground  IMAGE --text "..." [--box ...] [--point ...] [--url ...]  (clients/commands.py)
-    llmi3d chat    IMAGE [--url ...]                                          (clients/commands.py)
-    llmi3d train   ...                                                        (model/cli.py)
-    llmi3d eval    --model NAME_OR_PATH --data synthetic:SEED:N [--json]      (model/cli.py)
+llmi3d serve   [--model NAME_OR_PATH] [--host] [--port] [--workers]     (service/cli.py)
+llmi3d ground  IMAGE --text "..." [--box ...] [--point ...] [--url ...]  (clients/commands.py)
+llmi3d chat    IMAGE [--url ...]                                          (clients/commands.py)
+llmi3d train   ...                                                        (model/cli.py)
+llmi3d eval    --model NAME_OR_PATH --data synthetic:SEED:N [--json]      (model/cli.py)
 """
 
 from __future__ import annotations
