@@ -95,6 +95,13 @@ class LLMI3DConfig:
     depth_mode: str = "virtual+height"
     rotation: str = "6d_allocentric"
     box_decoding: str = "query"  # "text": the Text3D baseline writes the box as digits
+    # Our addition (not in the paper): before the heads, the 3D Query's F_3D cross-attends over
+    # the spatial map (F_spatial_local, or the ViT grid without the HR branch); (u, v) is the
+    # attention's soft-argmax plus an offset and d_v reads M_depth where it attends. Small models
+    # trained from scratch on CPU do not learn to localise through the LLM alone (see
+    # docs/RESULTS.md); False gives the paper's plain MLP heads on F_3D.
+    query_readout: bool = True
+    readout_dim: int = 64  # width of the readout's query/key space
 
     # --- loss weights (section 2.5: L1 on heads and the depth map, CE on text) ---
     loss_weights: dict[str, float] = field(
@@ -135,6 +142,7 @@ class LLMI3DConfig:
             "vit_depth",
             "vit_heads",
             "secba_heads",
+            "readout_dim",
             "vocab_size",
             "n_layer",
             "n_head",
@@ -207,7 +215,7 @@ class LLMI3DConfig:
             raise ValueError(
                 f"box_decoding must be one of {BOX_DECODINGS}, got {self.box_decoding!r}"
             )
-        for flag in ("use_hr_branch", "use_depth_branch", "use_secba"):
+        for flag in ("use_hr_branch", "use_depth_branch", "use_secba", "query_readout"):
             if not isinstance(getattr(self, flag), bool):
                 raise ValueError(f"{flag} must be a bool, got {getattr(self, flag)!r}")
         known_losses = {"uv", "depth", "size", "rotation", "height", "xyz", "depth_map", "text"}
@@ -350,6 +358,7 @@ def default() -> LLMI3DConfig:
 def llmi3d_7b() -> LLMI3DConfig:
     return LLMI3DConfig(
         name="llmi3d-7b",
+        query_readout=False,  # the paper's plain MLP heads on F_3D
         hr_size=768,  # ConvNeXt-L HR branch at 768 px
         lr_size=336,  # CLIP ViT-L/14 at 336 px: 24×24 = 576 tokens
         convnext_dims=(192, 384, 768, 1536),  # ConvNeXt-L

@@ -225,9 +225,10 @@ class SpatialEnhancedEncoder(nn.Module):
             else:
                 self.fusion = PooledFusion(config.vit_dim, c, self.vit.grid)
 
-    def forward_features(self, hr: Tensor, lr: Tensor) -> tuple[Tensor, Tensor | None]:
+    def forward_features(self, hr: Tensor, lr: Tensor) -> tuple[Tensor, Tensor | None, Tensor]:
         """hr (B, 3, S_hr, S_hr), lr (B, 3, S_lr, S_lr) normalised images →
-        (image tokens (B, N, D), M_depth (B, 1, h, w) log virtual depth, or None)."""
+        (image tokens (B, N, D), M_depth (B, 1, h, w) log virtual depth or None,
+        spatial map (B, C_map, h, w): F_spatial_local, or the ViT grid without the HR branch)."""
         c = self.config
         for name, x, side in (("hr", hr, c.hr_size), ("lr", lr, c.lr_size)):
             if x.ndim != 4 or x.shape[1:] != (3, side, side):
@@ -236,7 +237,9 @@ class SpatialEnhancedEncoder(nn.Module):
             raise ValueError(f"hr and lr batch sizes differ: {hr.shape[0]} vs {lr.shape[0]}")
         t_vit = self.vit(lr)  # (B, N, D)
         if self.convnext is None:
-            return t_vit, None
+            g = self.vit.grid
+            grid_map = t_vit.transpose(1, 2).reshape(t_vit.shape[0], -1, g, g)  # (B, D, g, g)
+            return t_vit, None, grid_map
         f_local = self.convnext(hr)  # (B, C, h, w)
         f_rgb = self.conv_rgb(f_local)  # (B, C, h, w)
         m_depth = None
@@ -245,9 +248,15 @@ class SpatialEnhancedEncoder(nn.Module):
             f_spatial = self.conv_spatial(f_local)  # (B, C, h, w)
             m_depth = self.conv_depth(f_spatial)  # (B, 1, h, w)
             f_sl = f_spatial + f_rgb  # F_spatial_local
-        return self.fusion(t_vit, f_sl), m_depth  # (B, N, D)
+        return self.fusion(t_vit, f_sl), m_depth, f_sl  # (B, N, D)
 
     forward = forward_features
+
+    @property
+    def map_dim(self) -> int:
+        """Channels of the spatial map `forward_features` returns."""
+        c = self.config
+        return c.convnext_dims[-1] if c.use_hr_branch else c.vit_dim
 
     def fusion_modules(self) -> list[nn.Module]:
         """The parts the paper trains fully when the backbones are frozen (encoder fusion)."""

@@ -29,6 +29,7 @@ egocentric(rotation_6d_to_matrix(x6), (u, v), K).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import torch
@@ -53,32 +54,108 @@ def head_dims(config: LLMI3DConfig) -> dict[str, int]:
 
 
 def _initial_bias(key: str, config: LLMI3DConfig) -> list[float]:
-    """Head outputs at init: the image centre, the priors, and the identity rotation."""
+    """Head outputs at init: the image centre, the priors, and the identity rotation.
+
+    With the query readout, (u, v) is the readout's soft-argmax plus this head's offset, so the
+    offset starts at zero."""
     if key == "uv":
-        return [0.5, 0.5]
+        return [0.0, 0.0] if config.query_readout else [0.5, 0.5]
     if key == "rotation" and config.rotation_dim == 6:
         return [1.0, 0.0, 0.0, 0.0, 1.0, 0.0]  # first two rows of I
     return [0.0] * head_dims(config)[key]
 
 
-class BoxHeads(nn.Module):
-    """One 2-layer MLP per head-space quantity on F_3D."""
+def reads_depth_map(config: LLMI3DConfig) -> bool:
+    """Whether the readout adds M_depth (log virtual depth) at its attention to the d_v head."""
+    return (
+        config.query_readout
+        and config.use_hr_branch
+        and config.use_depth_branch
+        and config.depth_mode in ("virtual", "virtual+height")
+    )
 
-    def __init__(self, config: LLMI3DConfig) -> None:
+
+class QueryReadout(nn.Module):
+    """F_3D looks back at the spatial map (our addition; `config.query_readout`).
+
+    One attention head: q = F_3D W_q, k = map W_k + pos, v = map W_v + pos over the h·w cells of
+    the HR canvas. Returns the soft-argmax of the cell centres (normalised canvas (u, v)), the
+    attended features, and M_depth averaged under the same attention.
+    """
+
+    def __init__(self, n_embd: int, map_dim: int, dim: int, n_freq: int = 8) -> None:
+        super().__init__()
+        self.dim = dim
+        self.q = nn.Linear(n_embd, dim)
+        self.k = nn.Linear(map_dim, dim)
+        self.v = nn.Linear(map_dim, dim)
+        self.pos = nn.Linear(4 * n_freq, dim)  # Fourier features of the cell centre
+        self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(n_freq), persistent=False)
+
+    def forward(
+        self, f_3d: Tensor, spatial: Tensor, depth_map: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """f_3d (B, n_embd), spatial (B, C, h, w), depth_map (B, 1, h, w) or None →
+        (uv (B, 2), attended (B, dim), log virtual depth under the attention (B, 1) or None)."""
+        h, w = spatial.shape[-2:]
+        ys = (torch.arange(h, device=spatial.device, dtype=spatial.dtype) + 0.5) / h  # (h,)
+        xs = (torch.arange(w, device=spatial.device, dtype=spatial.dtype) + 0.5) / w  # (w,)
+        grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), dim=-1).reshape(-1, 2)  # (hw, 2)
+        angles = grid[..., None] * self.freqs.to(grid.dtype)  # (hw, 2, F)
+        fourier = torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(1)  # (hw, 4F)
+        pos = self.pos(fourier)  # (hw, dim)
+        cells = spatial.flatten(2).transpose(1, 2)  # (B, hw, C)
+        k = self.k(cells) + pos  # (B, hw, dim)
+        q = self.q(f_3d)  # (B, dim)
+        attn = torch.softmax((k @ q[..., None])[..., 0] / math.sqrt(self.dim), dim=-1)  # (B, hw)
+        uv = attn @ grid  # (B, 2)
+        attended = (attn[:, None] @ (self.v(cells) + pos))[:, 0]  # (B, dim)
+        depth = None
+        if depth_map is not None:
+            depth = (attn * depth_map.flatten(1)).sum(-1, keepdim=True)  # (B, 1)
+        return uv, attended, depth
+
+
+class BoxHeads(nn.Module):
+    """One 2-layer MLP per head-space quantity on F_3D (and, with the readout, what it read)."""
+
+    def __init__(self, config: LLMI3DConfig, map_dim: int = 0) -> None:
         super().__init__()
         self.config = config
+        self.readout = (
+            QueryReadout(config.n_embd, map_dim, config.readout_dim)
+            if config.query_readout
+            else None
+        )
+        d_in = config.n_embd + (config.readout_dim if config.query_readout else 0)
         d = config.n_embd
         self.heads = nn.ModuleDict()
         for key, out in head_dims(config).items():
-            mlp = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, out))
+            mlp = nn.Sequential(nn.Linear(d_in, d), nn.GELU(), nn.Linear(d, out))
             nn.init.normal_(mlp[2].weight, std=0.01)  # start near the priors, not at them
             with torch.no_grad():
                 mlp[2].bias.copy_(torch.tensor(_initial_bias(key, config)))
             self.heads[key] = mlp
+        self.read_depth = reads_depth_map(config)
 
-    def forward(self, f_3d: Tensor) -> dict[str, Tensor]:
-        """f_3d (B, n_embd) → {key: (B, dim)} head-space values."""
-        return {key: mlp(f_3d) for key, mlp in self.heads.items()}
+    def forward(
+        self, f_3d: Tensor, spatial: Tensor | None = None, depth_map: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """f_3d (B, n_embd); with the readout also spatial (B, C, h, w) and M_depth
+        (B, 1, h, w) → {key: (B, dim)} head-space values."""
+        if self.readout is None:
+            return {key: mlp(f_3d) for key, mlp in self.heads.items()}
+        if spatial is None:
+            raise ValueError("config.query_readout needs the spatial map")
+        uv, attended, log_dv = self.readout(f_3d, spatial, depth_map if self.read_depth else None)
+        feats = torch.cat([f_3d, attended.to(f_3d.dtype)], dim=-1)  # (B, n_embd + dim)
+        out = {key: mlp(feats) for key, mlp in self.heads.items()}
+        if "uv" in out:
+            out["uv"] = out["uv"] + uv.to(out["uv"].dtype)  # soft-argmax + offset
+        if log_dv is not None:
+            # head space is log(d_v / depth_prior); M_depth is log d_v
+            out["depth"] = out["depth"] + log_dv - math.log(self.config.depth_prior)
+        return out
 
 
 def _image_wh(image_size: tuple[float, float] | Tensor, like: Tensor) -> tuple[Tensor, Tensor]:

@@ -120,6 +120,8 @@ class Generation:
     text: list[str] = field(default_factory=list)  # streamed answer pieces
     box_text: list[int] = field(default_factory=list)  # Text3D: bytes after <pos>
     after_pos: bool = False
+    spatial: Tensor | None = None  # (1, C_map, h, w) what the 3D Query reads (query_readout)
+    depth_map: Tensor | None = None  # (1, 1, h, w) M_depth
     done: bool = False
     answer: str | None = None
     detection: Box3DPrediction | None = None
@@ -523,7 +525,7 @@ class Grounder:
                 raise ValueError(f"start() takes task 'vqa' inputs, got {item.task!r}")
         with torch.inference_mode():
             b = self.model.collate(batch)
-            x, _ = self.model.embed_inputs(b)  # (B, T, C)
+            x, m_depth, spatial = self.model.embed_inputs(b)  # (B, T, C)
             hidden, cache = self.model.decoder(x, b.positions, b.key_mask, use_cache=True)
             rows = torch.arange(b.batch_size, device=hidden.device)
             last = hidden[rows, b.lengths - 1][:, None]  # (B, 1, C)
@@ -536,8 +538,12 @@ class Grounder:
                 pending=int(token),
                 stream=self.tokenizer.stream_decoder(),
                 after_pos=item.task == "ground",  # Text3D ground: the prompt ends with <pos>
+                spatial=spatial[i : i + 1] if self.config.query_readout else None,
+                depth_map=None if m_depth is None else m_depth[i : i + 1],
             )
-            for item, row_cache, token in zip(batch, cache.split(), first, strict=True)
+            for i, (item, row_cache, token) in enumerate(
+                zip(batch, cache.split(), first, strict=True)
+            )
         ]
 
     def step(self, live: list[Generation]) -> list[StepEvent]:
@@ -605,7 +611,16 @@ class Grounder:
             query_rows = [j for j, (_, _, q) in enumerate(feed) if q]
             boxes = None
             if query_rows:
-                heads = model.heads(hidden[query_rows, 0])  # {key: (q, dim)}
+                queried = [feed[j][1] for j in query_rows]
+                spatial = (
+                    torch.cat([g.spatial for g in queried]) if self.config.query_readout else None
+                )  # (q, C_map, h, w)
+                depth_map = (
+                    torch.cat([g.depth_map for g in queried])
+                    if all(g.depth_map is not None for g in queried)
+                    else None
+                )  # (q, 1, h, w)
+                heads = model.heads(hidden[query_rows, 0], spatial, depth_map)  # {key: (q, dim)}
                 K = torch.from_numpy(np.stack([feed[j][1].item.K for j in query_rows])).to(device)
                 boxes = self._decode(heads, K)
         for j, ((i, g, is_q), row_cache, token) in enumerate(

@@ -112,7 +112,7 @@ class LLMI3D(nn.Module):
             lora_targets=config.lora_targets,
         )
         self.query_embedding = nn.Parameter(torch.randn(config.n_embd) * 0.02)  # the 3D Query
-        self.heads = BoxHeads(config)
+        self.heads = BoxHeads(config, self.encoder.map_dim)
         self.register_buffer(
             "image_mean", torch.tensor(IMAGE_MEAN).view(1, 3, 1, 1), persistent=False
         )
@@ -210,25 +210,27 @@ class LLMI3D(nn.Module):
 
     # ----------------------------------------------------------------------------- forward
 
-    def embed_inputs(self, batch: Batch) -> tuple[Tensor, Tensor | None]:
-        """Input embeddings with image tokens and the 3D Query spliced in → ((B, T, C), M_depth)."""
+    def embed_inputs(self, batch: Batch) -> tuple[Tensor, Tensor | None, Tensor]:
+        """Input embeddings with image tokens and the 3D Query spliced in →
+        ((B, T, C), M_depth (B, 1, h, w) or None, spatial map (B, C_map, h, w))."""
         n_img = self.config.n_img_tokens
-        tokens, m_depth = self.encoder.forward_features(batch.hr, batch.lr)  # (B, N, D)
+        tokens, m_depth, spatial = self.encoder.forward_features(batch.hr, batch.lr)  # (B, N, D)
         image = self.projector(tokens)  # (B, N, C)
         x = self.decoder.embed(batch.ids)  # (B, T, C)
         x = torch.cat([x[:, :1], image.to(x.dtype), x[:, 1 + n_img :]], dim=1)  # (B, T, C)
         is_query = (batch.ids == self.tokenizer.query_id)[..., None]  # (B, T, 1)
         x = torch.where(is_query, self.query_embedding.to(x.dtype), x)  # (B, T, C)
-        return x, m_depth
+        return x, m_depth, spatial
 
     def forward(self, batch: Batch, with_logits: bool = False) -> dict[str, Any]:
         """Raw outputs: "heads" {key: (B, dim)} at <query> (rows without one read position 0),
         "depth_map" (B, 1, h, w) or None, "hidden" (B, T, C), "logits" (B, T, V) if asked."""
-        x, m_depth = self.embed_inputs(batch)
+        x, m_depth, spatial = self.embed_inputs(batch)
         hidden, _ = self.decoder(x, batch.positions, batch.key_mask)  # (B, T, C)
         rows = torch.arange(batch.batch_size, device=hidden.device)
         f_3d = hidden[rows, batch.query_index.clamp(min=0)]  # (B, C)
-        out: dict[str, Any] = {"heads": self.heads(f_3d), "depth_map": m_depth, "hidden": hidden}
+        heads = self.heads(f_3d, spatial, m_depth)
+        out: dict[str, Any] = {"heads": heads, "depth_map": m_depth, "hidden": hidden}
         if with_logits:
             out["logits"] = self.decoder.logits(hidden)  # (B, T, V)
         return out
@@ -239,7 +241,7 @@ class LLMI3D(nn.Module):
             raise ValueError(
                 "loss needs a batch with targets (PreparedInput from prepare_training)"
             )
-        x, m_depth = self.embed_inputs(batch)
+        x, m_depth, spatial = self.embed_inputs(batch)
         hidden, _ = self.decoder(x, batch.positions, batch.key_mask)  # (B, T, C)
         w = self.config.loss_weights
         losses: dict[str, Tensor] = {}
@@ -248,7 +250,7 @@ class LLMI3D(nn.Module):
         if self.config.box_decoding == "query" and bool(has_query.any()):
             rows = has_query.nonzero(as_tuple=True)[0]
             f_3d = hidden[rows, batch.query_index[rows]]  # (b, C)
-            pred = self.heads(f_3d)
+            pred = self.heads(f_3d, spatial[rows], None if m_depth is None else m_depth[rows])
             for key in head_keys(self.config):
                 losses[key] = F.l1_loss(pred[key], batch.head_targets[key][rows])
 

@@ -22,9 +22,11 @@ def images(config: LLMI3DConfig, b: int = 2, seed: int = 0) -> tuple[torch.Tenso
 def test_forward_features_shapes_and_depth_map_at_the_prior() -> None:
     config = LLMI3DConfig()
     encoder = SpatialEnhancedEncoder(config)
-    tokens, m_depth = encoder.forward_features(*images(config))
+    tokens, m_depth, spatial = encoder.forward_features(*images(config))
     assert tokens.shape == (2, config.n_img_tokens, config.vit_dim)
     assert m_depth.shape == (2, 1, config.hr_grid, config.hr_grid)
+    # the map the 3D Query reads (query_readout) is F_spatial_local on the same grid
+    assert spatial.shape == (2, config.convnext_dims[-1], config.hr_grid, config.hr_grid)
     # Conv_depth starts at log(depth_prior): log virtual depth of a typical object.
     torch.testing.assert_close(m_depth, torch.full_like(m_depth, math.log(config.depth_prior)))
 
@@ -39,8 +41,8 @@ def test_hr_image_reaches_the_tokens_through_secba() -> None:
     torch.manual_seed(0)
     encoder = SpatialEnhancedEncoder(config)
     hr, lr = images(config)
-    a, _ = encoder(hr, lr)
-    b, _ = encoder(torch.roll(hr, 16, dims=-1), lr)
+    a, _, _ = encoder(hr, lr)
+    b, _, _ = encoder(torch.roll(hr, 16, dims=-1), lr)
     assert (a - b).abs().max() > 1e-4
 
 
@@ -67,10 +69,10 @@ def test_ablations_keep_token_shape(changes: dict, has_depth: bool) -> None:
     torch.manual_seed(0)
     encoder = SpatialEnhancedEncoder(config)
     hr, lr = images(config)
-    tokens, m_depth = encoder(hr, lr)
+    tokens, m_depth, _ = encoder(hr, lr)
     assert tokens.shape == (2, config.n_img_tokens, config.vit_dim)
     assert (m_depth is not None) == has_depth
-    b, _ = encoder(torch.roll(hr, 16, dims=-1), lr)
+    b, _, _ = encoder(torch.roll(hr, 16, dims=-1), lr)
     hr_used = config.use_hr_branch
     assert ((tokens - b).abs().max() > 1e-4) == hr_used  # no HR branch: HR image ignored
     names = {n.split(".")[0] for n, _ in encoder.named_children()}
