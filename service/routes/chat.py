@@ -1,0 +1,742 @@
+"""WebSocket ``/chat``: multi-turn VQA chat about one image, answers streamed (DESIGN section 5).
+
+Frames are JSON text ``{"type": ..., "request_id": ..., ...}``.
+
+Client -> server:
+
+- ``session.update`` ``{image?, camera?}``: the image (data URL, as in ``POST /ground``) and its
+  intrinsics; a new image starts a new conversation (history cleared).
+- ``chat.message`` ``{text, box_2d?, point_2d?}``: a question about the session's image. The
+  answer streams as ``response.text.delta`` frames, then ``response.detection`` (the 3D box the
+  3D Query decodes after ``<pos>``, DESIGN section 2.2) and ``response.done``.
+- ``ground.request``: the body of ``POST /ground``; ``image`` may be left out to use the
+  session's image (and then ``camera`` defaults to the session's). Answered with one
+  ``response.detection`` per box and ``response.done``, through the worker's batched path.
+- ``request.cancel`` ``{request_id}``: stops that request; it ends with ``response.done``
+  ``{"status": "cancelled"}``.
+- ``ping`` -> ``pong``.
+
+Server -> client: ``session.created`` (on connect), ``response.text.delta`` ``{delta}``,
+``response.detection`` ``{detection}`` (the ``Detection`` of ``/ground``), ``response.done``
+``{status, answer, usage: {tokens, ttft_ms}}``, ``error`` ``{error: problem}`` with an RFC 9457
+body ``{type, title, status, detail, request_id}`` (the session stays open), ``pong``.
+
+Close codes: 1000 idle timeout, 1001 server shutting down, 1008 missing/invalid API key, 1009
+frame over ``ws_max_message_bytes``, 1011 internal error, 1013 overloaded or model not ready.
+
+Decoding runs in ``service.chat_engine.ChatEngine`` (continuous batching across sessions) on the
+inference worker thread; image decoding and ``Grounder.prepare`` run in the thread pool.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import re
+import time
+import uuid
+from collections import deque
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, FastAPI, WebSocket
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.websockets import WebSocketDisconnect, WebSocketState
+
+from service.auth import api_key_ok, presented_api_key
+from service.batcher import Outcome
+from service.chat_engine import ChatEngine, ChatMetrics, GenerationError, GenerationStream
+from service.errors import ProblemError, from_validation_error, problem_json
+from service.images import decode_data_url, decode_image
+from service.schemas import (
+    Camera,
+    CameraOut,
+    GroundParams,
+    IncludeField,
+    Prompt,
+    check_prompt_geometry,
+    detection_from_prediction,
+    resolve_camera,
+)
+from service.settings import Settings
+
+if TYPE_CHECKING:
+    from model.inference import Box3DPrediction, Grounder, PreparedInput
+    from service.worker import InferenceWorker
+
+logger = logging.getLogger(__name__)
+
+router = APIRouter(tags=["chat"])
+
+MAX_HISTORY_TURNS = 16  # earlier (question, answer) pairs kept; the context bounds them further
+MAX_GROUND_IN_FLIGHT = 4  # ground.request frames one session may have running at once
+STOP_TIMEOUT_S = 5.0  # closing: how long a cancelled request may take to send its last frame
+CLOSE_NORMAL, CLOSE_GOING_AWAY, CLOSE_POLICY = 1000, 1001, 1008
+CLOSE_TOO_BIG, CLOSE_INTERNAL, CLOSE_TRY_AGAIN = 1009, 1011, 1013
+
+_REQUEST_ID = r"[A-Za-z0-9._:\-]{1,128}"
+_SANE_REQUEST_ID = re.compile(_REQUEST_ID)
+RequestId = Annotated[str, Field(pattern=f"^{_REQUEST_ID}$")]
+
+
+# ---- client frames -------------------------------------------------------------------------
+
+
+class _Frame(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    request_id: RequestId | None = None
+
+
+class SessionUpdate(_Frame):
+    type: Literal["session.update"]
+    image: str | None = Field(None, min_length=1)
+    camera: Camera | None = None
+
+
+class ChatMessage(_Frame, Prompt):
+    """A question (``text``) with an optional box or point prompt, in image pixels."""
+
+    type: Literal["chat.message"]
+    include: list[IncludeField] = Field(default_factory=list, max_length=2)
+
+
+class GroundFrame(_Frame, GroundParams):
+    type: Literal["ground.request"]
+    image: str | None = Field(None, min_length=1)
+
+
+class RequestCancel(_Frame):
+    type: Literal["request.cancel"]
+    request_id: RequestId  # the request to stop
+
+
+class Ping(_Frame):
+    type: Literal["ping"]
+
+
+FRAMES: dict[str, type[_Frame]] = {
+    "session.update": SessionUpdate,
+    "chat.message": ChatMessage,
+    "ground.request": GroundFrame,
+    "request.cancel": RequestCancel,
+    "ping": Ping,
+}
+
+
+# ---- per-app state -------------------------------------------------------------------------
+
+
+class ChatHub:
+    """What all sessions of one app share: the engine on the worker, the open sessions."""
+
+    def __init__(self, app: FastAPI) -> None:
+        state = app.state
+        self.settings: Settings = state.settings
+        self.grounder: Grounder = state.grounder
+        self.worker: InferenceWorker = state.worker
+        self.metrics = ChatMetrics(state.metrics.registry)
+        config = self.grounder.config
+        # Below the model's own budget, so a capped answer still gets its <pos> + box.
+        max_new = max(1, min(self.settings.chat_max_new_tokens, config.max_new_tokens - 1))
+        max_batch = getattr(self.settings, "chat_max_batch_size", self.settings.max_batch_size)
+        self.engine = ChatEngine(
+            self.grounder,
+            max_batch=max_batch,
+            max_new_tokens=max_new,
+            metrics=self.metrics,
+            notify=self.worker.wake,
+        )
+        self.worker.attach(self.engine)
+        self.sessions: set[ChatSession] = set()
+        self.closing = False
+        # The loop the sessions live on: another thread (a signal handler) closes them with
+        # asyncio.run_coroutine_threadsafe(hub.close_all(), hub.loop).
+        self.loop = asyncio.get_running_loop()
+
+    async def close_all(
+        self, code: int = CLOSE_GOING_AWAY, reason: str = "server shutdown"
+    ) -> None:
+        """Stop every session's requests and close it (the app's shutdown hook)."""
+        self.closing = True
+        await asyncio.gather(
+            *(session.close(code, reason) for session in list(self.sessions)),
+            return_exceptions=True,
+        )
+        self.worker.detach(self.engine)
+
+
+def setup(app: FastAPI) -> None:
+    """Called by ``create_app``: start the hub once the worker runs, close sessions on shutdown."""
+    app.state.chat = None
+
+    async def start(app: FastAPI) -> None:
+        app.state.chat = ChatHub(app)
+
+    async def stop(app: FastAPI) -> None:
+        if app.state.chat is not None:
+            await app.state.chat.close_all()
+
+    app.state.startup_hooks.append(start)
+    app.state.shutdown_hooks.append(stop)
+
+
+# ---- the endpoint --------------------------------------------------------------------------
+
+
+@router.websocket("/chat")
+async def chat(websocket: WebSocket) -> None:
+    # accept() first: a close before it is an HTTP 403 that a client cannot tell apart.
+    state = websocket.app.state
+    settings: Settings = state.settings
+    if not api_key_ok(presented_api_key(websocket), settings):
+        await websocket.accept()
+        await websocket.close(CLOSE_POLICY, "a valid API key is required")
+        return
+    hub: ChatHub | None = getattr(state, "chat", None)
+    if state.status == "draining" or (hub is not None and hub.closing):
+        await websocket.accept()
+        await websocket.close(CLOSE_GOING_AWAY, "the server is shutting down")
+        return
+    if hub is None or not state.ready:
+        await websocket.accept()
+        await websocket.close(CLOSE_TRY_AGAIN, "the model is not ready; try again shortly")
+        return
+    if len(hub.sessions) >= settings.chat_max_sessions:
+        await websocket.accept()
+        await websocket.close(CLOSE_TRY_AGAIN, f"too many chat sessions ({len(hub.sessions)})")
+        return
+    session = ChatSession(websocket, hub)
+    hub.sessions.add(session)  # no await since the count: the check above still holds
+    hub.metrics.active_sessions.inc()
+    try:
+        await websocket.accept()
+        await session.run()
+    finally:
+        hub.sessions.discard(session)
+        hub.metrics.active_sessions.dec()
+        await session.stop_requests()
+
+
+# ---- one session ---------------------------------------------------------------------------
+
+
+@dataclass
+class _SessionImage:
+    pixels: np.ndarray  # (H, W, 3) uint8 RGB
+    K: np.ndarray  # (3, 3) float64
+    camera: CameraOut
+    width: int
+    height: int
+
+
+@dataclass
+class _Running:
+    kind: Literal["chat", "ground"]
+    task: asyncio.Task[None]
+    cancelled: bool = False
+
+
+class FrameError(Exception):
+    """A client frame was refused: answered with an ``error`` frame, the session goes on."""
+
+    def __init__(self, problem: ProblemError, request_id: str | None) -> None:
+        super().__init__(problem.detail)
+        self.problem = problem
+        self.request_id = request_id
+
+
+class ChatSession:
+    """One WebSocket: its image, camera, history and running requests."""
+
+    def __init__(self, websocket: WebSocket, hub: ChatHub) -> None:
+        self.ws = websocket
+        self.hub = hub
+        self.settings = hub.settings
+        self.id = uuid.uuid4().hex
+        self.image: _SessionImage | None = None
+        self.history: deque[tuple[str, str]] = deque(maxlen=MAX_HISTORY_TURNS)
+        self.running: dict[str, _Running] = {}
+        self.last_activity = time.monotonic()
+        self._send_lock = asyncio.Lock()
+        self._closed = False
+
+    # ---- transport ----
+
+    async def send(self, frame: dict[str, Any]) -> None:
+        text = json.dumps(frame, separators=(",", ":"), allow_nan=False)
+        async with self._send_lock:
+            if self._closed or self.ws.application_state != WebSocketState.CONNECTED:
+                return
+            try:
+                await self.ws.send_text(text)
+            except (WebSocketDisconnect, RuntimeError, OSError):
+                self._closed = True  # the client went away; the receive loop ends the session
+
+    async def send_error(self, problem: ProblemError, request_id: str | None) -> None:
+        body = problem_json(
+            problem.status, problem.title, problem.detail, request_id or "", problem.errors
+        )  # request_id "" : the frame carried no usable one
+        await self.send({"type": "error", "request_id": request_id, "error": body})
+
+    async def close(self, code: int, reason: str) -> None:
+        await self.stop_requests()
+        async with self._send_lock:
+            if self._closed:
+                return
+            self._closed = True
+            with contextlib.suppress(WebSocketDisconnect, RuntimeError, OSError):
+                await self.ws.close(code, reason)
+
+    async def stop_requests(self) -> None:
+        """Cancel what is running; a chat answer still gets its ``response.done`` cancelled."""
+        running = list(self.running.items())
+        for request_id, item in running:
+            item.cancelled = True
+            if item.kind == "chat":
+                self.hub.engine.cancel(request_id)  # its stream ends and it sends its done frame
+            else:
+                item.task.cancel()
+        tasks = [item.task for _, item in running]
+        if tasks:
+            _, late = await asyncio.wait(tasks, timeout=STOP_TIMEOUT_S)
+            for task in late:
+                task.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+
+    # ---- the receive loop ----
+
+    async def run(self) -> None:
+        settings = self.settings
+        await self.send(
+            {
+                "type": "session.created",
+                "session": {
+                    "id": self.id,
+                    "model": self.hub.grounder.name,
+                    "limits": {
+                        "max_message_bytes": settings.ws_max_message_bytes,
+                        "idle_timeout_s": settings.chat_idle_timeout_s,
+                        "max_new_tokens": self.hub.engine.max_new_tokens,
+                        "max_prompt_chars": self.ws.app.state.max_prompt_chars,
+                        "max_history_turns": MAX_HISTORY_TURNS,
+                    },
+                },
+            }
+        )
+        try:
+            while not self._closed:
+                message = await self._receive()
+                if message is None:
+                    return
+                await self._on_message(message)
+        except WebSocketDisconnect:
+            return
+        except Exception:
+            logger.exception("chat session %s failed", self.id)
+            await self.close(CLOSE_INTERNAL, "internal error")
+
+    async def _receive(self) -> dict[str, Any] | None:
+        """The next client message, or None once the session is over (idle, closed, gone)."""
+        while True:
+            idle_for = time.monotonic() - self.last_activity
+            timeout = self.settings.chat_idle_timeout_s - idle_for
+            try:
+                async with asyncio.timeout(max(timeout, 0.0)):
+                    message = await self.ws.receive()
+            except TimeoutError:
+                if self.running:  # a streaming answer is activity too
+                    self.last_activity = time.monotonic()
+                    continue
+                await self.close(CLOSE_NORMAL, "idle timeout")
+                return None
+            if message["type"] == "websocket.disconnect":
+                return None
+            self.last_activity = time.monotonic()
+            return message
+
+    async def _on_message(self, message: dict[str, Any]) -> None:
+        text, data = message.get("text"), message.get("bytes")
+        size = len(text.encode("utf-8")) if text is not None else len(data or b"")
+        if size > self.settings.ws_max_message_bytes:
+            limit = self.settings.ws_max_message_bytes
+            await self.close(CLOSE_TOO_BIG, f"frame of {size} bytes is over the limit of {limit}")
+            return
+        try:
+            if text is None:
+                raise FrameError(
+                    ProblemError(400, detail="send JSON text frames, not binary"), None
+                )
+            frame = self._parse(text)
+            await self._dispatch(frame)
+        except FrameError as exc:
+            await self.send_error(exc.problem, exc.request_id)
+
+    def _parse(self, text: str) -> _Frame:
+        try:
+            raw = json.loads(text)
+        except (json.JSONDecodeError, RecursionError) as exc:
+            detail = f"the frame is not valid JSON: {exc}"[:200]
+            raise FrameError(ProblemError(400, detail=detail), None) from None
+        if not isinstance(raw, dict):
+            raise FrameError(ProblemError(400, detail="a frame must be a JSON object"), None)
+        request_id = raw.get("request_id")
+        if not (isinstance(request_id, str) and _SANE_REQUEST_ID.fullmatch(request_id)):
+            request_id = None  # echo only a well-formed id back
+        kind = raw.get("type")
+        model = FRAMES.get(kind) if isinstance(kind, str) else None
+        if model is None:
+            known = ", ".join(FRAMES)
+            detail = f"unknown frame type {str(kind)[:64]!r}; known: {known}"
+            raise FrameError(ProblemError(400, detail=detail), request_id)
+        try:
+            return model.model_validate(raw)
+        except ValidationError as exc:
+            raise FrameError(from_validation_error(exc, ("frame",)), request_id) from None
+
+    async def _dispatch(self, frame: _Frame) -> None:
+        if isinstance(frame, Ping):
+            await self.send({"type": "pong", "request_id": frame.request_id})
+        elif isinstance(frame, SessionUpdate):
+            await self._update(frame)
+        elif isinstance(frame, RequestCancel):
+            await self._cancel(frame.request_id)
+        elif isinstance(frame, ChatMessage):
+            request_id = self._new_request_id(frame.request_id, "chat")
+            prepared = await self._prepare_chat(frame, request_id)
+            # Submitted here, not in the task: a request.cancel read next always finds it.
+            stream = self.hub.engine.submit(prepared, request_id)
+            self._spawn("chat", request_id, self._stream_answer(frame, stream))
+        elif isinstance(frame, GroundFrame):
+            request_id = self._new_request_id(frame.request_id, "ground")
+            self._spawn("ground", request_id, self._ground(frame, request_id))
+
+    # ---- session.update ----
+
+    async def _update(self, frame: SessionUpdate) -> None:
+        rid = frame.request_id
+        if frame.image is None:
+            if self.image is None:
+                problem = ProblemError(400, detail="the session has no image yet: send one")
+                raise FrameError(problem, rid)
+            pixels = self.image.pixels
+        else:
+            pixels = await run_in_threadpool(_decode, frame.image, self.settings, rid)
+        height, width = pixels.shape[:2]
+        try:
+            K, camera = resolve_camera(frame.camera, width, height)
+        except ProblemError as problem:
+            raise FrameError(problem, rid) from None
+        if frame.image is not None:
+            self.history.clear()  # a new picture is a new conversation
+        self.image = _SessionImage(pixels, K, camera, width, height)
+        await self.send(
+            {
+                "type": "session.updated",
+                "request_id": rid,
+                "image": {"width": width, "height": height},
+                "camera": camera.model_dump(),
+            }
+        )
+
+    # ---- chat.message ----
+
+    async def _prepare_chat(self, frame: ChatMessage, request_id: str) -> PreparedInput:
+        if any(running.kind == "chat" for running in self.running.values()):
+            problem = ProblemError(
+                409, detail="an answer is still streaming: wait for it or cancel it first"
+            )
+            raise FrameError(problem, request_id)
+        image = self.image
+        if image is None:
+            problem = ProblemError(
+                400, detail="send session.update with an image before chat.message"
+            )
+            raise FrameError(problem, request_id)
+        _check_text(frame.text, self.ws.app.state.max_prompt_chars, request_id)
+        try:
+            check_prompt_geometry(frame, image.width, image.height)
+        except ProblemError as problem:
+            raise FrameError(problem, request_id) from None
+        history = self._fitting_history(frame.text)
+        return await run_in_threadpool(_prepare_vqa, self.hub.grounder, image, frame, history)
+
+    def _fitting_history(self, text: str) -> list[tuple[str, str]]:
+        """The latest turns whose tokens fit the model's prompt budget with this question."""
+        config, tokenizer = self.hub.grounder.config, self.hub.grounder.tokenizer
+        room = config.prompt_budget - len(tokenizer.encode(text))
+        kept: list[tuple[str, str]] = []
+        for question, answer in reversed(self.history):
+            room -= len(tokenizer.encode(f"USER: {question}\nASSISTANT: {answer}\n"))
+            if room < 0:
+                break
+            kept.append((question, answer))
+        return kept[::-1]
+
+    async def _stream_answer(self, frame: ChatMessage, stream: GenerationStream) -> None:
+        assert self.image is not None
+        image, rid, include = self.image, stream.request_id, set(frame.include)
+        pieces: list[str] = []
+        status, answer = "cancelled", None
+        try:
+            async for event in stream:
+                if event.text_delta:
+                    pieces.append(event.text_delta)
+                    await self.send(
+                        {
+                            "type": "response.text.delta",
+                            "request_id": rid,
+                            "delta": event.text_delta,
+                        }
+                    )
+                if event.detection is not None:
+                    await self._send_detection(event.detection, image, include, rid)
+                if event.done:
+                    status, answer = "completed", event.answer or "".join(pieces)
+        except GenerationError as exc:
+            await self.send_error(ProblemError(500, detail=str(exc)), rid)
+            return
+        finally:
+            if status != "completed":
+                self.hub.engine.cancel(rid)  # task cancelled (session closing): free the slot
+        if answer is not None:
+            self.history.append((frame.text, answer))
+        ttft = stream.ttft_s
+        await self.send(
+            {
+                "type": "response.done",
+                "request_id": rid,
+                "status": status,
+                "answer": answer if answer is not None else "".join(pieces),
+                "usage": {
+                    "tokens": stream.tokens,
+                    "ttft_ms": None if ttft is None else round(1000 * ttft, 3),
+                },
+            }
+        )
+
+    async def _send_detection(
+        self, prediction: Box3DPrediction, image: _SessionImage, include: set[str], rid: str
+    ) -> None:
+        try:
+            detection = detection_from_prediction(
+                prediction, image.K, image.width, image.height, include
+            )
+        except ProblemError as problem:
+            await self.send_error(problem, rid)
+            return
+        await self.send(
+            {
+                "type": "response.detection",
+                "request_id": rid,
+                "detection": detection.model_dump(mode="json"),
+            }
+        )
+
+    # ---- ground.request ----
+
+    async def _ground(self, frame: GroundFrame, rid: str) -> None:
+        started = time.monotonic()
+        settings, worker = self.settings, self.hub.worker
+        try:
+            _check_text(frame.prompt.text, self.ws.app.state.max_prompt_chars, rid)
+            with worker.check_capacity() as slot:  # before decoding: a full queue costs nothing
+                image = await self._ground_image(frame, rid)
+                prepared = await run_in_threadpool(
+                    _prepare_ground, self.hub.grounder, image, frame, rid
+                )
+                submit = worker.submit_answer if frame.task == "vqa" else worker.submit_ground
+                deadline = started + settings.request_timeout_s
+                running = self.running[rid]
+                future = submit(
+                    prepared, deadline, lambda: running.cancelled, slot=slot, request_id=rid
+                )
+                outcome = await _await_outcome(future, deadline, settings.request_timeout_s)
+        except FrameError as exc:
+            await self.send_error(exc.problem, exc.request_id)
+            return
+        except ProblemError as problem:
+            await self.send_error(problem, rid)
+            return
+        answer, predictions = _ground_results(frame.task, outcome)
+        for prediction in predictions:
+            await self._send_detection(prediction, image, set(frame.include), rid)
+        await self.send(
+            {
+                "type": "response.done",
+                "request_id": rid,
+                "status": "completed",
+                "answer": answer,
+                "batch_size": outcome.batch_size,
+                "timing_ms": {
+                    "queue": round(1000 * outcome.queue_s, 3),
+                    "model": round(1000 * outcome.model_s, 3),
+                    "total": round(1000 * (time.monotonic() - started), 3),
+                },
+            }
+        )
+
+    async def _ground_image(self, frame: GroundFrame, rid: str) -> _SessionImage:
+        if frame.image is None:
+            if self.image is None:
+                problem = ProblemError(
+                    400, detail="ground.request needs an image, or one set by session.update"
+                )
+                raise FrameError(problem, rid)
+            if frame.camera is None:
+                return self.image
+            pixels = self.image.pixels
+        else:
+            pixels = await run_in_threadpool(_decode, frame.image, self.settings, rid)
+        height, width = pixels.shape[:2]
+        try:
+            K, camera = resolve_camera(frame.camera, width, height)
+        except ProblemError as problem:
+            raise FrameError(problem, rid) from None
+        return _SessionImage(pixels, K, camera, width, height)
+
+    # ---- requests ----
+
+    def _new_request_id(self, presented: str | None, kind: str) -> str:
+        request_id = presented or uuid.uuid4().hex
+        if request_id in self.running:
+            problem = ProblemError(409, detail=f"request_id {request_id!r} is already running")
+            raise FrameError(problem, request_id)
+        if kind == "ground":
+            grounds = sum(1 for running in self.running.values() if running.kind == "ground")
+            if grounds >= MAX_GROUND_IN_FLIGHT:
+                detail = f"at most {MAX_GROUND_IN_FLIGHT} ground.request may run per session"
+                raise FrameError(ProblemError(429, detail=detail), request_id)
+        return request_id
+
+    def _spawn(self, kind: Literal["chat", "ground"], request_id: str, work: Any) -> None:
+        task = asyncio.create_task(self._guarded(work, request_id))
+        self.running[request_id] = _Running(kind, task)
+        task.add_done_callback(lambda _: self.running.pop(request_id, None))
+
+    async def _guarded(self, work: Any, request_id: str) -> None:
+        try:
+            await work
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            logger.exception("chat request %s failed [session %s]", request_id, self.id)
+            await self.send_error(ProblemError(500, detail="internal error"), request_id)
+        finally:
+            self.last_activity = time.monotonic()
+
+    async def _cancel(self, request_id: str) -> None:
+        running = self.running.get(request_id)
+        if running is None:
+            problem = ProblemError(404, detail=f"no running request with id {request_id!r}")
+            raise FrameError(problem, request_id)
+        running.cancelled = True
+        if running.kind == "chat":
+            self.hub.engine.cancel(request_id)  # its stream ends; it sends the done frame
+            return
+        running.task.cancel()  # ground: the worker drops the item if it has not run yet
+        with contextlib.suppress(asyncio.CancelledError):
+            await running.task
+        await self.send(
+            {
+                "type": "response.done",
+                "request_id": request_id,
+                "status": "cancelled",
+                "answer": None,
+            }
+        )
+
+
+# ---- blocking helpers (thread pool) --------------------------------------------------------
+
+
+def _decode(image: str, settings: Settings, request_id: str | None) -> np.ndarray:
+    try:
+        return decode_image(decode_data_url(image), settings)  # (H, W, 3) RGB
+    except ProblemError as problem:
+        raise FrameError(problem, request_id) from None
+
+
+def _check_text(text: str, limit: int, request_id: str) -> None:
+    n_bytes = len(text.encode("utf-8"))
+    if len(text) > limit or n_bytes > limit:
+        detail = (
+            f"text is {len(text)} characters ({n_bytes} UTF-8 bytes), over the limit of {limit}"
+        )
+        raise FrameError(ProblemError(413, detail=detail), request_id)
+
+
+def _prepare_vqa(
+    grounder: Grounder,
+    image: _SessionImage,
+    frame: ChatMessage,
+    history: list[tuple[str, str]],
+) -> PreparedInput:
+    from model.inference import GroundingInput
+
+    while True:
+        item = GroundingInput(
+            image=image.pixels,
+            K=image.K,
+            text=frame.text,
+            box_2d=frame.box_2d,
+            point_2d=frame.point_2d,
+            task="vqa",
+            history=tuple(history),
+        )
+        try:
+            return grounder.prepare(item)
+        except ValueError as exc:
+            if history:  # most likely the context: drop the oldest turn and try again
+                history = history[1:]
+                continue
+            raise FrameError(ProblemError(400, detail=str(exc)), frame.request_id) from None
+
+
+def _prepare_ground(
+    grounder: Grounder, image: _SessionImage, frame: GroundFrame, request_id: str
+) -> PreparedInput:
+    from model.inference import GroundingInput
+
+    try:
+        check_prompt_geometry(frame.prompt, image.width, image.height)
+    except ProblemError as problem:
+        raise FrameError(problem, request_id) from None
+    prompt = frame.prompt
+    item = GroundingInput(
+        image=image.pixels,
+        K=image.K,
+        text=prompt.text,
+        box_2d=prompt.box_2d,
+        point_2d=prompt.point_2d,
+        task=frame.task,
+    )
+    try:
+        return grounder.prepare(item)
+    except ValueError as exc:
+        raise FrameError(ProblemError(400, detail=str(exc)), request_id) from None
+
+
+async def _await_outcome(
+    future: asyncio.Future[Outcome], deadline: float, timeout_s: float
+) -> Outcome:
+    try:
+        return await asyncio.wait_for(asyncio.shield(future), max(deadline - time.monotonic(), 0))
+    except TimeoutError:
+        raise ProblemError(504, detail=f"no result within the deadline ({timeout_s} s)") from None
+    except ProblemError:
+        raise
+    except Exception:  # logged by the batcher with the request id; no details to the client
+        raise ProblemError(500, detail="internal error") from None
+    finally:
+        future.cancel()
+
+
+def _ground_results(task: str, outcome: Outcome) -> tuple[str | None, list[Box3DPrediction]]:
+    if task == "vqa":
+        answer, prediction = outcome.value
+        return answer, [prediction] if prediction is not None else []
+    return None, [outcome.value]
