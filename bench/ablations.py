@@ -1,0 +1,283 @@
+"""The paper's ablations (LLMI3D Tables 4-7) on our synthetic data, each with the same budget.
+
+    python bench/ablations.py data            # render the train / eval sets once (Omni3D JSON)
+    python bench/ablations.py run [--only full,text3d] [--steps 400] [--lr 2e-3]
+    python bench/ablations.py report          # markdown tables (docs/RESULTS.md)
+    python bench/ablations.py latency         # ms/box of 3D Query vs Text3D, nothing else running
+
+Every run trains the `tiny` config at hr_size=96 from scratch on box prompts (the 2D box is
+drawn on the image, so what differs between runs is how the model turns features into a 3D box,
+not whether it finds the object) for the same number of optimizer steps, then is evaluated on
+held-out scenes rendered from seeds never used in training. Scenes are small (128-224 px wide)
+so that rendering does not dominate the budget; train and eval sets are rendered once to
+Omni3D JSON and each object of a scene is one sample.
+
+Groups:
+- geometry: direct_xyz / metric depth + back-projection / height depth / virtual depth / both,
+  on scenes with horizontal FOV 28-100 degrees;
+- focal: the same depth modes trained on FOV 50-60 degrees, tested on 50-60 and on 80-100;
+- decoding: Text3D (box as digits) vs 3D Query, accuracy and latency per box; and the 3D Query
+  with the paper's plain MLP heads on F_3D (`query_readout=False`) vs with our spatial readout;
+- rotation: Euler vs 6D allocentric vs 6D egocentric;
+- encoder: without the HR branch / the depth branch / SECBA vs the full encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+WORK = ROOT / "runs" / "ablations"
+RESULTS = ROOT / "bench" / "results" / "ablations.json"
+SMALL_SCENES = {"width_range": [128, 224], "max_side": 224}
+# name: (seed, scenes, SyntheticConfig overrides)
+DATASETS: dict[str, tuple[int, int, dict[str, Any]]] = {
+    "train_vary": (500_000, 1200, SMALL_SCENES),
+    "train_narrow": (600_000, 1200, {**SMALL_SCENES, "hfov_deg_range": [50.0, 60.0]}),
+    "eval_vary": (1_000_000, 150, SMALL_SCENES),
+    "eval_narrow": (1_200_000, 150, {**SMALL_SCENES, "hfov_deg_range": [50.0, 60.0]}),
+    "eval_wide": (1_100_000, 150, {**SMALL_SCENES, "hfov_deg_range": [80.0, 100.0]}),
+}
+BASE_OVERRIDES: dict[str, Any] = {"hr_size": 96}
+
+
+@dataclass(frozen=True)
+class Run:
+    name: str
+    groups: tuple[str, ...]
+    overrides: dict[str, Any] = field(default_factory=dict)
+    train: str = "train_vary"
+    evals: tuple[str, ...] = ("eval_vary",)
+
+
+RUNS: tuple[Run, ...] = (
+    Run("full", ("geometry", "decoding", "rotation", "encoder")),
+    Run("direct_xyz", ("geometry",), {"depth_mode": "direct_xyz"}),
+    Run("metric", ("geometry",), {"depth_mode": "metric"}),
+    Run("height", ("geometry",), {"depth_mode": "height"}),
+    Run("virtual", ("geometry",), {"depth_mode": "virtual"}),
+    Run("text3d", ("decoding",), {"box_decoding": "text"}),
+    Run("plain_heads", ("decoding",), {"query_readout": False}),
+    Run("euler", ("rotation",), {"rotation": "euler"}),
+    Run("6d_egocentric", ("rotation",), {"rotation": "6d_egocentric"}),
+    Run("no_hr_branch", ("encoder",), {"use_hr_branch": False}),
+    Run("no_depth_branch", ("encoder",), {"use_depth_branch": False}),
+    Run("no_secba", ("encoder",), {"use_secba": False}),
+    *(
+        Run(
+            f"focal_{mode}",
+            ("focal",),
+            {"depth_mode": mode},
+            train="train_narrow",
+            evals=("eval_narrow", "eval_wide"),
+        )
+        for mode in ("virtual+height", "direct_xyz", "metric", "virtual", "height")
+    ),
+)
+
+
+def dataset_path(name: str) -> Path:
+    return WORK / "data" / name / "annotations.json"
+
+
+def make_data() -> None:
+    from model.data.synthetic import SyntheticDataset, export_omni3d
+    from model.train import synthetic_config
+
+    for name, (seed, n, overrides) in DATASETS.items():
+        if dataset_path(name).is_file():
+            print(f"{name}: exists")
+            continue
+        t0 = time.perf_counter()
+        dataset = SyntheticDataset(seed, n, synthetic_config(overrides), prompt_kinds=("box",))
+        export_omni3d(dataset, dataset_path(name).parent)
+        print(f"{name}: {n} scenes in {time.perf_counter() - t0:.0f} s")
+
+
+def _load_results() -> dict[str, Any]:
+    """Every finished run's result (runs/ablations/<name>/result.json), in RUNS order."""
+    runs = {}
+    for run in RUNS:
+        path = WORK / run.name / "result.json"
+        if path.is_file():
+            runs[run.name] = json.loads(path.read_text())
+    return {"runs": runs}
+
+
+def run_one(run: Run, steps: int, batch_size: int, lr: float, eval_batch: int) -> dict[str, Any]:
+    import torch
+
+    from model.evaluate import evaluate
+    from model.inference import Grounder
+    from model.train import Trainer, TrainSettings, eval_samples
+
+    settings = TrainSettings(
+        config="tiny",
+        overrides={**BASE_OVERRIDES, **run.overrides},
+        data=str(dataset_path(run.train)),
+        prompt_kinds=("box",),
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        threads=1,
+        out=str(WORK / run.name),
+        checkpoint_every=10**9,
+        progress=False,
+        plot=False,
+    )
+    t0 = time.perf_counter()
+    result = Trainer(settings).train()
+    train_s = time.perf_counter() - t0
+    grounder = Grounder.from_pretrained(str(WORK / run.name / "checkpoint.safetensors"))
+    evals = {}
+    with torch.inference_mode():
+        for name in run.evals:
+            samples = eval_samples(str(dataset_path(name)), "box")
+            m = evaluate(grounder, samples, "box", batch_size=eval_batch)
+            evals[name] = {k: v for k, v in m.items() if k != "per_category"}
+            print(
+                f"  {run.name} on {name}: Acc@0.25 {m['Acc@0.25']:.3f} Acc@0.5 {m['Acc@0.5']:.3f} "
+                f"mIoU {m['mean_iou']:.3f} depth {m['DepthError']:.2f} m  n={m['n']} "
+                f"{m['latency_ms_per_box']:.1f} ms/box"
+            )
+    return {
+        "overrides": {**BASE_OVERRIDES, **run.overrides},
+        "train": run.train,
+        "steps": result.steps,
+        "batch_size": batch_size,
+        "lr": lr,
+        "samples": result.samples,
+        "train_s": round(train_s, 1),
+        "final_loss": result.final_loss,
+        "evals": evals,
+    }
+
+
+def json_safe(value: Any) -> Any:
+    from model.train import json_safe as safe
+
+    return safe(value)
+
+
+def run_all(
+    only: list[str] | None, steps: int, batch_size: int, lr: float, eval_batch: int
+) -> None:
+    order = only or [run.name for run in RUNS]
+    by_name = {run.name: run for run in RUNS}
+    unknown = [name for name in order if name not in by_name]
+    if unknown:
+        raise SystemExit(f"unknown runs {unknown}; known: {list(by_name)}")
+    for run in (by_name[name] for name in order):
+        if (WORK / run.name / "result.json").is_file():
+            print(f"{run.name}: done already (delete {WORK / run.name} to rerun)")
+            continue
+        print(f"{run.name}: {run.overrides or 'baseline'}", flush=True)
+        result = run_one(run, steps, batch_size, lr, eval_batch)
+        text = json.dumps(json_safe(result), indent=1)
+        (WORK / run.name / "result.json").write_text(text + "\n")
+
+
+def _fmt(m: dict[str, Any], key: str) -> str:
+    value = m.get(key)
+    return (
+        "—" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.3f}"
+    )
+
+
+def report() -> str:
+    """Markdown tables of every finished run; also writes them all to bench/results/."""
+    results = _load_results()["runs"]
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps({"runs": results}, indent=1) + "\n")
+    lines: list[str] = []
+    titles = {
+        "geometry": "Geometry (train and test FOV 28-100°)",
+        "focal": "Focal-length generalisation (train FOV 50-60°)",
+        "decoding": "Box decoding",
+        "rotation": "Rotation parameterisation",
+        "encoder": "Encoder",
+    }
+    for group, title in titles.items():
+        runs = [r for r in RUNS if group in r.groups and r.name in results]
+        if not runs:
+            continue
+        lines += [f"#### {title}", ""]
+        lines.append(
+            "| run | eval set | n | Acc@0.25 | Acc@0.5 | mIoU | Depth err (m) | L / W / H err (m) "
+            "| ms/box |"
+        )
+        lines.append("|---|---|---|---|---|---|---|---|---|")
+        for run in runs:
+            for eval_name, m in results[run.name]["evals"].items():
+                lines.append(
+                    f"| {run.name} | {eval_name} | {m['n']} "
+                    f"| {m['Acc@0.25']:.3f} ± {m['Acc@0.25_se']:.3f} "
+                    f"| {m['Acc@0.5']:.3f} ± {m['Acc@0.5_se']:.3f} | {m['mean_iou']:.3f} "
+                    f"| {_fmt(m, 'DepthError')} | {_fmt(m, 'LengthError')} / "
+                    f"{_fmt(m, 'WidthError')} / {_fmt(m, 'HeightError')} "
+                    f"| {m['latency_ms_per_box']:.1f} |"
+                )
+        lines.append("")
+    return "\n".join(lines)
+
+
+def latency(names: list[str], n: int = 128, batch: int = 16, repeats: int = 3) -> dict[str, Any]:
+    """ms per box of `Grounder.ground` for trained runs, measured alone (no training running)."""
+    import torch
+
+    from model.evaluate import grounding_input
+    from model.inference import Grounder
+    from model.train import eval_samples
+
+    torch.set_num_threads(1)
+    samples = list(eval_samples(str(dataset_path("eval_vary")), "box"))[:n]
+    out: dict[str, Any] = {"n": n, "batch": batch, "threads": 1}
+    for name in names:
+        grounder = Grounder.from_pretrained(str(WORK / name / "checkpoint.safetensors"))
+        prepared = [grounder.prepare(grounding_input(s, "box")) for s in samples]
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for i in range(0, n, batch):
+                grounder.ground(prepared[i : i + batch])
+            times.append(1000.0 * (time.perf_counter() - t0) / n)
+        out[name] = round(min(times), 2)
+        print(f"{name}: {out[name]:.2f} ms/box (best of {repeats}, batches of {batch})")
+    (RESULTS.parent / "ablations_latency.json").write_text(json.dumps(out, indent=1) + "\n")
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    sub.add_parser("data")
+    r = sub.add_parser("run")
+    r.add_argument("--only", help="comma-separated run names, run in this order")
+    r.add_argument("--steps", type=int, default=400)
+    r.add_argument("--lr", type=float, default=2e-3)
+    r.add_argument("--batch-size", type=int, default=16)
+    r.add_argument("--eval-batch", type=int, default=32)
+    sub.add_parser("report")
+    sub.add_parser("latency")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    if args.command == "data":
+        make_data()
+    elif args.command == "run":
+        only = args.only.split(",") if args.only else None
+        run_all(only, args.steps, args.batch_size, args.lr, args.eval_batch)
+    elif args.command == "latency":
+        latency(["full", "plain_heads", "text3d"])
+    else:
+        print(report())
+
+
+if __name__ == "__main__":
+    main()

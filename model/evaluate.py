@@ -1,0 +1,260 @@
+"""Evaluation of 3D grounding: the paper's metrics (LLMI3D, Sec. 4.1 "Evaluation metrics").
+
+- `Acc@0.25`, `Acc@0.5`: the fraction of prompts whose predicted box has a 3D IoU with the
+  ground-truth box *strictly greater* than the threshold. The IoU is the exact oriented one
+  (`model.iou3d.box3d_iou`); `iou="axis-aligned"` uses the IoU of the camera-axis-aligned
+  hulls of the corners instead, which is what Mono3DVG's evaluation computes.
+- `DepthError`: mean |Z_pred − Z_gt| of the box centre, metres.
+- `LengthError`, `WidthError`, `HeightError`: mean absolute size errors, metres (sizes are
+  ordered (length, height, width) as everywhere in the project, DESIGN section 3).
+
+A prompt the model answered without a box (a VQA answer with no `<pos>`) counts as IoU 0 for
+the accuracies; the error means are over the prompts that produced a box (`n_boxes`).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import re
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+import torch
+
+from model.data.types import GroundingSample, ObjectAnnotation, PromptKind
+from model.geometry import box_corners
+from model.iou3d import box3d_iou, box3d_iou_axis_aligned
+
+if TYPE_CHECKING:
+    from model.inference import Box3DPrediction, Grounder
+
+logger = logging.getLogger(__name__)
+
+IoUMode = Literal["exact", "axis-aligned"]
+IOU_MODES: tuple[str, ...] = ("exact", "axis-aligned")
+THRESHOLDS: tuple[float, ...] = (0.25, 0.5)
+REQUIRED_KEYS: tuple[str, ...] = (
+    "Acc@0.25",
+    "Acc@0.5",
+    "DepthError",
+    "LengthError",
+    "WidthError",
+    "HeightError",
+    "n",
+)
+
+
+@dataclass(frozen=True)
+class BoxArrays:
+    """A batch of boxes as arrays: centre (N, 3), size (N, 3) = (L, H, W), rotation (N, 3, 3)."""
+
+    center: np.ndarray
+    size: np.ndarray
+    rotation: np.ndarray
+
+    @classmethod
+    def from_annotations(cls, objects: Sequence[ObjectAnnotation]) -> BoxArrays:
+        return cls(
+            center=np.asarray([o.center for o in objects], dtype=np.float64).reshape(-1, 3),
+            size=np.asarray([o.size for o in objects], dtype=np.float64).reshape(-1, 3),
+            rotation=np.asarray([o.rotation for o in objects], dtype=np.float64).reshape(-1, 3, 3),
+        )
+
+    @classmethod
+    def from_predictions(cls, predictions: Sequence[Box3DPrediction]) -> BoxArrays:
+        return cls(
+            center=np.asarray([p.center for p in predictions], dtype=np.float64).reshape(-1, 3),
+            size=np.asarray([p.size for p in predictions], dtype=np.float64).reshape(-1, 3),
+            rotation=np.asarray([p.rotation for p in predictions], dtype=np.float64).reshape(
+                -1, 3, 3
+            ),
+        )
+
+    def corners(self) -> torch.Tensor:
+        return box_corners(
+            torch.from_numpy(self.center),
+            torch.from_numpy(self.size),
+            torch.from_numpy(self.rotation),
+        )  # (N, 8, 3)
+
+
+def box_ious(pred: BoxArrays, gt: BoxArrays, iou: IoUMode = "exact") -> np.ndarray:
+    """3D IoU of each predicted box with its ground-truth box: (N,) float64."""
+    if iou not in IOU_MODES:
+        raise ValueError(f"iou must be one of {IOU_MODES}, got {iou!r}")
+    if len(pred.center) != len(gt.center):
+        raise ValueError(f"{len(pred.center)} predictions for {len(gt.center)} targets")
+    if len(pred.center) == 0:
+        return np.zeros(0)
+    iou_fn = box3d_iou if iou == "exact" else box3d_iou_axis_aligned
+    return iou_fn(pred.corners(), gt.corners()).numpy()  # (N,)
+
+
+def _accuracies(ious: np.ndarray) -> dict[str, float]:
+    n = max(len(ious), 1)
+    return {f"Acc@{t}": float((ious > t).sum() / n) for t in THRESHOLDS}
+
+
+def compute_metrics(
+    predictions: Sequence[Box3DPrediction | None],
+    targets: Sequence[ObjectAnnotation],
+    iou: IoUMode = "exact",
+) -> dict[str, Any]:
+    """The paper's metrics for predictions paired with their targets (None = no box).
+
+    Returns `Acc@0.25`, `Acc@0.5` (fractions 0–1), `DepthError`, `LengthError`, `WidthError`,
+    `HeightError` (metres; NaN when no prompt produced a box), `n`, `n_boxes`, `mean_iou`,
+    the binomial standard error of each accuracy (`Acc@t_se`) and `per_category`.
+    """
+    if len(predictions) != len(targets):
+        raise ValueError(f"{len(predictions)} predictions for {len(targets)} targets")
+    if len(targets) == 0:
+        raise ValueError("cannot evaluate zero samples")
+    has_box = np.array([p is not None for p in predictions], dtype=bool)
+    boxed = [p for p in predictions if p is not None]
+    boxed_targets = [t for t, ok in zip(targets, has_box, strict=True) if ok]
+    ious = np.zeros(len(targets))
+    errors = np.full((0, 4), np.nan)
+    if boxed:
+        pred, gt = BoxArrays.from_predictions(boxed), BoxArrays.from_annotations(boxed_targets)
+        ious[has_box] = box_ious(pred, gt, iou)
+        depth_err = np.abs(pred.center[:, 2] - gt.center[:, 2])  # (M,)
+        size_err = np.abs(pred.size - gt.size)  # (M, 3) = (L, H, W)
+        errors = np.column_stack([depth_err, size_err])  # (M, 4)
+    mean_err = errors.mean(axis=0) if len(errors) else np.full(4, np.nan)
+    metrics: dict[str, Any] = {**_accuracies(ious)}
+    metrics.update(
+        {
+            "DepthError": float(mean_err[0]),
+            "LengthError": float(mean_err[1]),
+            "WidthError": float(mean_err[3]),
+            "HeightError": float(mean_err[2]),
+            "n": len(targets),
+            "n_boxes": int(has_box.sum()),
+            "mean_iou": float(ious.mean()),
+            "iou": iou,
+        }
+    )
+    for t in THRESHOLDS:
+        p = metrics[f"Acc@{t}"]
+        metrics[f"Acc@{t}_se"] = math.sqrt(p * (1 - p) / len(targets))
+    per_category: dict[str, dict[str, float]] = {}
+    categories = np.array([t.category for t in targets])
+    for category in sorted(set(categories.tolist())):
+        mask = categories == category
+        per_category[category] = {
+            "n": int(mask.sum()),
+            **_accuracies(ious[mask]),
+            "mean_iou": float(ious[mask].mean()),
+        }
+    metrics["per_category"] = per_category
+    return metrics
+
+
+def normalize_answer(text: str) -> str:
+    """Lower-case, drop punctuation, articles and extra spaces: "The chair." -> "chair"."""
+    words = re.sub(r"[^a-z0-9 ]+", " ", text.lower()).split()
+    return " ".join(w for w in words if w not in {"a", "an", "the"})
+
+
+def answer_matches(predicted: str, expected: str) -> bool:
+    """A VQA answer is right when the expected answer's words appear in it as a phrase."""
+    want, got = normalize_answer(expected), normalize_answer(predicted)
+    return bool(want) and (got == want or f" {want} " in f" {got} ")
+
+
+def grounding_input(sample: GroundingSample, kind: PromptKind | None = None) -> Any:
+    """The `GroundingInput` a user would send for `sample`, re-prompted as `kind` if given.
+
+    `kind` drops the visual prompts the kind does not use ("caption" keeps only the text) and
+    keeps those the sample carries; a "box"/"point" kind needs the sample to have that prompt.
+    """
+    from model.inference import GroundingInput
+
+    kind = kind or sample.kind
+    box_2d = sample.box_2d if kind == "box" else None
+    point_2d = sample.point_2d if kind == "point" else None
+    if kind == "box" and box_2d is None:
+        box_2d = tuple(float(x) for x in sample.object.bbox_2d)  # type: ignore[assignment]
+    if kind == "point" and point_2d is None:
+        point_2d = tuple(float(x) for x in sample.object.center_2d)  # type: ignore[assignment]
+    text = sample.text
+    return GroundingInput(
+        image=sample.scene.image,
+        K=np.asarray(sample.scene.K, dtype=np.float64),
+        text=text,
+        box_2d=box_2d,
+        point_2d=point_2d,
+        task="vqa" if kind == "vqa" else "ground",
+    )
+
+
+def evaluate(
+    grounder: Grounder,
+    samples: Sequence[GroundingSample],
+    kind: PromptKind | None = None,
+    iou: IoUMode = "exact",
+    batch_size: int = 16,
+) -> dict[str, Any]:
+    """Ground every sample with `grounder` (batched) and score it; `kind=None` keeps each
+    sample's own prompt kind. VQA samples go through `Grounder.answer` one at a time and add
+    `answer_accuracy`. Adds `latency_ms_per_box`: model wall time per prompt."""
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if not samples:
+        raise ValueError("cannot evaluate zero samples")
+    predictions: list[Box3DPrediction | None] = [None] * len(samples)
+    answers_right: list[bool] = []
+    ground_idx = [i for i, s in enumerate(samples) if (kind or s.kind) != "vqa"]
+    vqa_idx = [i for i, s in enumerate(samples) if (kind or s.kind) == "vqa"]
+    model_seconds = 0.0
+    for start in range(0, len(ground_idx), batch_size):
+        chunk = ground_idx[start : start + batch_size]
+        prepared = [grounder.prepare(grounding_input(samples[i], kind)) for i in chunk]
+        t0 = time.perf_counter()
+        boxes = grounder.ground(prepared)
+        model_seconds += time.perf_counter() - t0
+        if len(boxes) != len(chunk):
+            raise RuntimeError(f"ground() returned {len(boxes)} boxes for {len(chunk)} inputs")
+        for i, box in zip(chunk, boxes, strict=True):
+            predictions[i] = box
+    for i in vqa_idx:
+        prepared = grounder.prepare(grounding_input(samples[i], "vqa"))
+        t0 = time.perf_counter()
+        text, box = grounder.answer(prepared)
+        model_seconds += time.perf_counter() - t0
+        predictions[i] = box
+        answers_right.append(answer_matches(text, samples[i].answer or ""))
+    metrics = compute_metrics(predictions, [s.object for s in samples], iou)
+    metrics["latency_ms_per_box"] = 1000.0 * model_seconds / len(samples)
+    metrics["prompt"] = kind or "mixed"
+    if vqa_idx:
+        metrics["answer_accuracy"] = float(np.mean(answers_right))
+    return metrics
+
+
+def format_table(metrics: dict[str, Any]) -> str:
+    """A human-readable summary: the headline metrics, then one row per category."""
+    lines = [
+        f"prompt={metrics.get('prompt', '?')}  iou={metrics['iou']}  n={metrics['n']}  "
+        f"boxes={metrics['n_boxes']}",
+        f"{'Acc@0.25':>10} {'Acc@0.5':>10} {'mIoU':>7} {'Depth':>7} {'Length':>7} "
+        f"{'Width':>7} {'Height':>7} {'ms/box':>8}",
+        f"{metrics['Acc@0.25']:>10.3f} {metrics['Acc@0.5']:>10.3f} {metrics['mean_iou']:>7.3f} "
+        f"{metrics['DepthError']:>7.2f} {metrics['LengthError']:>7.2f} "
+        f"{metrics['WidthError']:>7.2f} {metrics['HeightError']:>7.2f} "
+        f"{metrics.get('latency_ms_per_box', float('nan')):>8.1f}",
+    ]
+    if "answer_accuracy" in metrics:
+        lines.append(f"VQA answer accuracy: {metrics['answer_accuracy']:.3f}")
+    lines.append(f"{'category':<14} {'n':>5} {'Acc@0.25':>9} {'Acc@0.5':>8} {'mIoU':>6}")
+    for category, row in metrics["per_category"].items():
+        lines.append(
+            f"{category:<14} {row['n']:>5} {row['Acc@0.25']:>9.3f} {row['Acc@0.5']:>8.3f} "
+            f"{row['mean_iou']:>6.3f}"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,212 @@
+"""Training: the loss goes down, resume is exact, checkpoints reproduce predictions."""
+
+from __future__ import annotations
+
+import json
+import math
+from itertools import islice
+
+import numpy as np
+import pytest
+import torch
+
+from model.data.synthetic import SyntheticDataset
+from model.evaluate import grounding_input
+from model.inference import Grounder
+from model.train import (
+    ResumableSampler,
+    Trainer,
+    TrainSettings,
+    WarmupCosine,
+    load_settings,
+    optimizer_from_safetensors,
+    optimizer_to_safetensors,
+    parse_overrides,
+    train,
+)
+
+
+def _settings(tmp_path, **kw) -> TrainSettings:
+    base = {
+        "config": "tiny",
+        "data": "synthetic:0:8",
+        "steps": 4,
+        "batch_size": 4,
+        "lr": 3e-3,
+        "warmup_steps": 1,
+        "out": str(tmp_path / "run"),
+        "checkpoint_every": 1000,
+        "progress": False,
+        "threads": 1,  # far faster than 2 threads on a shared CPU
+        "plot": False,
+    }
+    base.update(kw)
+    return TrainSettings(**base)
+
+
+def _fixed_loss(trainer: Trainer, samples) -> float:
+    model = trainer.model
+    model.eval()
+    with torch.no_grad():
+        items = [trainer.grounder.prepare_training(s) for s in samples]
+        loss = float(model.loss(model.collate(items))["total"])
+    model.train()
+    return loss
+
+
+def test_a_few_steps_reduce_the_loss_on_a_fixed_set(tmp_path):
+    settings = _settings(tmp_path, steps=8, prompt_kinds=("box",), plot=True)
+    trainer = Trainer(settings)
+    fixed = list(SyntheticDataset(0, 8, prompt_kinds=("box",)))
+    before = _fixed_loss(trainer, fixed)
+    result = trainer.train()
+    after = _fixed_loss(trainer, fixed)
+    assert result.steps == 8
+    print(f"fixed-set loss {before:.3f} -> {after:.3f}")
+    assert after < 0.9 * before, (before, after)
+    lines = (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()
+    records = [json.loads(line) for line in lines]
+    assert [r["step"] for r in records] == list(range(1, 9))
+    assert {"total", "lr", "samples_per_s", "elapsed_s"} <= set(records[0])
+    assert (tmp_path / "run" / "loss_curve.png").stat().st_size > 1000
+
+
+def test_bad_training_settings(tmp_path):
+    with pytest.raises(ValueError, match="steps or time_budget_min"):
+        TrainSettings(out=str(tmp_path))
+    with pytest.raises(ValueError, match="steps must be"):
+        _settings(tmp_path, steps=0)
+    with pytest.raises(ValueError, match="prompt_kinds"):
+        _settings(tmp_path, prompt_kinds=("caption", "poem"))
+    with pytest.raises(ValueError, match="unknown model config"):
+        Trainer(_settings(tmp_path, config="huge"))
+    with pytest.raises(ValueError, match="unknown config keys"):
+        Trainer(_settings(tmp_path, overrides={"n_layers": 3}))
+    with pytest.raises(ValueError, match="SEED must be an integer"):
+        Trainer(_settings(tmp_path, data="synthetic:zero:8"))
+    with pytest.raises(ValueError, match="bad data spec"):
+        Trainer(_settings(tmp_path, data="no/such/file.json"))
+
+
+def test_resume_equals_uninterrupted_training(tmp_path):
+    straight = Trainer(_settings(tmp_path / "a"))
+    straight.train()
+
+    first = Trainer(_settings(tmp_path / "b"))
+    first.train(until_step=2)  # as if interrupted after 2 of 4 steps
+    assert load_settings(tmp_path / "b" / "run").steps == 4
+    resumed = Trainer(load_settings(tmp_path / "b" / "run"), resume=tmp_path / "b" / "run")
+    assert resumed.step == 2
+    resumed.train()
+
+    a, b = straight.model.state_dict(), resumed.model.state_dict()
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-6, msg=key)
+    # ...and the run did move the weights: resume is not trivially equal to the start.
+    fresh = Trainer(_settings(tmp_path / "c")).model.state_dict()
+    assert any(not torch.allclose(fresh[k].float(), a[k].float()) for k in a)
+    lines = (tmp_path / "b" / "run" / "metrics.jsonl").read_text().splitlines()
+    steps = [json.loads(line)["step"] for line in lines]
+    assert steps == [1, 2, 3, 4]
+
+
+def test_resume_from_a_directory_that_is_no_run(tmp_path):
+    with pytest.raises(ValueError, match=r"trainer_state\.json"):
+        load_settings(tmp_path)
+    with pytest.raises(ValueError, match=r"trainer_state\.json"):
+        Trainer(_settings(tmp_path), resume=tmp_path / "nowhere")
+
+
+def test_checkpoint_reproduces_predictions(tmp_path):
+    trainer = Trainer(_settings(tmp_path, steps=2))
+    trainer.train()
+    card = json.loads((tmp_path / "run" / "checkpoint.json").read_text())
+    assert card["training"]["steps"] == 2 and card["training"]["data"] == "synthetic:0:8"
+    assert card["config"]["name"] == "tiny"
+
+    loaded = Grounder.from_pretrained(str(tmp_path / "run" / "checkpoint.safetensors"))
+    samples = list(SyntheticDataset(1_000_000, 3, prompt_kinds=("caption",)))
+    trainer.model.eval()
+    want = trainer.grounder.ground([trainer.grounder.prepare(grounding_input(s)) for s in samples])
+    got = loaded.ground([loaded.prepare(grounding_input(s)) for s in samples])
+    for w, g in zip(want, got, strict=True):
+        np.testing.assert_allclose(g.center, w.center, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(g.size, w.size, rtol=1e-4, atol=1e-4)
+        np.testing.assert_allclose(g.rotation, w.rotation, atol=1e-4)
+    # The trained weights differ from the random init the config would give.
+    fresh = Grounder.from_pretrained("tiny")
+    other = fresh.ground([fresh.prepare(grounding_input(samples[0]))])[0]
+    assert not np.allclose(other.center, got[0].center, atol=1e-4)
+
+
+def test_missing_checkpoint_is_refused(tmp_path):
+    with pytest.raises((FileNotFoundError, ValueError)):
+        Grounder.from_pretrained(str(tmp_path / "nothing.safetensors"))
+
+
+def test_optimizer_state_round_trips_without_pickles():
+    p = torch.nn.Parameter(torch.randn(3, 2))
+    opt = torch.optim.AdamW([p], lr=0.1)
+    p.grad = torch.ones_like(p)
+    opt.step()
+    tensors, meta = optimizer_to_safetensors(opt)
+    json.dumps(meta)  # JSON-ready
+    q = torch.nn.Parameter(p.detach().clone())
+    opt2 = torch.optim.AdamW([q], lr=0.5)
+    optimizer_from_safetensors(opt2, tensors, meta)
+    torch.testing.assert_close(opt2.state[q]["exp_avg"], opt.state[p]["exp_avg"])
+    assert opt2.param_groups[0]["lr"] == 0.1
+    with pytest.raises(ValueError, match="shape"):
+        optimizer_from_safetensors(opt2, {"state.0.exp_avg": torch.zeros(5, 5)}, meta)
+
+
+def test_sampler_resumes_mid_stream():
+    whole = list(islice(iter(ResumableSampler(5, seed=3)), 17))
+    assert sorted(whole[:5]) == list(range(5)) and sorted(whole[5:10]) == list(range(5))
+    assert whole[:5] != whole[5:10] or whole[5:10] != whole[10:15]  # epochs reshuffle
+    assert list(islice(iter(ResumableSampler(5, seed=3, start=7)), 10)) == whole[7:17]
+    with pytest.raises(ValueError, match="empty"):
+        ResumableSampler(0, seed=0)
+
+
+def test_warmup_cosine_schedule():
+    lr = WarmupCosine(1e-3, warmup=4, min_ratio=0.1)
+    assert lr(0, 0.0) == pytest.approx(2.5e-4) and lr(3, 0.0) == pytest.approx(1e-3)
+    assert lr(10, 0.5) == pytest.approx(1e-4 + 0.9e-3 * 0.5)
+    assert lr(99, 1.0) == pytest.approx(1e-4) and lr(99, 7.0) == pytest.approx(1e-4)
+    assert math.isclose(lr(50, -1.0), 1e-3)
+
+
+def test_parse_overrides():
+    assert parse_overrides(["depth_mode=virtual", "use_secba=false", "lora_rank=8"]) == {
+        "depth_mode": "virtual",
+        "use_secba": False,
+        "lora_rank": 8,
+    }
+    assert parse_overrides(["convnext_dims=[8,16]"]) == {"convnext_dims": [8, 16]}
+    with pytest.raises(ValueError, match="key=value"):
+        parse_overrides(["depth_mode"])
+
+
+def test_train_function_runs_and_records(tmp_path):
+    result = train(_settings(tmp_path, steps=1, eval_data="synthetic:1000000:2"))
+    assert result.steps == 1 and result.samples == 4
+    card = json.loads((tmp_path / "run" / "checkpoint.json").read_text())
+    assert card["metrics"]["caption"]["n"] == 2
+    assert set(card["metrics"]["caption"]) >= {"Acc@0.25", "Acc@0.5", "DepthError"}
+
+
+def test_fine_tuning_starts_from_the_checkpoint(tmp_path):
+    Trainer(_settings(tmp_path / "base", steps=2)).train()
+    ckpt = str(tmp_path / "base" / "run" / "checkpoint.safetensors")
+    tuned = Trainer(_settings(tmp_path / "tuned", init_from=ckpt, overrides={"lora_rank": 2}))
+    loaded = Grounder.from_pretrained(ckpt)
+    sample = SyntheticDataset(1_000_000, 1, prompt_kinds=("box",))[0]
+    tuned.model.eval()
+    want = loaded.ground([loaded.prepare(grounding_input(sample))])[0]
+    got = tuned.grounder.ground([tuned.grounder.prepare(grounding_input(sample))])[0]
+    np.testing.assert_allclose(got.center, want.center, rtol=1e-4, atol=1e-4)
+    assert tuned.grounder.config.lora_rank == 2
+    with pytest.raises(FileNotFoundError):
+        Trainer(_settings(tmp_path / "bad", init_from=str(tmp_path / "missing.safetensors")))
