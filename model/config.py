@@ -350,8 +350,26 @@ def small() -> LLMI3DConfig:
 
 @register_config
 def default() -> LLMI3DConfig:
-    # Same numbers as `small`; the weights come from model/checkpoints/default.safetensors.
-    return LLMI3DConfig(name="default", **_small_numbers())
+    # The shipped checkpoint's numbers (model/checkpoints/default.json records the same):
+    # smaller than `small`, whose 6-12 s batch-16 training steps did not fit a CPU budget
+    # (docs/RESULTS.md). 16×16 F_spatial_local cells for the 3D Query readout at 128 px.
+    return LLMI3DConfig(
+        name="default",
+        hr_size=128,
+        lr_size=64,
+        convnext_dims=(32, 64),
+        convnext_depths=(1, 2),
+        vit_patch=16,  # 4×4 = 16 image tokens
+        vit_dim=96,
+        vit_depth=2,
+        vit_heads=4,
+        secba_heads=4,
+        n_layer=2,
+        n_head=4,
+        n_embd=128,
+        lora_rank=8,
+        lora_alpha=16.0,
+    )
 
 
 @register_config

@@ -671,7 +671,8 @@ def _load_checkpoint(path: Path) -> tuple[LLMI3D, str]:
     state, card = load_checkpoint(path)
     if not isinstance(card, dict) or not isinstance(card.get("config"), dict):
         raise ValueError(f"model card of {path} has no 'config' dict")
-    config = LLMI3DConfig.from_dict(card["config"])
+    # Cards written before the 3D Query readout existed describe the paper's plain heads.
+    config = LLMI3DConfig.from_dict({"query_readout": False, **card["config"]})
     tokenizer = tokenizer_from_dict(card["tokenizer"]) if "tokenizer" in card else None
     model = LLMI3D(config, tokenizer=tokenizer)
     load_state_dict_strict(model, state)

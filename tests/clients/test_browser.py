@@ -167,10 +167,7 @@ def test_ground_the_car(browser, live_server, kitti_frame):
     assert counts["green"] > 100, counts  # the first detection's colour
     assert driver.execute_script(_COUNT_BEV_JS) > 50  # the box's footprint in the BEV
 
-    shot = _screenshot(driver, "ground.png")
-    docs = REPO_ROOT / "docs" / "images"
-    docs.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(shot, docs / "demo.png")
+    _screenshot(driver, "ground.png")  # artifacts/browser/: tests never write tracked files
 
 
 def test_ground_errors_are_shown(browser, live_server, kitti_frame):

@@ -20,9 +20,15 @@ def test_unknown_name_lists_known_ones() -> None:
         LLMI3DConfig.from_name("huge")
 
 
-def test_default_has_small_numbers_and_paper_scale_numbers() -> None:
-    small, default = LLMI3DConfig.from_name("small"), LLMI3DConfig.from_name("default")
-    assert {**small.to_dict(), "name": "x"} == {**default.to_dict(), "name": "x"}
+def test_default_matches_the_shipped_card_and_paper_scale_numbers() -> None:
+    import json
+    from pathlib import Path
+
+    card = Path(__file__).resolve().parents[2] / "model" / "checkpoints" / "default.json"
+    shipped = json.loads(card.read_text())["config"]
+    registry = LLMI3DConfig.from_name("default").to_dict()
+    differ = {k: (registry[k], shipped[k]) for k in registry if registry[k] != shipped.get(k)}
+    assert differ == {}, f"registry `default` differs from the shipped checkpoint: {differ}"
     paper = LLMI3DConfig.from_name("llmi3d-7b")
     assert (paper.n_layer, paper.n_embd, paper.n_head) == (32, 4096, 32)
     assert (paper.lora_rank, paper.lora_alpha) == (64, 16.0)

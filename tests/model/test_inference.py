@@ -383,3 +383,29 @@ def test_text3d_ground_generates_and_falls_back_to_the_prior_box() -> None:
         cx = item.to_image_pixels(np.array([config.hr_size / 2, config.hr_size / 2]))
         np.testing.assert_allclose(p.center_2d, cx, atol=1e-6)
         np.testing.assert_allclose(p.size, config.size_prior, atol=1e-9)
+
+
+def test_a_card_from_before_the_readout_loads_the_paper_heads(tmp_path) -> None:
+    """Cards without `query_readout` were written by the plain-MLP-heads network."""
+    config = LLMI3DConfig.from_dict(
+        {**LLMI3DConfig.from_name("tiny").to_dict(), "query_readout": False}
+    )
+    model = LLMI3D(config)
+    old_config = config.to_dict()
+    del old_config["query_readout"], old_config["readout_dim"]
+    card = {
+        "config": old_config,
+        "config_name": "tiny",
+        "tokenizer": model.tokenizer.to_dict(),
+        "training": {},
+        "metrics": {},
+    }
+    path, _ = save_checkpoint(tmp_path / "old", model, card)
+    loaded = Grounder.from_pretrained(str(path))
+    assert loaded.config.query_readout is False and loaded.model.heads.readout is None
+    item = loaded.prepare(mixed_inputs()[0])
+    np.testing.assert_allclose(
+        as_array(loaded.ground([item])[0]),
+        as_array(Grounder(model.eval()).ground([item])[0]),
+        atol=1e-6,
+    )
