@@ -230,11 +230,17 @@ def _group_alive(group: int) -> bool:
 
 
 def start_ours(
-    model: str, max_batch: int, max_wait_ms: float, threads: int, log_dir: Path
+    model: str,
+    max_batch: int,
+    max_wait_ms: float,
+    threads: int,
+    log_dir: Path,
+    preprocess_processes: int = 0,
 ) -> Process:
     port = free_port()
     env = {
         **os.environ,
+        "LLMI3D_PREPROCESS_PROCESSES": str(preprocess_processes),
         "LLMI3D_MODEL": model,
         "LLMI3D_THREADS": str(threads),
         "LLMI3D_MAX_BATCH_SIZE": str(max_batch),
@@ -498,6 +504,7 @@ class Plan:
     max_wait_ms: float
     out: Path
     threads: int = 1
+    preprocess_processes: int = 0
     repeats: int = 1
     raw_batches: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])
 
@@ -522,6 +529,7 @@ def run(plan: Plan) -> dict[str, Any]:
             "warmup_s": plan.warmup_s,
             "batched": {"max_batch_size": plan.batch, "max_wait_ms": plan.max_wait_ms},
             "torch_threads": plan.threads,
+            "preprocess_processes": plan.preprocess_processes,
             "chat_max_new_tokens": CHAT_MAX_NEW_TOKENS,
             "image": "KITTI 000007, 1242x375, JPEG q90",
             "image_bytes": len(jpeg),
@@ -538,9 +546,10 @@ def run(plan: Plan) -> dict[str, Any]:
     servers: dict[str, Process] = {}
     points: dict[tuple[str, str, int], list[dict[str, Any]]] = {}
     try:
-        servers["unbatched"] = start_ours(plan.model, 1, 0.0, plan.threads, log_dir)
+        pre = plan.preprocess_processes
+        servers["unbatched"] = start_ours(plan.model, 1, 0.0, plan.threads, log_dir, pre)
         servers["batched"] = start_ours(
-            plan.model, plan.batch, plan.max_wait_ms, plan.threads, log_dir
+            plan.model, plan.batch, plan.max_wait_ms, plan.threads, log_dir, pre
         )
         servers["litserve"] = start_litserve(
             plan.model, plan.batch, plan.max_wait_ms, plan.threads, log_dir
@@ -717,6 +726,12 @@ def parse(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--seconds", type=float, default=None, help="measured seconds per point")
     parser.add_argument("--batch", type=int, default=16, help="max_batch_size when batching")
     parser.add_argument("--max-wait-ms", type=float, default=5.0)
+    parser.add_argument(
+        "--preprocess-processes",
+        type=int,
+        default=0,
+        help="our servers' LLMI3D_PREPROCESS_PROCESSES (decode + prepare in N processes)",
+    )
     parser.add_argument("--repeats", type=int, default=None, help="rounds per point (median)")
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads of the model (all three setups)"
@@ -743,6 +758,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         out=args.out or RESULTS / ("batching-quick.json" if quick else "batching.json"),
         threads=args.threads,
         raw_batches=[1, 4, 16] if quick else [1, 2, 4, 8, 16, 32],
+        preprocess_processes=args.preprocess_processes,
     )
     plan.out.parent.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()

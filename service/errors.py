@@ -54,6 +54,11 @@ class ProblemError(Exception):
         self.headers = dict(headers or {})
         super().__init__(f"{status} {self.title}: {detail}")
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        # Rebuilt from its fields, not from the message (it crosses from preprocess processes).
+        fields = (self.status, self.title, self.detail, self.type_, self.errors, self.headers)
+        return (type(self), fields)
+
 
 def problem_json(
     status: int,

@@ -53,6 +53,7 @@ def create_app(settings: Settings | None = None, grounder: Grounder | None = Non
     app.state.metrics = Metrics()
     app.state.grounder = grounder
     app.state.worker = None
+    app.state.preprocess_pool = None  # service/preprocess.py, when preprocess_processes > 0
     app.state.status = "loading"  # loading -> ready -> draining, or loading -> failed
     app.state.ready = False
     app.state.max_prompt_chars = settings.max_prompt_chars
@@ -119,6 +120,8 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             timeout = state.settings.drain_timeout_s
             finished = await anyio.to_thread.run_sync(worker.drain, timeout)
             logger.info("drain %s", "complete" if finished else f"cut short after {timeout} s")
+        if state.preprocess_pool is not None:
+            state.preprocess_pool.shutdown(wait=False, cancel_futures=True)
 
 
 async def _load(app: FastAPI) -> None:
@@ -134,6 +137,16 @@ async def _load(app: FastAPI) -> None:
             state.grounder = await anyio.to_thread.run_sync(load)
         grounder = state.grounder
         state.max_prompt_chars = min(settings.max_prompt_chars, grounder.config.max_text_bytes)
+        if settings.preprocess_processes > 0:
+            from service.preprocess import start_pool
+
+            start = functools.partial(
+                start_pool,
+                settings.preprocess_processes,
+                grounder.config.to_dict(),
+                grounder.tokenizer.to_dict(),
+            )
+            state.preprocess_pool = await anyio.to_thread.run_sync(start)
         worker = InferenceWorker(grounder, settings, state.metrics)
         worker.start()
         state.worker = worker

@@ -29,6 +29,9 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1)  # uvicorn processes; each loads its own model
     device: str = "cpu"
     threads: int = Field(0, ge=0)  # torch intra-op threads of the worker; 0 = torch default
+    # /ground decode + prepare in N spawned processes (0 = the event loop's thread pool): frees
+    # the inference process's GIL at the cost of ~300 MB per process (service/preprocess.py).
+    preprocess_processes: int = Field(0, ge=0, le=64)
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
 
     # --- batcher (DESIGN section 6) ---

@@ -51,7 +51,7 @@ from service.settings import Settings, get_settings
 from service.worker import InferenceWorker
 
 if TYPE_CHECKING:
-    from model.inference import Grounder, PreparedInput
+    from model.inference import Grounder, GroundingInput, PreparedInput
 
 router = APIRouter(tags=["grounding"])
 
@@ -147,7 +147,16 @@ async def _ground(request: Request, settings: Settings) -> Response:
         if isinstance(image, str) and _is_url(image):
             image = await _fetch_image(image, settings)
         grounder: Grounder = request.app.state.grounder
-        ready = await run_in_threadpool(_prepare, params, image, settings, grounder)
+        pool = request.app.state.preprocess_pool
+        if pool is None:
+            ready = await run_in_threadpool(
+                prepare_request, params, image, settings, prepare=grounder.prepare
+            )
+        else:  # a separate process: this one's GIL stays with the model (service/preprocess.py)
+            from service.preprocess import run_prepare_request
+
+            future = pool.submit(run_prepare_request, params, image, settings)
+            ready = await asyncio.wrap_future(future)
         outcome = await _run(request, worker, slot, params, ready, deadline, request_id)
 
     finish = time.perf_counter()
@@ -305,9 +314,14 @@ async def _fetch_image(url: str, settings: Settings) -> bytes:
 # ---- preparation (thread pool) -------------------------------------------------------------
 
 
-def _prepare(
-    params: GroundParams, image: str | bytes, settings: Settings, grounder: Grounder
+def prepare_request(
+    params: GroundParams,
+    image: str | bytes,
+    settings: Settings,
+    *,
+    prepare: Callable[[GroundingInput], PreparedInput],
 ) -> _Prepared:
+    """Decode the image, resolve the camera, check the prompt, `prepare` (Grounder.prepare)."""
     from model.inference import GroundingInput
 
     started = time.perf_counter()
@@ -327,7 +341,7 @@ def _prepare(
         task=params.task,
     )
     try:
-        prepared = grounder.prepare(item)
+        prepared = prepare(item)
     except ValueError as exc:  # Grounder.prepare's messages are written for the client
         raise ProblemError(400, detail=str(exc)) from None
     return _Prepared(

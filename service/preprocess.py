@@ -1,0 +1,59 @@
+"""Optional process pool for request preprocessing (image decode, visual prompt, letterbox,
+tokenize), so that this per-request CPU work does not share the inference process's GIL.
+
+Off by default (``preprocess_processes = 0``: the event loop's thread pool does it). With
+``N > 0`` each of N spawned processes holds the model's config and tokenizer (never its weights)
+and runs `service.routes.ground.prepare_request`. Only our own objects cross the process
+boundary: request parameters, image bytes, prepared arrays, and `ProblemError`s.
+"""
+
+from __future__ import annotations
+
+import functools
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from model.inference import GroundingInput, PreparedInput
+
+_prepare: Any = None  # in a pool process: GroundingInput -> PreparedInput
+
+
+def _initialise(config: dict[str, Any], tokenizer: dict[str, Any]) -> None:
+    global _prepare
+    from model.config import LLMI3DConfig
+    from model.inference import prepare_input
+    from model.tokenizer import tokenizer_from_dict
+
+    _prepare = functools.partial(
+        prepare_input,
+        config=LLMI3DConfig.from_dict(config),
+        tokenizer=tokenizer_from_dict(tokenizer),
+    )
+
+
+def prepare_in_pool(item: GroundingInput) -> PreparedInput:
+    return _prepare(item)
+
+
+def run_prepare_request(*args: Any) -> Any:
+    """`prepare_request(*args, prepare=<this process's prepare>)` inside a pool process."""
+    from service.routes.ground import prepare_request
+
+    return prepare_request(*args, prepare=prepare_in_pool)
+
+
+def start_pool(
+    processes: int, config: dict[str, Any], tokenizer: dict[str, Any]
+) -> ProcessPoolExecutor:
+    pool = ProcessPoolExecutor(
+        max_workers=processes,
+        mp_context=multiprocessing.get_context("spawn"),  # no fork of a process with threads
+        initializer=_initialise,
+        initargs=(config, tokenizer),
+    )
+    # Start the processes now (imports take seconds), not on the first request.
+    for future in [pool.submit(int, 0) for _ in range(processes)]:
+        future.result()
+    return pool

@@ -1,0 +1,54 @@
+"""`preprocess_processes`: /ground decode + prepare in spawned processes (service/preprocess.py)."""
+
+from __future__ import annotations
+
+import pickle
+
+import numpy as np
+import pytest
+from servicekit import serve, tiny_settings
+
+from service.errors import ProblemError
+
+BODY = {
+    "camera": {"fx": 721.54, "fy": 721.54, "cx": 609.56, "cy": 172.85},
+    "prompt": {"text": "the car", "box_2d": [565, 175, 617, 225]},
+    "include": ["corners_2d"],
+}
+
+
+def test_problem_errors_survive_pickling() -> None:
+    error = ProblemError(422, detail="box outside", errors=[{"loc": ["x"]}], headers={"A": "b"})
+    copy = pickle.loads(pickle.dumps(error))
+    assert (copy.status, copy.title, copy.detail, copy.errors, copy.headers) == (
+        422,
+        "Unprocessable Entity",
+        "box outside",
+        [{"loc": ["x"]}],
+        {"A": "b"},
+    )
+
+
+@pytest.mark.slow
+def test_pool_gives_the_in_process_answer_and_its_errors(
+    live_server, tiny_grounder, kitti_url
+) -> None:
+    with live_server.client() as client:
+        expected = client.post("/ground", json={**BODY, "image": kitti_url})
+    assert expected.status_code == 200
+    with (
+        serve(tiny_settings(preprocess_processes=1), grounder=tiny_grounder) as pooled,
+        pooled.client() as client,
+    ):
+        assert pooled.app.state.preprocess_pool is not None
+        got = client.post("/ground", json={**BODY, "image": kitti_url})
+        bad = client.post(
+            "/ground",
+            json={**BODY, "image": kitti_url, "prompt": {"text": "x", "box_2d": [5, 5, 2, 2]}},
+        )
+        junk = client.post("/ground", json={**BODY, "image": "data:image/png;base64,AAAA"})
+    assert got.status_code == 200
+    a, b = expected.json()["detections"][0], got.json()["detections"][0]
+    assert np.allclose(a["corners_2d"], b["corners_2d"], atol=1e-4)
+    assert bad.status_code == 422 and bad.headers["content-type"] == "application/problem+json"
+    assert junk.status_code in (400, 415) and "detail" in junk.json()
