@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from model import geometry
-from model.data.omni3d import annotate, load_image, read_json, require
+from model.data.omni3d import annotate, annotations_by_image, load_image, read_json, require
 from model.data.types import Scene
 
 __all__ = ["is_mono3d", "load_mono3d"]
@@ -75,12 +75,7 @@ def load_mono3d(
     for k, cat in enumerate(data.get("categories", [])):
         names[require(cat, "id", f"categories[{k}]")] = require(cat, "name", f"categories[{k}]")
 
-    by_image: dict[Any, list[tuple[int, Mapping[str, Any]]]] = {}
-    for k, ann in enumerate(annotations):
-        by_image.setdefault(require(ann, "image_id", f"annotations[{k}]"), []).append((k, ann))
-    known = {require(img, "id", f"images[{k}]") for k, img in enumerate(images)}
-    if unknown := set(by_image) - known:
-        raise ValueError(f"annotations refer to unknown image ids {sorted(unknown)[:5]}")
+    by_image = annotations_by_image(images, annotations)
 
     scenes = []
     for k, img in enumerate(images):

@@ -17,7 +17,7 @@ they follow our definitions exactly (projected corners' extent clipped to the im
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +52,20 @@ def require(entry: Mapping[str, Any], key: str, where: str) -> Any:
     if key not in entry:
         raise ValueError(f"{where} is missing key {key!r}")
     return entry[key]
+
+
+def annotations_by_image(
+    images: Sequence[Mapping[str, Any]], annotations: Sequence[Mapping[str, Any]]
+) -> dict[Any, list[tuple[int, Mapping[str, Any]]]]:
+    """{image id: [(index, annotation), ...]}, refusing annotations of unknown images."""
+    by_image: dict[Any, list[tuple[int, Mapping[str, Any]]]] = {}
+    for k, ann in enumerate(annotations):
+        image_id = require(ann, "image_id", f"annotations[{k}]")
+        by_image.setdefault(image_id, []).append((k, ann))
+    known = {require(img, "id", f"images[{k}]") for k, img in enumerate(images)}
+    if unknown := set(by_image) - known:
+        raise ValueError(f"annotations refer to unknown image ids {sorted(unknown)[:5]}")
+    return by_image
 
 
 def _array(value: Any, shape: tuple[int, ...], what: str) -> np.ndarray:
@@ -138,13 +152,7 @@ def load_omni3d(
     for k, cat in enumerate(data.get("categories", [])):
         names[require(cat, "id", f"categories[{k}]")] = require(cat, "name", f"categories[{k}]")
 
-    by_image: dict[Any, list[tuple[int, Mapping[str, Any]]]] = {}
-    for k, ann in enumerate(annotations):
-        image_id = require(ann, "image_id", f"annotations[{k}]")
-        by_image.setdefault(image_id, []).append((k, ann))
-    known = {require(img, "id", f"images[{k}]") for k, img in enumerate(images)}
-    if unknown := set(by_image) - known:
-        raise ValueError(f"annotations refer to unknown image ids {sorted(unknown)[:5]}")
+    by_image = annotations_by_image(images, annotations)
 
     scenes = []
     for k, img in enumerate(images):
