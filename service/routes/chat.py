@@ -418,21 +418,14 @@ class ChatSession:
 
     async def _update(self, frame: SessionUpdate) -> None:
         rid = frame.request_id
-        if frame.image is None:
-            if self.image is None:
-                problem = ProblemError(400, detail="the session has no image yet: send one")
-                raise FrameError(problem, rid)
-            pixels = self.image.pixels
-        else:
-            pixels = await run_in_threadpool(_decode, frame.image, self.settings, rid)
-        height, width = pixels.shape[:2]
-        try:
-            K, camera = resolve_camera(frame.camera, width, height)
-        except ProblemError as problem:
-            raise FrameError(problem, rid) from None
+        if frame.image is None and self.image is None:
+            problem = ProblemError(400, detail="the session has no image yet: send one")
+            raise FrameError(problem, rid)
+        image = await self._resolve_image(frame.image, frame.camera, rid)
         if frame.image is not None:
             self.history.clear()  # a new picture is a new conversation
-        self.image = _SessionImage(pixels, K, camera, width, height)
+        self.image = image
+        width, height, camera = image.width, image.height, image.camera
         await self.send(
             {
                 "type": "session.updated",
@@ -588,15 +581,21 @@ class ChatSession:
                 raise FrameError(problem, rid)
             if frame.camera is None:
                 return self.image
+        return await self._resolve_image(frame.image, frame.camera, rid)
+
+    async def _resolve_image(self, image: str | None, camera: Any, rid: str) -> _SessionImage:
+        """Decode `image` (None: reuse the session's pixels) and resolve `camera` for it."""
+        if image is None:
+            assert self.image is not None  # callers checked
             pixels = self.image.pixels
         else:
-            pixels = await run_in_threadpool(_decode, frame.image, self.settings, rid)
+            pixels = await run_in_threadpool(_decode, image, self.settings, rid)
         height, width = pixels.shape[:2]
         try:
-            K, camera = resolve_camera(frame.camera, width, height)
+            K, resolved = resolve_camera(camera, width, height)
         except ProblemError as problem:
             raise FrameError(problem, rid) from None
-        return _SessionImage(pixels, K, camera, width, height)
+        return _SessionImage(pixels, K, resolved, width, height)
 
     # ---- requests ----
 
