@@ -45,6 +45,10 @@ VOCAB_SIZE = 263  # ByteTokenizer: 256 bytes + 7 special tokens (model/tokenizer
 PROMPT_FRAME_BYTES = len("USER: \nASSISTANT: ")
 
 
+# Loss weights added after the first cards were written: filled in when a config lacks them.
+OPTIONAL_LOSS_WEIGHTS: dict[str, float] = {"dense": 1.0, "select": 0.5}
+
+
 @dataclass
 class LLMI3DConfig:
     name: str = "tiny"
@@ -102,6 +106,12 @@ class LLMI3DConfig:
     # docs/RESULTS.md); False gives the paper's plain MLP heads on F_3D.
     query_readout: bool = True
     readout_dim: int = 64  # width of the readout's query/key space
+    # Our addition on top of the readout: a CenterNet-style dense head predicts every head-space
+    # quantity at every cell of the spatial map and is supervised at the centre cell of *every*
+    # object in the scene; the readout's attention (trained with a cross-entropy "select" loss
+    # towards the prompted object's cell) reads those predictions out, and the MLPs on F_3D add a
+    # residual. Language picks the object, the dense map measures it (docs/RESULTS.md).
+    dense_heads: bool = False
 
     # --- loss weights (section 2.5: L1 on heads and the depth map, CE on text) ---
     loss_weights: dict[str, float] = field(
@@ -114,6 +124,8 @@ class LLMI3DConfig:
             "xyz": 1.0,
             "depth_map": 0.5,  # auxiliary: shapes F_spatial, the box comes from the heads
             "text": 1.0,
+            "dense": 1.0,  # dense heads: L1 at every object's centre cell
+            "select": 0.5,  # dense heads: cross-entropy of the readout's attention
         }
     )
 
@@ -131,7 +143,8 @@ class LLMI3DConfig:
         self.lora_targets = tuple(self.lora_targets)
         self.trainable = tuple(self.trainable)
         self.size_prior = tuple(float(s) for s in self.size_prior)  # type: ignore[assignment]
-        self.loss_weights = dict(self.loss_weights)
+        # Cards written before the dense heads have no "dense"/"select" weights.
+        self.loss_weights = {**OPTIONAL_LOSS_WEIGHTS, **dict(self.loss_weights)}
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"name must be a non-empty str, got {self.name!r}")
         for key in (
@@ -215,10 +228,24 @@ class LLMI3DConfig:
             raise ValueError(
                 f"box_decoding must be one of {BOX_DECODINGS}, got {self.box_decoding!r}"
             )
-        for flag in ("use_hr_branch", "use_depth_branch", "use_secba", "query_readout"):
+        flags = ("use_hr_branch", "use_depth_branch", "use_secba", "query_readout", "dense_heads")
+        for flag in flags:
             if not isinstance(getattr(self, flag), bool):
                 raise ValueError(f"{flag} must be a bool, got {getattr(self, flag)!r}")
-        known_losses = {"uv", "depth", "size", "rotation", "height", "xyz", "depth_map", "text"}
+        if self.dense_heads and not (
+            self.query_readout
+            and self.use_hr_branch
+            and self.box_decoding == "query"
+            and self.depth_mode != "direct_xyz"
+        ):
+            raise ValueError(
+                "dense_heads needs query_readout, the HR branch, box_decoding='query' and a "
+                f"depth_mode other than direct_xyz (got query_readout={self.query_readout}, "
+                f"use_hr_branch={self.use_hr_branch}, box_decoding={self.box_decoding!r}, "
+                f"depth_mode={self.depth_mode!r})"
+            )
+        head_losses = ("uv", "depth", "size", "rotation", "height", "xyz")
+        known_losses = {*head_losses, "depth_map", "text", *OPTIONAL_LOSS_WEIGHTS}
         unknown = set(self.loss_weights) - known_losses
         missing = known_losses - set(self.loss_weights)
         if unknown or missing:

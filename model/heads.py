@@ -92,32 +92,108 @@ class QueryReadout(nn.Module):
         self.pos = nn.Linear(4 * n_freq, dim)  # Fourier features of the cell centre
         self.register_buffer("freqs", math.pi * 2.0 ** torch.arange(n_freq), persistent=False)
 
-    def forward(
-        self, f_3d: Tensor, spatial: Tensor, depth_map: Tensor | None
-    ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """f_3d (B, n_embd), spatial (B, C, h, w), depth_map (B, 1, h, w) or None →
-        (uv (B, 2), attended (B, dim), log virtual depth under the attention (B, 1) or None)."""
+    def grid(self, h: int, w: int, like: Tensor) -> Tensor:
+        """Cell centres in normalised canvas coordinates, (h·w, 2), row-major (index y·w + x)."""
+        ys = (torch.arange(h, device=like.device, dtype=like.dtype) + 0.5) / h  # (h,)
+        xs = (torch.arange(w, device=like.device, dtype=like.dtype) + 0.5) / w  # (w,)
+        return torch.stack(torch.meshgrid(xs, ys, indexing="xy"), dim=-1).reshape(-1, 2)
+
+    def attend(self, f_3d: Tensor, spatial: Tensor) -> tuple[Tensor, Tensor]:
+        """f_3d (B, n_embd), spatial (B, C, h, w) → (attention logits (B, h·w), attended
+        features (B, dim))."""
         h, w = spatial.shape[-2:]
-        ys = (torch.arange(h, device=spatial.device, dtype=spatial.dtype) + 0.5) / h  # (h,)
-        xs = (torch.arange(w, device=spatial.device, dtype=spatial.dtype) + 0.5) / w  # (w,)
-        grid = torch.stack(torch.meshgrid(xs, ys, indexing="xy"), dim=-1).reshape(-1, 2)  # (hw, 2)
+        grid = self.grid(h, w, spatial)  # (hw, 2)
         angles = grid[..., None] * self.freqs.to(grid.dtype)  # (hw, 2, F)
         fourier = torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(1)  # (hw, 4F)
         pos = self.pos(fourier)  # (hw, dim)
         cells = spatial.flatten(2).transpose(1, 2)  # (B, hw, C)
         k = self.k(cells) + pos  # (B, hw, dim)
         q = self.q(f_3d)  # (B, dim)
-        attn = torch.softmax((k @ q[..., None])[..., 0] / math.sqrt(self.dim), dim=-1)  # (B, hw)
-        uv = attn @ grid  # (B, 2)
-        attended = (attn[:, None] @ (self.v(cells) + pos))[:, 0]  # (B, dim)
+        logits = (k @ q[..., None])[..., 0] / math.sqrt(self.dim)  # (B, hw)
+        attended = (torch.softmax(logits, dim=-1)[:, None] @ (self.v(cells) + pos))[:, 0]
+        return logits, attended  # (B, hw), (B, dim)
+
+    def forward(
+        self, f_3d: Tensor, spatial: Tensor, depth_map: Tensor | None
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """f_3d (B, n_embd), spatial (B, C, h, w), depth_map (B, 1, h, w) or None →
+        (uv (B, 2), attended (B, dim), log virtual depth under the attention (B, 1) or None)."""
+        h, w = spatial.shape[-2:]
+        logits, attended = self.attend(f_3d, spatial)
+        attn = torch.softmax(logits, dim=-1)  # (B, hw)
+        uv = attn @ self.grid(h, w, spatial)  # (B, 2)
         depth = None
         if depth_map is not None:
             depth = (attn * depth_map.flatten(1)).sum(-1, keepdim=True)  # (B, 1)
         return uv, attended, depth
 
 
+class DenseHeads(nn.Module):
+    """Every head-space quantity at every cell of the spatial map (`config.dense_heads`).
+
+    A small conv net (3×3, dilated 3×3, 1×1) on F_spatial_local. At a cell, "uv" is the offset
+    of the object's projected centre from the cell centre in cell units, "depth" is a residual on
+    M_depth when the readout reads it, and the other keys are the head space of `encode_targets`.
+    Trained at the centre cell of every object (`dense_targets`), not only the prompted one.
+    """
+
+    def __init__(self, config: LLMI3DConfig, map_dim: int) -> None:
+        super().__init__()
+        self.config = config
+        self.dims = head_dims(config)
+        width = max(map_dim, 96)
+        self.net = nn.Sequential(
+            nn.Conv2d(map_dim, width, 3, padding=1),
+            nn.GELU(),
+            nn.Conv2d(width, width, 3, padding=2, dilation=2),
+            nn.GELU(),
+            nn.Conv2d(width, sum(self.dims.values()), 1),
+        )
+        out = self.net[-1]
+        nn.init.normal_(out.weight, std=0.01)
+        bias = [v for key in self.dims for v in _initial_bias(key, config)]
+        with torch.no_grad():
+            out.bias.copy_(torch.tensor(bias))
+
+    def forward(self, spatial: Tensor, depth_map: Tensor | None) -> dict[str, Tensor]:
+        """spatial (B, C, h, w), M_depth (B, 1, h, w) or None → {key: (B, dim, h, w)}."""
+        parts = self.net(spatial).split(list(self.dims.values()), dim=1)
+        maps = dict(zip(self.dims, parts, strict=True))
+        if depth_map is not None and "depth" in maps:
+            maps["depth"] = maps["depth"] + depth_map - math.log(self.config.depth_prior)
+        return maps
+
+
+def dense_readout(maps: Mapping[str, Tensor], attn: Tensor, grid: Tensor) -> dict[str, Tensor]:
+    """Dense maps {key: (B, dim, h, w)} averaged under attention (B, h·w) → {key: (B, dim)};
+    "uv" becomes the normalised canvas position: cell centre (`grid`, (h·w, 2)) + offset."""
+    h, w = next(iter(maps.values())).shape[-2:]
+    out = {}
+    for key, m in maps.items():
+        cells = m.flatten(2).transpose(1, 2)  # (B, hw, dim)
+        if key == "uv":
+            cells = grid + cells / torch.tensor([w, h], dtype=cells.dtype, device=cells.device)
+        out[key] = (attn[:, None] @ cells)[:, 0]  # (B, dim)
+    return out
+
+
+def dense_targets(head: Mapping[str, Tensor], grid_side: int) -> tuple[Tensor, dict[str, Tensor]]:
+    """Per-object head-space targets {key: (N, dim)} → (centre cell index (N,), targets at
+    that cell: "uv" turned into the offset from the cell centre in cell units). Centres off the
+    canvas are clamped to the border cell."""
+    uv = head["uv"]  # (N, 2) normalised canvas
+    col_row = (uv * grid_side).floor().clamp(0, grid_side - 1)  # (N, 2)
+    cell = (col_row[:, 1] * grid_side + col_row[:, 0]).long()  # (N,)
+    out = dict(head)
+    out["uv"] = uv * grid_side - (col_row + 0.5)
+    return cell, out
+
+
 class BoxHeads(nn.Module):
-    """One 2-layer MLP per head-space quantity on F_3D (and, with the readout, what it read)."""
+    """One 2-layer MLP per head-space quantity on F_3D (and, with the readout, what it read).
+
+    With `config.dense_heads` the MLPs predict a residual on the dense maps read out under the
+    readout's attention (so their last layer starts at zero)."""
 
     def __init__(self, config: LLMI3DConfig, map_dim: int = 0) -> None:
         super().__init__()
@@ -127,6 +203,7 @@ class BoxHeads(nn.Module):
             if config.query_readout
             else None
         )
+        self.dense = DenseHeads(config, map_dim) if config.dense_heads else None
         d_in = config.n_embd + (config.readout_dim if config.query_readout else 0)
         d = config.n_embd
         self.heads = nn.ModuleDict()
@@ -134,19 +211,50 @@ class BoxHeads(nn.Module):
             mlp = nn.Sequential(nn.Linear(d_in, d), nn.GELU(), nn.Linear(d, out))
             nn.init.normal_(mlp[2].weight, std=0.01)  # start near the priors, not at them
             with torch.no_grad():
-                mlp[2].bias.copy_(torch.tensor(_initial_bias(key, config)))
+                bias = [0.0] * out if config.dense_heads else _initial_bias(key, config)
+                mlp[2].bias.copy_(torch.tensor(bias))
             self.heads[key] = mlp
         self.read_depth = reads_depth_map(config)
 
+    def dense_maps(self, spatial: Tensor, depth_map: Tensor | None) -> dict[str, Tensor]:
+        """{key: (B, dim, h, w)} from the dense heads (config.dense_heads only)."""
+        if self.dense is None:
+            raise ValueError("config.dense_heads is off: there are no dense maps")
+        return self.dense(spatial, depth_map if self.read_depth else None)
+
     def forward(
-        self, f_3d: Tensor, spatial: Tensor | None = None, depth_map: Tensor | None = None
+        self,
+        f_3d: Tensor,
+        spatial: Tensor | None = None,
+        depth_map: Tensor | None = None,
+        dense: Mapping[str, Tensor] | None = None,
     ) -> dict[str, Tensor]:
         """f_3d (B, n_embd); with the readout also spatial (B, C, h, w) and M_depth
-        (B, 1, h, w) → {key: (B, dim)} head-space values."""
+        (B, 1, h, w); `dense` the rows' `dense_maps` if already computed → {key: (B, dim)}
+        head-space values."""
+        return self.predict(f_3d, spatial, depth_map, dense)[0]
+
+    def predict(
+        self,
+        f_3d: Tensor,
+        spatial: Tensor | None = None,
+        depth_map: Tensor | None = None,
+        dense: Mapping[str, Tensor] | None = None,
+    ) -> tuple[dict[str, Tensor], Tensor | None]:
+        """`forward` plus the readout's attention logits (B, h·w) (dense heads only, else None)."""
         if self.readout is None:
-            return {key: mlp(f_3d) for key, mlp in self.heads.items()}
+            return {key: mlp(f_3d) for key, mlp in self.heads.items()}, None
         if spatial is None:
             raise ValueError("config.query_readout needs the spatial map")
+        if self.dense is not None:
+            if dense is None:
+                dense = self.dense_maps(spatial, depth_map)
+            logits, attended = self.readout.attend(f_3d, spatial)
+            h, w = spatial.shape[-2:]
+            attn = torch.softmax(logits, dim=-1).to(f_3d.dtype)
+            base = dense_readout(dense, attn, self.readout.grid(h, w, attn))
+            feats = torch.cat([f_3d, attended.to(f_3d.dtype)], dim=-1)
+            return {key: base[key] + mlp(feats) for key, mlp in self.heads.items()}, logits
         uv, attended, log_dv = self.readout(f_3d, spatial, depth_map if self.read_depth else None)
         feats = torch.cat([f_3d, attended.to(f_3d.dtype)], dim=-1)  # (B, n_embd + dim)
         out = {key: mlp(feats) for key, mlp in self.heads.items()}
@@ -155,7 +263,7 @@ class BoxHeads(nn.Module):
         if log_dv is not None:
             # head space is log(d_v / depth_prior); M_depth is log d_v
             out["depth"] = out["depth"] + log_dv - math.log(self.config.depth_prior)
-        return out
+        return out, None
 
 
 def _image_wh(image_size: tuple[float, float] | Tensor, like: Tensor) -> tuple[Tensor, Tensor]:

@@ -36,7 +36,7 @@ from model import geometry
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
-from model.heads import decode_boxes, encode_targets, head_dims
+from model.heads import decode_boxes, dense_targets, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
 from model.text3d import format_box_text, parse_box_text
@@ -77,6 +77,11 @@ class TrainingTargets:
     head: dict[str, np.ndarray]  # {key: (dim,)} head space (model/heads.py)
     depth_map: np.ndarray | None  # (h, w) float32 log virtual depth, NaN where no object
     text_labels: np.ndarray  # (T,) int64: next-token target per position, IGNORE_INDEX elsewhere
+    # config.dense_heads: the centre cell (h·w index) of every object in the scene, the nearest
+    # object where two share a cell, its head-space targets there, and the prompted object's cell.
+    dense_cells: np.ndarray | None = None  # (M,) int64
+    dense_head: dict[str, np.ndarray] | None = None  # {key: (M, dim)}
+    target_cell: int = -1
 
 
 @dataclass(frozen=True, eq=False)
@@ -370,6 +375,9 @@ def prepare_training_input(
         d_v = grid * (config.virtual_fx / fx) * (config.hr_size / config.virtual_width)
         depth_target = np.where(grid > 0, np.log(d_v), np.nan).astype(np.float32)
 
+    dense: dict[str, object] = {}
+    if config.dense_heads:
+        dense = _dense_training_targets(scene.objects, sample.target, K_canvas, canvas_size, config)
     height, width = scene.image.shape[:2]
     return PreparedInput(
         hr_image=canvas.hr,
@@ -381,8 +389,42 @@ def prepare_training_input(
         token_ids=np.asarray(ids, dtype=np.int64),
         task=task,
         label=sample.text,
-        targets=TrainingTargets(head=head, depth_map=depth_target, text_labels=labels),
+        targets=TrainingTargets(
+            head=head,
+            depth_map=depth_target,
+            text_labels=labels,
+            **dense,  # type: ignore[arg-type]
+        ),
     )
+
+
+def _dense_training_targets(
+    objects: Sequence[ObjectAnnotation],
+    target: int,
+    K_canvas: Tensor,
+    canvas_size: tuple[float, float],
+    config: LLMI3DConfig,
+) -> dict[str, object]:
+    """`TrainingTargets` fields for the dense heads: every object in front of the camera at
+    its centre cell (model/heads.py `dense_targets`), the nearest where two share a cell."""
+    keep = [i for i, o in enumerate(objects) if float(o.center[2]) > 0 and np.all(o.size > 0)]
+    kept = [objects[i] for i in keep]
+    boxes = {
+        name: torch.from_numpy(np.stack([getattr(o, name) for o in kept]).astype(np.float64))
+        for name in ("center", "size", "rotation")
+    }
+    head = encode_targets(boxes, K_canvas.expand(len(keep), 3, 3), canvas_size, config)
+    cells, at_cell = dense_targets(head, config.hr_grid)
+    nearest: dict[int, int] = {}  # cell → row in `keep`
+    for row in sorted(range(len(keep)), key=lambda r: -float(boxes["center"][r, 2])):
+        nearest[int(cells[row])] = row  # far to near: the nearest object wins its cell
+    rows = sorted(nearest.values())
+    target_cell = int(cells[keep.index(target)]) if target in keep else -1
+    return {
+        "dense_cells": cells[rows].numpy().astype(np.int64),
+        "dense_head": {k: v[rows].float().numpy() for k, v in at_cell.items()},
+        "target_cell": target_cell,
+    }
 
 
 # --------------------------------------------------------------------------------------------

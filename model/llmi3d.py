@@ -64,6 +64,10 @@ class Batch:
     depth_target: Tensor | None = None  # (B, 1, h, w) log virtual depth
     depth_mask: Tensor | None = None  # (B, 1, h, w) bool, pixels inside an object box
     text_labels: Tensor | None = None  # (B, T) long, next-token targets, IGNORE_INDEX elsewhere
+    dense_cells: Tensor | None = None  # (B, M) long, objects' centre cells (dense heads)
+    dense_mask: Tensor | None = None  # (B, M) bool, real entries of dense_cells
+    dense_head: dict[str, Tensor] | None = None  # {key: (B, M, dim)} head space at those cells
+    target_cell: Tensor | None = None  # (B,) long, the prompted object's cell, -1: none
 
     @property
     def batch_size(self) -> int:
@@ -203,10 +207,28 @@ class LLMI3D(nn.Module):
         for b, t in enumerate(targets):
             labels[b, : len(t.text_labels)] = torch.from_numpy(t.text_labels)
         batch.text_labels = labels.to(device)
+        if self.config.dense_heads and all(t.dense_cells is not None for t in targets):
+            self._collate_dense(batch, targets)
         if all(t.depth_map is not None for t in targets):
             depth = np.stack([t.depth_map for t in targets])[:, None]  # (B, 1, h, w)
             batch.depth_target = torch.from_numpy(np.nan_to_num(depth, nan=0.0)).float().to(device)
             batch.depth_mask = torch.from_numpy(np.isfinite(depth)).to(device)
+
+    def _collate_dense(self, batch: Batch, targets: Sequence[Any]) -> None:
+        device = batch.ids.device
+        M = max(1, max(len(t.dense_cells) for t in targets))
+        cells = torch.zeros((len(targets), M), dtype=torch.long)
+        mask = torch.zeros((len(targets), M), dtype=torch.bool)
+        head = {k: torch.zeros((len(targets), M, d)) for k, d in head_dims(self.config).items()}
+        for b, t in enumerate(targets):
+            m = len(t.dense_cells)
+            cells[b, :m] = torch.from_numpy(t.dense_cells)
+            mask[b, :m] = True
+            for k in head:
+                head[k][b, :m] = torch.from_numpy(t.dense_head[k])
+        batch.dense_cells, batch.dense_mask = cells.to(device), mask.to(device)
+        batch.dense_head = {k: v.to(device) for k, v in head.items()}
+        batch.target_cell = torch.tensor([t.target_cell for t in targets]).to(device)
 
     # ----------------------------------------------------------------------------- forward
 
@@ -246,13 +268,27 @@ class LLMI3D(nn.Module):
         w = self.config.loss_weights
         losses: dict[str, Tensor] = {}
 
+        dense = None
+        if self.config.dense_heads and batch.dense_cells is not None:
+            dense = self.heads.dense_maps(spatial, m_depth)  # {key: (B, dim, h, w)}
+            losses["dense"] = self._dense_loss(dense, batch)
+
         has_query = batch.box_mask & (batch.query_index >= 0)  # (B,)
         if self.config.box_decoding == "query" and bool(has_query.any()):
             rows = has_query.nonzero(as_tuple=True)[0]
             f_3d = hidden[rows, batch.query_index[rows]]  # (b, C)
-            pred = self.heads(f_3d, spatial[rows], None if m_depth is None else m_depth[rows])
+            pred, logits = self.heads.predict(
+                f_3d,
+                spatial[rows],
+                None if m_depth is None else m_depth[rows],
+                None if dense is None else {k: v[rows] for k, v in dense.items()},
+            )
             for key in head_keys(self.config):
                 losses[key] = F.l1_loss(pred[key], batch.head_targets[key][rows])
+            if logits is not None and batch.target_cell is not None:
+                cell = batch.target_cell[rows]
+                if bool((cell >= 0).any()):
+                    losses["select"] = F.cross_entropy(logits[cell >= 0], cell[cell >= 0])
 
         if m_depth is not None and batch.depth_target is not None and batch.depth_mask is not None:
             mask = batch.depth_mask
@@ -268,3 +304,18 @@ class LLMI3D(nn.Module):
             raise ValueError("batch has no supervised term (no box, depth or text target)")
         losses["total"] = sum(w[k] * v for k, v in losses.items())  # type: ignore[assignment]
         return losses
+
+    def _dense_loss(self, dense: dict[str, Tensor], batch: Batch) -> Tensor:
+        """L1 of the dense maps at every object's centre cell, summed over head keys."""
+        assert batch.dense_cells is not None and batch.dense_mask is not None
+        assert batch.dense_head is not None
+        mask = batch.dense_mask  # (B, M)
+        total = torch.zeros((), device=mask.device)
+        if not bool(mask.any()):
+            return total
+        for key, m in dense.items():
+            flat = m.flatten(2)  # (B, dim, hw)
+            idx = batch.dense_cells[:, None, :].expand(-1, flat.shape[1], -1)  # (B, dim, M)
+            at = flat.gather(2, idx).transpose(1, 2)  # (B, M, dim)
+            total = total + F.l1_loss(at[mask], batch.dense_head[key][mask].to(at.dtype))
+        return total

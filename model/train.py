@@ -622,6 +622,7 @@ def build_grounder(settings: TrainSettings, device: torch.device) -> Any:
     """
     from model.checkpoint import load_checkpoint, load_state_dict_strict
     from model.config import LLMI3DConfig
+    from model.heads import head_keys
     from model.inference import CHECKPOINT_DIR, Grounder
     from model.llmi3d import LLMI3D
     from model.lora import merge_lora
@@ -639,8 +640,21 @@ def build_grounder(settings: TrainSettings, device: torch.device) -> Any:
     state = {k: v for k, v in base.state_dict().items() if "lora_" not in k}
     config = base.config.replace(**settings.overrides)
     model = LLMI3D(config)
-    load_state_dict_strict(model, state, allow_missing=("lora_",))
+    allow_missing: tuple[str, ...] = ("lora_",)
+    if config.dense_heads and not base.config.dense_heads:
+        # Turning the dense heads on: they start fresh, and the MLPs' last layers restart at
+        # zero because they now predict a residual on the dense read-out, not the whole value.
+        state = {k: v for k, v in state.items() if not _is_head_output(k)}
+        allow_missing += ("heads.dense.", *(f"heads.heads.{k}.2." for k in head_keys(config)))
+        logger.info("dense heads added to %s: new dense maps, residual MLP outputs", path)
+    load_state_dict_strict(model, state, allow_missing=allow_missing)
     return Grounder(model, device=device)
+
+
+def _is_head_output(key: str) -> bool:
+    """A state-dict key of the last layer of one of BoxHeads' MLPs."""
+    parts = key.split(".")
+    return len(parts) == 5 and parts[:2] == ["heads", "heads"] and parts[3] == "2"
 
 
 def synthetic_config(overrides: dict[str, Any]) -> Any:

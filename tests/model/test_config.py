@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from model.config import CONFIGS, LLMI3DConfig
+from model.config import CONFIGS, OPTIONAL_LOSS_WEIGHTS, LLMI3DConfig
 
 
 def test_registry_has_the_named_variants() -> None:
@@ -25,9 +25,10 @@ def test_default_matches_the_shipped_card_and_paper_scale_numbers() -> None:
     from pathlib import Path
 
     card = Path(__file__).resolve().parents[2] / "model" / "checkpoints" / "default.json"
-    shipped = json.loads(card.read_text())["config"]
+    # what `from_pretrained` rebuilds from the card (keys newer than the card at their defaults)
+    shipped = LLMI3DConfig.from_dict(json.loads(card.read_text())["config"]).to_dict()
     registry = LLMI3DConfig.from_name("default").to_dict()
-    differ = {k: (registry[k], shipped[k]) for k in registry if registry[k] != shipped.get(k)}
+    differ = {k: (registry[k], shipped[k]) for k in registry if registry[k] != shipped[k]}
     assert differ == {}, f"registry `default` differs from the shipped checkpoint: {differ}"
     paper = LLMI3DConfig.from_name("llmi3d-7b")
     assert (paper.n_layer, paper.n_embd, paper.n_head) == (32, 4096, 32)
@@ -79,6 +80,9 @@ def test_replace_rechecks() -> None:
         ({"virtual_fx": -1.0}, "virtual_fx"),
         ({"size_prior": (1.0, 0.0, 1.0)}, "size_prior"),
         ({"loss_weights": {"uv": 1.0}}, "missing"),
+        ({"dense_heads": True, "query_readout": False}, "dense_heads needs"),
+        ({"dense_heads": True, "depth_mode": "direct_xyz"}, "dense_heads needs"),
+        ({"dense_heads": 1}, "dense_heads must be a bool"),
         ({"convnext_dims": (16,), "convnext_depths": (1, 1)}, "equally long"),
         ({"use_secba": "yes"}, "use_secba"),
         ({"seed": -1}, "seed"),
@@ -93,3 +97,14 @@ def test_good_variants_of_the_same_fields_pass() -> None:
     c = LLMI3DConfig(hr_size=128, lr_size=48, depth_mode="direct_xyz", rotation="euler")
     assert c.hr_grid == 128 // 8 and c.n_img_tokens == 36
     assert LLMI3DConfig(lora_rank=0, trainable=("heads",)).lora_rank == 0
+
+
+def test_cards_from_before_the_dense_heads_get_their_loss_weights() -> None:
+    old = LLMI3DConfig.from_name("tiny").to_dict()
+    old["loss_weights"] = {
+        k: v for k, v in old["loss_weights"].items() if k not in OPTIONAL_LOSS_WEIGHTS
+    }
+    del old["dense_heads"]
+    config = LLMI3DConfig.from_dict(old)
+    assert config.dense_heads is False
+    assert {k: config.loss_weights[k] for k in OPTIONAL_LOSS_WEIGHTS} == OPTIONAL_LOSS_WEIGHTS

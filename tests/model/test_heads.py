@@ -1,4 +1,4 @@
-"""The 3D Query readout (model/heads.py `QueryReadout`): soft-argmax and depth read-out."""
+"""The 3D Query readout and the dense heads (model/heads.py): soft-argmax, read-outs, targets."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from model.config import LLMI3DConfig
-from model.heads import BoxHeads, QueryReadout
+from model.heads import BoxHeads, QueryReadout, dense_readout, dense_targets
 
 
 def _peaked_readout(dim: int) -> QueryReadout:
@@ -70,3 +70,65 @@ def test_readout_depth_moves_the_virtual_depth_head() -> None:
     near = heads(f_3d, spatial, torch.full((1, 1, config.hr_grid, config.hr_grid), math.log(2.0)))
     far = heads(f_3d, spatial, torch.full((1, 1, config.hr_grid, config.hr_grid), math.log(40.0)))
     torch.testing.assert_close(far["depth"] - near["depth"], torch.tensor([[math.log(20.0)]]))
+
+
+# --------------------------------------------------------------------------------------------
+# Dense heads (config.dense_heads)
+# --------------------------------------------------------------------------------------------
+
+
+def test_dense_targets_put_each_centre_in_its_cell_with_a_sub_cell_offset() -> None:
+    g = 16
+    uv = torch.tensor([[0.0, 0.0], [0.5, 0.25], [0.999, 0.031], [0.37, 0.81], [1.2, -0.1]])
+    head = {"uv": uv, "size": torch.arange(15.0).reshape(5, 3)}
+    cell, at = dense_targets(head, g)
+    col, row = cell % g, cell // g
+    assert cell.tolist()[:4] == [0, 4 * g + 8, 0 * g + 15, 12 * g + 5]
+    assert (col[-1], row[-1]) == (g - 1, 0)  # off the canvas: clamped to the border cell
+    inside = slice(0, 4)
+    assert bool((at["uv"][inside].abs() <= 0.5).all())
+    centres = torch.stack([col, row], dim=-1).float() + 0.5
+    torch.testing.assert_close((centres + at["uv"]) / g, uv)  # the offset is exact, even outside
+    torch.testing.assert_close(at["size"], head["size"])  # other keys pass through
+
+
+def test_dense_readout_under_one_hot_attention_returns_the_targets_it_was_trained_on() -> None:
+    """If the dense maps hold `dense_targets` at a cell and the attention picks that cell, the
+    read-out is the object's head space again, (u, v) included."""
+    g, n = 8, 3
+    uv = torch.tensor([[0.1, 0.9], [0.55, 0.5], [0.73, 0.2]])
+    head = {"uv": uv, "depth": torch.tensor([[0.2], [-1.0], [0.7]])}
+    cell, at = dense_targets(head, g)
+    maps = {k: torch.randn(n, v.shape[1], g, g) for k, v in at.items()}
+    for b in range(n):
+        for k in maps:
+            maps[k][b, :, cell[b] // g, cell[b] % g] = at[k][b]
+    attn = torch.nn.functional.one_hot(cell, g * g).float()
+    grid = QueryReadout(4, 4, 4).grid(g, g, attn)
+    out = dense_readout(maps, attn, grid)
+    torch.testing.assert_close(out["uv"], uv)
+    torch.testing.assert_close(out["depth"], head["depth"])
+
+
+def test_dense_box_heads_add_a_residual_that_starts_near_zero() -> None:
+    config = LLMI3DConfig.from_name("tiny", dense_heads=True)
+    heads = BoxHeads(config, map_dim=config.convnext_dims[-1])
+    for mlp in heads.heads.values():
+        assert bool((mlp[2].bias == 0).all())
+        torch.nn.init.zeros_(mlp[2].weight)  # the residual exactly zero: output = read-out
+    g, c = config.hr_grid, config.convnext_dims[-1]
+    torch.manual_seed(0)
+    f_3d, spatial = torch.randn(2, config.n_embd), torch.randn(2, c, g, g)
+    depth_map = torch.randn(2, 1, g, g)
+    out, logits = heads.predict(f_3d, spatial, depth_map)
+    assert logits is not None and logits.shape == (2, g * g)
+    maps = heads.dense_maps(spatial, depth_map)
+    attn = torch.softmax(logits, dim=-1)
+    want = dense_readout(maps, attn, heads.readout.grid(g, g, attn))
+    for key in out:
+        torch.testing.assert_close(out[key], want[key])
+    # M_depth enters the dense depth map: a farther map reads out a farther depth.
+    far, _ = heads.predict(f_3d, spatial, depth_map + math.log(3.0))
+    torch.testing.assert_close(far["depth"] - out["depth"], torch.full((2, 1), math.log(3.0)))
+    with pytest.raises(ValueError, match="dense_heads is off"):
+        BoxHeads(LLMI3DConfig.from_name("tiny"), c).dense_maps(spatial, depth_map)

@@ -57,7 +57,15 @@ def as_array(p: Box3DPrediction) -> np.ndarray:
     return np.array([*p.center_2d, p.depth, *p.center, *p.size, *np.ravel(p.rotation)])
 
 
-def test_ground_batch_equals_single_calls(grounder: Grounder) -> None:
+@pytest.fixture(scope="module")
+def dense_grounder() -> Grounder:
+    torch.manual_seed(0)
+    return Grounder(LLMI3D(LLMI3DConfig.from_name("tiny", dense_heads=True)))
+
+
+@pytest.mark.parametrize("which", ["grounder", "dense_grounder"])
+def test_ground_batch_equals_single_calls(which: str, request: pytest.FixtureRequest) -> None:
+    grounder: Grounder = request.getfixturevalue(which)
     prepared = [grounder.prepare(x) for x in mixed_inputs()]
     assert len({len(p.token_ids) for p in prepared}) == len(prepared)  # really different lengths
     batched = grounder.ground(prepared)

@@ -184,6 +184,7 @@ ABLATIONS = [
     {"rotation": "6d_egocentric"},
     {"box_decoding": "text"},
     {"mlp": "gelu", "lora_rank": 0, "trainable": ("llm", "heads", "query", "projector")},
+    {"dense_heads": True},
 ]
 
 
@@ -204,6 +205,8 @@ def test_ablation_builds_trains_and_its_loss_decreases(changes: dict) -> None:
     )
     if config.box_decoding == "query":
         expected |= set(head_keys(config))
+    if config.dense_heads:
+        expected |= {"dense", "select"}
     assert set(losses) == expected
     losses["total"].backward()
     grads = [p.grad for p in model.parameters() if p.requires_grad]
@@ -276,3 +279,46 @@ def test_lora_only_trainable_where_config_says() -> None:
     assert 0 < model.num_parameters(trainable_only=True) < model.num_parameters()
     full = LLMI3D(LLMI3DConfig())
     assert full.num_parameters(trainable_only=True) == full.num_parameters()
+
+
+def test_dense_targets_cover_every_object_and_the_nearest_wins_a_shared_cell() -> None:
+    """Two objects on one ray share a centre cell: the dense target there is the nearer one's,
+    and a third object elsewhere gets its own cell; `target_cell` is the prompted object's."""
+    config = LLMI3DConfig(dense_heads=True)
+    sample = make_sample()
+    near = sample.scene.objects[0]  # centre (0.5, 0.3, 6.0)
+    far = ObjectAnnotation(
+        "car",
+        near.center * 2.0,
+        np.array([4.0, 1.5, 1.8]),
+        near.rotation,
+        near.bbox_2d,
+        near.center_2d,
+        colour="blue",
+    )
+    aside = ObjectAnnotation(
+        "lamp",
+        np.array([-2.0, 0.0, 8.0]),
+        np.array([0.3, 1.6, 0.3]),
+        np.eye(3),
+        near.bbox_2d,
+        near.center_2d,
+        colour="white",
+    )
+    scene = Scene(image=sample.scene.image, K=sample.scene.K, objects=[far, near, aside])
+    item = prepare_training_input(
+        GroundingSample(scene, 0, "caption", "the blue car"), config, LLMI3D(config).tokenizer
+    )
+    t = item.targets
+    assert t is not None and t.dense_cells is not None and t.dense_head is not None
+    assert len(t.dense_cells) == 2 and len(set(t.dense_cells.tolist())) == 2
+    shared = int(np.flatnonzero(t.dense_cells == t.target_cell)[0])
+    want = {"size": np.log(near.size / np.array(config.size_prior))}
+    np.testing.assert_allclose(t.dense_head["size"][shared], want["size"], rtol=1e-5)
+    # the prompted (far) object's own head target is still its own box
+    np.testing.assert_allclose(
+        t.head["size"], np.log(far.size / np.array(config.size_prior)), rtol=1e-5
+    )
+    g = config.hr_grid
+    uv_cell = (t.head["uv"] * g).astype(int)
+    assert t.target_cell == uv_cell[1] * g + uv_cell[0]

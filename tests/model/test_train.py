@@ -210,3 +210,26 @@ def test_fine_tuning_starts_from_the_checkpoint(tmp_path):
     assert tuned.grounder.config.lora_rank == 2
     with pytest.raises(FileNotFoundError):
         Trainer(_settings(tmp_path / "bad", init_from=str(tmp_path / "missing.safetensors")))
+
+
+def test_turning_the_dense_heads_on_keeps_the_trained_network_and_restarts_the_heads(tmp_path):
+    """`--from CKPT --set dense_heads=true`: encoder, LLM and the MLPs' hidden layers come from
+    the checkpoint; the dense maps are new and the MLPs' output layers restart at a zero bias
+    (they now predict a residual on the dense read-out). Then it trains."""
+    Trainer(_settings(tmp_path / "base", steps=2)).train()
+    ckpt = str(tmp_path / "base" / "run" / "checkpoint.safetensors")
+    base = Grounder.from_pretrained(ckpt).model.state_dict()
+    tuned = Trainer(
+        _settings(tmp_path / "dense", init_from=ckpt, overrides={"dense_heads": True}, steps=3)
+    )
+    state = tuned.model.state_dict()
+    assert tuned.grounder.config.dense_heads
+    assert any(k.startswith("heads.dense.") for k in state)
+    for key in ("encoder.convnext.stem.0.weight", "heads.heads.depth.0.weight", "projector.0.bias"):
+        torch.testing.assert_close(state[key], base[key])
+    for name in ("uv", "depth", "size", "rotation"):
+        assert bool((state[f"heads.heads.{name}.2.bias"] == 0).all())
+    result = tuned.train()
+    assert math.isfinite(result.final_loss)
+    card = json.loads((tmp_path / "dense" / "run" / "checkpoint.json").read_text())
+    assert card["config"]["dense_heads"] is True
