@@ -17,8 +17,10 @@ Groups:
   on scenes with horizontal FOV 28-100 degrees;
 - focal: the same depth modes trained on FOV 50-60 degrees, tested on 50-60 and on 80-100;
 - decoding: Text3D (box as digits) vs 3D Query, accuracy and latency per box; and the 3D Query
-  with the paper's plain MLP heads on F_3D (`query_readout=False`) vs with our spatial readout;
-- rotation: Euler vs 6D allocentric vs 6D egocentric;
+  with the paper's plain MLP heads on F_3D (`query_readout=False`) vs with our spatial readout,
+  and the readout over our dense heads (`dense_heads=True`);
+- rotation: Euler vs 6D allocentric vs 6D egocentric, and the 6D allocentric loss that treats a
+  box and its 180° turn as the same (`rotation_flip_symmetric`);
 - encoder: without the HR branch / the depth branch / SECBA vs the full encoder.
 """
 
@@ -45,7 +47,9 @@ DATASETS: dict[str, tuple[int, int, dict[str, Any]]] = {
     "eval_narrow": (1_200_000, 150, {**SMALL_SCENES, "hfov_deg_range": [50.0, 60.0]}),
     "eval_wide": (1_100_000, 150, {**SMALL_SCENES, "hfov_deg_range": [80.0, 100.0]}),
 }
-BASE_OVERRIDES: dict[str, Any] = {"hr_size": 96}
+# The ablations were run before the flip-symmetric rotation loss existed: they keep the plain L1
+# (the "flip_symmetric" run measures the change).
+BASE_OVERRIDES: dict[str, Any] = {"hr_size": 96, "rotation_flip_symmetric": False}
 
 
 @dataclass(frozen=True)
@@ -65,8 +69,10 @@ RUNS: tuple[Run, ...] = (
     Run("virtual", ("geometry",), {"depth_mode": "virtual"}),
     Run("text3d", ("decoding",), {"box_decoding": "text"}),
     Run("plain_heads", ("decoding",), {"query_readout": False}),
+    Run("dense_heads", ("decoding",), {"dense_heads": True}),
     Run("euler", ("rotation",), {"rotation": "euler"}),
     Run("6d_egocentric", ("rotation",), {"rotation": "6d_egocentric"}),
+    Run("flip_symmetric", ("rotation",), {"rotation_flip_symmetric": True}),
     Run("no_hr_branch", ("encoder",), {"use_hr_branch": False}),
     Run("no_depth_branch", ("encoder",), {"use_depth_branch": False}),
     Run("no_secba", ("encoder",), {"use_secba": False}),

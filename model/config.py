@@ -112,6 +112,10 @@ class LLMI3DConfig:
     # towards the prompted object's cell) reads those predictions out, and the MLPs on F_3D add a
     # residual. Language picks the object, the dense map measures it (docs/RESULTS.md).
     dense_heads: bool = False
+    # A cuboid turned 180° about its own vertical axis is the same box and renders the same, so
+    # the rotation L1 takes the smaller of the target and its flip (6D rotations only; Euler
+    # angles keep the plain L1). Without it the regression averages the two and yaw stalls.
+    rotation_flip_symmetric: bool = True
 
     # --- loss weights (section 2.5: L1 on heads and the depth map, CE on text) ---
     loss_weights: dict[str, float] = field(
@@ -228,7 +232,14 @@ class LLMI3DConfig:
             raise ValueError(
                 f"box_decoding must be one of {BOX_DECODINGS}, got {self.box_decoding!r}"
             )
-        flags = ("use_hr_branch", "use_depth_branch", "use_secba", "query_readout", "dense_heads")
+        flags = (
+            "use_hr_branch",
+            "use_depth_branch",
+            "use_secba",
+            "query_readout",
+            "dense_heads",
+            "rotation_flip_symmetric",
+        )
         for flag in flags:
             if not isinstance(getattr(self, flag), bool):
                 raise ValueError(f"{flag} must be a bool, got {getattr(self, flag)!r}")

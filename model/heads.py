@@ -33,6 +33,7 @@ import math
 from collections.abc import Mapping
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model import geometry
@@ -264,6 +265,23 @@ class BoxHeads(nn.Module):
             # head space is log(d_v / depth_prior); M_depth is log d_v
             out["depth"] = out["depth"] + log_dv - math.log(self.config.depth_prior)
         return out, None
+
+
+# The 6D rotation (first two rows of R) of R · diag(-1, 1, -1): the box turned 180° about its
+# own y axis, which maps the cuboid onto itself.
+_FLIP_6D = (-1.0, 1.0, -1.0, -1.0, 1.0, -1.0)
+
+
+def head_l1(key: str, pred: Tensor, target: Tensor, config: LLMI3DConfig) -> Tensor:
+    """The L1 loss of one head-space quantity, pred and target (N, dim) → scalar.
+
+    For "rotation" with a 6D parameterisation and `config.rotation_flip_symmetric`, each row
+    takes the smaller of its L1 to the target and to the target's 180° flip."""
+    if key != "rotation" or config.rotation_dim != 6 or not config.rotation_flip_symmetric:
+        return F.l1_loss(pred, target)
+    flip = target * torch.tensor(_FLIP_6D, dtype=target.dtype, device=target.device)
+    per_row = torch.minimum((pred - target).abs().mean(-1), (pred - flip).abs().mean(-1))
+    return per_row.mean()
 
 
 def _image_wh(image_size: tuple[float, float] | Tensor, like: Tensor) -> tuple[Tensor, Tensor]:

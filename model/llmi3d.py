@@ -35,7 +35,7 @@ from torch import Tensor, nn
 from model.config import LLMI3DConfig
 from model.decoder import Decoder
 from model.encoder import SpatialEnhancedEncoder
-from model.heads import BoxHeads, head_dims, head_keys
+from model.heads import BoxHeads, head_dims, head_keys, head_l1
 from model.tokenizer import ByteTokenizer, Tokenizer
 
 if TYPE_CHECKING:
@@ -284,7 +284,7 @@ class LLMI3D(nn.Module):
                 None if dense is None else {k: v[rows] for k, v in dense.items()},
             )
             for key in head_keys(self.config):
-                losses[key] = F.l1_loss(pred[key], batch.head_targets[key][rows])
+                losses[key] = head_l1(key, pred[key], batch.head_targets[key][rows], self.config)
             if logits is not None and batch.target_cell is not None:
                 cell = batch.target_cell[rows]
                 if bool((cell >= 0).any()):
@@ -317,5 +317,6 @@ class LLMI3D(nn.Module):
             flat = m.flatten(2)  # (B, dim, hw)
             idx = batch.dense_cells[:, None, :].expand(-1, flat.shape[1], -1)  # (B, dim, M)
             at = flat.gather(2, idx).transpose(1, 2)  # (B, M, dim)
-            total = total + F.l1_loss(at[mask], batch.dense_head[key][mask].to(at.dtype))
+            target = batch.dense_head[key][mask].to(at.dtype)
+            total = total + head_l1(key, at[mask], target, self.config)
         return total

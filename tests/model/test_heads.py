@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from model.config import LLMI3DConfig
-from model.heads import BoxHeads, QueryReadout, dense_readout, dense_targets
+from model.heads import BoxHeads, QueryReadout, dense_readout, dense_targets, head_l1
 
 
 def _peaked_readout(dim: int) -> QueryReadout:
@@ -132,3 +132,27 @@ def test_dense_box_heads_add_a_residual_that_starts_near_zero() -> None:
     torch.testing.assert_close(far["depth"] - out["depth"], torch.full((2, 1), math.log(3.0)))
     with pytest.raises(ValueError, match="dense_heads is off"):
         BoxHeads(LLMI3DConfig.from_name("tiny"), c).dense_maps(spatial, depth_map)
+
+
+def test_rotation_loss_treats_a_box_and_its_half_turn_as_the_same() -> None:
+    from model import geometry
+
+    yaw = torch.tensor([0.3, -2.0, 1.2], dtype=torch.float64)
+    R = geometry.euler_to_matrix(
+        yaw, torch.zeros(3, dtype=torch.float64), torch.zeros(3, dtype=torch.float64)
+    )
+    turned = R @ torch.diag(torch.tensor([-1.0, 1.0, -1.0], dtype=torch.float64))
+    # the same cuboid: every corner of one is a corner of the other
+    size = torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
+    a = geometry.box_corners(torch.zeros(3, 3, dtype=torch.float64), size.expand(3, 3), R)
+    b = geometry.box_corners(torch.zeros(3, 3, dtype=torch.float64), size.expand(3, 3), turned)
+    assert float(torch.cdist(a, b).min(-1).values.max()) < 1e-9
+    target, pred = geometry.matrix_to_rotation_6d(R), geometry.matrix_to_rotation_6d(turned)
+    config = LLMI3DConfig.from_name("tiny")
+    assert float(head_l1("rotation", pred, target, config)) < 1e-12
+    plain = config.replace(rotation_flip_symmetric=False)
+    assert float(head_l1("rotation", pred, target, plain)) > 0.1
+    # a wrong rotation still costs, and other keys are a plain L1
+    off = geometry.matrix_to_rotation_6d(geometry.euler_to_matrix(yaw + 0.5, yaw * 0, yaw * 0))
+    assert float(head_l1("rotation", off, target, config)) > 0.05
+    torch.testing.assert_close(head_l1("size", pred, target, config), (pred - target).abs().mean())
