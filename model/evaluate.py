@@ -7,6 +7,9 @@
 - `DepthError`: mean |Z_pred − Z_gt| of the box centre, metres.
 - `LengthError`, `WidthError`, `HeightError`: mean absolute size errors, metres (sizes are
   ordered (length, height, width) as everywhere in the project, DESIGN section 3).
+- Extra keys: `DepthRelError` (mean |Z_pred − Z_gt| / Z_gt), `RotationError` (mean angle of
+  R_gtᵀ R_pred in degrees, where a box turned 180° about its own vertical axis is the same box),
+  `mean_iou`, per-category accuracies, latency and, for VQA, the answer accuracy.
 
 A prompt the model answered without a box (a VQA answer with no `<pos>`) counts as IoU 0 for
 the accuracies; the error means are over the prompts that produced a box (`n_boxes`).
@@ -94,6 +97,17 @@ def box_ious(pred: BoxArrays, gt: BoxArrays, iou: IoUMode = "exact") -> np.ndarr
     return iou_fn(pred.corners(), gt.corners()).numpy()  # (N,)
 
 
+def rotation_error_deg(pred: BoxArrays, gt: BoxArrays) -> np.ndarray:
+    """Angle of R_gt^T R_pred in degrees, (N,), the smaller of it and the angle to the ground
+    truth turned 180° about the object's own y axis (the same cuboid)."""
+    out = []
+    for turn in (np.diag([1.0, 1.0, 1.0]), np.diag([-1.0, 1.0, -1.0])):
+        relative = np.swapaxes(gt.rotation @ turn, -1, -2) @ pred.rotation  # (N, 3, 3)
+        cos = (np.trace(relative, axis1=-2, axis2=-1) - 1.0) / 2.0
+        out.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    return np.minimum(*out)
+
+
 def _accuracies(ious: np.ndarray) -> dict[str, float]:
     n = max(len(ious), 1)
     return {f"Acc@{t}": float((ious > t).sum() / n) for t in THRESHOLDS}
@@ -107,7 +121,9 @@ def compute_metrics(
     """The paper's metrics for predictions paired with their targets (None = no box).
 
     Returns `Acc@0.25`, `Acc@0.5` (fractions 0–1), `DepthError`, `LengthError`, `WidthError`,
-    `HeightError` (metres; NaN when no prompt produced a box), `n`, `n_boxes`, `mean_iou`,
+    `HeightError` (metres; NaN when no prompt produced a box), `DepthRelError` (fraction of
+    the true depth), `RotationError` (degrees, a box's 180° turn about its vertical axis counts
+    as the same box), `n`, `n_boxes`, `mean_iou`,
     the binomial standard error of each accuracy (`Acc@t_se`) and `per_category`.
     """
     if len(predictions) != len(targets):
@@ -118,14 +134,16 @@ def compute_metrics(
     boxed = [p for p in predictions if p is not None]
     boxed_targets = [t for t, ok in zip(targets, has_box, strict=True) if ok]
     ious = np.zeros(len(targets))
-    errors = np.full((0, 4), np.nan)
+    errors = np.full((0, 6), np.nan)
     if boxed:
         pred, gt = BoxArrays.from_predictions(boxed), BoxArrays.from_annotations(boxed_targets)
         ious[has_box] = box_ious(pred, gt, iou)
         depth_err = np.abs(pred.center[:, 2] - gt.center[:, 2])  # (M,)
         size_err = np.abs(pred.size - gt.size)  # (M, 3) = (L, H, W)
-        errors = np.column_stack([depth_err, size_err])  # (M, 4)
-    mean_err = errors.mean(axis=0) if len(errors) else np.full(4, np.nan)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth_rel = depth_err / gt.center[:, 2]  # (M,)
+        errors = np.column_stack([depth_err, size_err, depth_rel, rotation_error_deg(pred, gt)])
+    mean_err = errors.mean(axis=0) if len(errors) else np.full(6, np.nan)
     metrics: dict[str, Any] = {**_accuracies(ious)}
     metrics.update(
         {
@@ -133,6 +151,8 @@ def compute_metrics(
             "LengthError": float(mean_err[1]),
             "WidthError": float(mean_err[3]),
             "HeightError": float(mean_err[2]),
+            "DepthRelError": float(mean_err[4]),  # mean |Z - Z_gt| / Z_gt
+            "RotationError": float(mean_err[5]),  # mean angle in degrees, 180° turn allowed
             "n": len(targets),
             "n_boxes": int(has_box.sum()),
             "mean_iou": float(ious.mean()),
@@ -243,10 +263,11 @@ def format_table(metrics: dict[str, Any]) -> str:
         f"prompt={metrics.get('prompt', '?')}  iou={metrics['iou']}  n={metrics['n']}  "
         f"boxes={metrics['n_boxes']}",
         f"{'Acc@0.25':>10} {'Acc@0.5':>10} {'mIoU':>7} {'Depth':>7} {'Length':>7} "
-        f"{'Width':>7} {'Height':>7} {'ms/box':>8}",
+        f"{'Width':>7} {'Height':>7} {'Rot°':>6} {'ms/box':>8}",
         f"{metrics['Acc@0.25']:>10.3f} {metrics['Acc@0.5']:>10.3f} {metrics['mean_iou']:>7.3f} "
         f"{metrics['DepthError']:>7.2f} {metrics['LengthError']:>7.2f} "
         f"{metrics['WidthError']:>7.2f} {metrics['HeightError']:>7.2f} "
+        f"{metrics['RotationError']:>6.1f} "
         f"{metrics.get('latency_ms_per_box', float('nan')):>8.1f}",
     ]
     if "answer_accuracy" in metrics:

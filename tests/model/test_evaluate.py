@@ -47,7 +47,7 @@ def test_perfect_predictor_scores_one_and_zero_errors():
     m = compute_metrics([_pred(t) for t in targets], targets)
     assert m["Acc@0.25"] == 1.0 and m["Acc@0.5"] == 1.0
     assert m["mean_iou"] == pytest.approx(1.0, abs=1e-6)
-    for key in ("DepthError", "LengthError", "WidthError", "HeightError"):
+    for key in ("DepthError", "LengthError", "WidthError", "HeightError", "RotationError"):
         assert m[key] == pytest.approx(0.0, abs=1e-9)
     assert m["n"] == 3 and m["n_boxes"] == 3
     assert set(m["per_category"]) == {"car", "chair", "table"}
@@ -93,6 +93,20 @@ def test_depth_and_size_errors_are_mean_absolute():
     assert m["LengthError"] == pytest.approx(0.3)
     assert m["HeightError"] == pytest.approx(0.4)
     assert m["WidthError"] == pytest.approx(0.2)
+    assert m["DepthRelError"] == pytest.approx((2.0 / 10.0 + 1.0 / 20.0) / 2)
+
+
+def test_rotation_error_is_the_yaw_difference_and_a_half_turn_is_no_error():
+    targets = [_target((0.0, 1.0, 10.0), (4.0, 1.5, 2.0), yaw=0.2) for _ in range(3)]
+    preds = [
+        _pred(targets[0], yaw=0.2 + math.radians(30.0)),
+        _pred(targets[1], yaw=0.2 + math.pi),  # the same cuboid turned around
+        _pred(targets[2], yaw=0.2 + math.pi - math.radians(10.0)),
+    ]
+    m = compute_metrics(preds, targets)
+    assert m["RotationError"] == pytest.approx((30.0 + 0.0 + 10.0) / 3, abs=1e-6)
+    half_turn = compute_metrics(preds[1:2], targets[1:2])
+    assert half_turn["mean_iou"] == pytest.approx(1.0, abs=1e-6)  # IoU agrees: the same box
 
 
 def test_threshold_is_strict():
