@@ -70,6 +70,7 @@ RUNS: tuple[Run, ...] = (
     Run("text3d", ("decoding",), {"box_decoding": "text"}),
     Run("plain_heads", ("decoding",), {"query_readout": False}),
     Run("dense_heads", ("decoding",), {"dense_heads": True}),
+    Run("dense_heads_box", ("decoding",), {"dense_heads": True, "dense_assign": "box"}),
     Run("euler", ("rotation",), {"rotation": "euler"}),
     Run("6d_egocentric", ("rotation",), {"rotation": "6d_egocentric"}),
     Run("flip_symmetric", ("rotation",), {"rotation_flip_symmetric": True}),

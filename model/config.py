@@ -112,6 +112,9 @@ class LLMI3DConfig:
     # towards the prompted object's cell) reads those predictions out, and the MLPs on F_3D add a
     # residual. Language picks the object, the dense map measures it (docs/RESULTS.md).
     dense_heads: bool = False
+    # Which cells an object supervises: "center" (its projected centre's cell) or "box" (the
+    # cells in the inner part of its 2D box, as FCOS; far more supervision per object).
+    dense_assign: str = "center"
     # A cuboid turned 180° about its own vertical axis is the same box and renders the same, so
     # the rotation L1 takes the smaller of the target and its flip (6D rotations only; Euler
     # angles keep the plain L1). Without it the regression averages the two and yaw stalls.
@@ -228,6 +231,8 @@ class LLMI3DConfig:
             raise ValueError(f"depth_mode must be one of {DEPTH_MODES}, got {self.depth_mode!r}")
         if self.rotation not in ROTATION_MODES:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {self.rotation!r}")
+        if self.dense_assign not in ("center", "box"):
+            raise ValueError(f"dense_assign must be 'center' or 'box', got {self.dense_assign!r}")
         if self.box_decoding not in BOX_DECODINGS:
             raise ValueError(
                 f"box_decoding must be one of {BOX_DECODINGS}, got {self.box_decoding!r}"

@@ -77,11 +77,11 @@ class TrainingTargets:
     head: dict[str, np.ndarray]  # {key: (dim,)} head space (model/heads.py)
     depth_map: np.ndarray | None  # (h, w) float32 log virtual depth, NaN where no object
     text_labels: np.ndarray  # (T,) int64: next-token target per position, IGNORE_INDEX elsewhere
-    # config.dense_heads: the centre cell (h·w index) of every object in the scene, the nearest
-    # object where two share a cell, its head-space targets there, and the prompted object's cell.
+    # config.dense_heads: the cells (h·w indices) that objects own (`config.dense_assign`), the
+    # owners' head-space targets there, and which of those cells the prompted object owns.
     dense_cells: np.ndarray | None = None  # (M,) int64
     dense_head: dict[str, np.ndarray] | None = None  # {key: (M, dim)}
-    target_cell: int = -1
+    dense_target: np.ndarray | None = None  # (M,) bool
 
 
 @dataclass(frozen=True, eq=False)
@@ -377,7 +377,9 @@ def prepare_training_input(
 
     dense: dict[str, object] = {}
     if config.dense_heads:
-        dense = _dense_training_targets(scene.objects, sample.target, K_canvas, canvas_size, config)
+        dense = _dense_training_targets(
+            scene.objects, sample.target, K_canvas, canvas.letterbox, config
+        )
     height, width = scene.image.shape[:2]
     return PreparedInput(
         hr_image=canvas.hr,
@@ -398,32 +400,59 @@ def prepare_training_input(
     )
 
 
+# With dense_assign="box", the cells inside this central fraction of an object's 2D box (per
+# side) are its cells, as FCOS's centre sampling: border cells see mostly background.
+_INNER_BOX = 0.7
+
+
 def _dense_training_targets(
     objects: Sequence[ObjectAnnotation],
     target: int,
     K_canvas: Tensor,
-    canvas_size: tuple[float, float],
+    letterbox_params: tuple[float, float, float, float],
     config: LLMI3DConfig,
 ) -> dict[str, object]:
-    """`TrainingTargets` fields for the dense heads: every object in front of the camera at
-    its centre cell (model/heads.py `dense_targets`), the nearest where two share a cell."""
+    """`TrainingTargets` fields for the dense heads.
+
+    Every object in front of the camera owns its centre cell (`dense_assign="center"`) or the
+    cells whose centres lie in the inner part of its 2D box (`"box"`; the centre cell when
+    none does); objects are painted far to near, so the nearest wins a shared cell. At each
+    owned cell the target is the owner's head space, (u, v) as the offset from that cell."""
+    g = config.hr_grid
     keep = [i for i, o in enumerate(objects) if float(o.center[2]) > 0 and np.all(o.size > 0)]
     kept = [objects[i] for i in keep]
     boxes = {
         name: torch.from_numpy(np.stack([getattr(o, name) for o in kept]).astype(np.float64))
         for name in ("center", "size", "rotation")
     }
+    canvas_size = (float(config.hr_size), float(config.hr_size))
     head = encode_targets(boxes, K_canvas.expand(len(keep), 3, 3), canvas_size, config)
-    cells, at_cell = dense_targets(head, config.hr_grid)
-    nearest: dict[int, int] = {}  # cell → row in `keep`
+    centre_cells, _ = dense_targets(head, g)  # (N,)
+    sx, sy, pad_x, pad_y = letterbox_params
+    centres = (np.arange(g) + 0.5) * (config.hr_size / g)  # cell centres, canvas px
+    owner = np.full((g, g), -1, dtype=np.int64)  # row in `keep` per cell
     for row in sorted(range(len(keep)), key=lambda r: -float(boxes["center"][r, 2])):
-        nearest[int(cells[row])] = row  # far to near: the nearest object wins its cell
-    rows = sorted(nearest.values())
-    target_cell = int(cells[keep.index(target)]) if target in keep else -1
+        inside = np.zeros((g, g), dtype=bool)
+        if config.dense_assign == "box":
+            x1, y1, x2, y2 = (float(v) for v in kept[row].bbox_2d)
+            mx, my = (x1 + x2) / 2, (y1 + y2) / 2
+            hw, hh = (x2 - x1) * _INNER_BOX / 2, (y2 - y1) * _INNER_BOX / 2
+            cols = np.abs(centres - ((mx * sx) + pad_x)) <= hw * sx
+            rows_in = np.abs(centres - ((my * sy) + pad_y)) <= hh * sy
+            inside = rows_in[:, None] & cols[None, :]
+        if not inside.any():
+            inside.flat[int(centre_cells[row])] = True
+        owner[inside] = row
+    cells = np.flatnonzero(owner >= 0)  # (M,) h·w indices
+    rows = owner.flat[cells]
+    at_cell = {k: v[rows].float().numpy() for k, v in head.items()}
+    cell_xy = np.stack([cells % g, cells // g], axis=-1) + 0.5  # (M, 2) in cell units
+    at_cell["uv"] = (head["uv"][rows].numpy() * g - cell_xy).astype(np.float32)
+    owned_by_target = rows == keep.index(target) if target in keep else np.zeros(len(cells), bool)
     return {
-        "dense_cells": cells[rows].numpy().astype(np.int64),
-        "dense_head": {k: v[rows].float().numpy() for k, v in at_cell.items()},
-        "target_cell": target_cell,
+        "dense_cells": cells.astype(np.int64),
+        "dense_head": at_cell,
+        "dense_target": owned_by_target,
     }
 
 

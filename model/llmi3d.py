@@ -64,10 +64,10 @@ class Batch:
     depth_target: Tensor | None = None  # (B, 1, h, w) log virtual depth
     depth_mask: Tensor | None = None  # (B, 1, h, w) bool, pixels inside an object box
     text_labels: Tensor | None = None  # (B, T) long, next-token targets, IGNORE_INDEX elsewhere
-    dense_cells: Tensor | None = None  # (B, M) long, objects' centre cells (dense heads)
+    dense_cells: Tensor | None = None  # (B, M) long, cells that objects own (dense heads)
     dense_mask: Tensor | None = None  # (B, M) bool, real entries of dense_cells
     dense_head: dict[str, Tensor] | None = None  # {key: (B, M, dim)} head space at those cells
-    target_cell: Tensor | None = None  # (B,) long, the prompted object's cell, -1: none
+    dense_target: Tensor | None = None  # (B, M) bool, cells the prompted object owns
 
     @property
     def batch_size(self) -> int:
@@ -219,16 +219,18 @@ class LLMI3D(nn.Module):
         M = max(1, max(len(t.dense_cells) for t in targets))
         cells = torch.zeros((len(targets), M), dtype=torch.long)
         mask = torch.zeros((len(targets), M), dtype=torch.bool)
+        owned = torch.zeros((len(targets), M), dtype=torch.bool)
         head = {k: torch.zeros((len(targets), M, d)) for k, d in head_dims(self.config).items()}
         for b, t in enumerate(targets):
             m = len(t.dense_cells)
             cells[b, :m] = torch.from_numpy(t.dense_cells)
             mask[b, :m] = True
+            owned[b, :m] = torch.from_numpy(t.dense_target)
             for k in head:
                 head[k][b, :m] = torch.from_numpy(t.dense_head[k])
         batch.dense_cells, batch.dense_mask = cells.to(device), mask.to(device)
         batch.dense_head = {k: v.to(device) for k, v in head.items()}
-        batch.target_cell = torch.tensor([t.target_cell for t in targets]).to(device)
+        batch.dense_target = owned.to(device)
 
     # ----------------------------------------------------------------------------- forward
 
@@ -285,10 +287,10 @@ class LLMI3D(nn.Module):
             )
             for key in head_keys(self.config):
                 losses[key] = head_l1(key, pred[key], batch.head_targets[key][rows], self.config)
-            if logits is not None and batch.target_cell is not None:
-                cell = batch.target_cell[rows]
-                if bool((cell >= 0).any()):
-                    losses["select"] = F.cross_entropy(logits[cell >= 0], cell[cell >= 0])
+            if logits is not None and batch.dense_target is not None:
+                select = self._select_loss(logits, batch, rows)
+                if select is not None:
+                    losses["select"] = select
 
         if m_depth is not None and batch.depth_target is not None and batch.depth_mask is not None:
             mask = batch.depth_mask
@@ -320,3 +322,16 @@ class LLMI3D(nn.Module):
             target = batch.dense_head[key][mask].to(at.dtype)
             total = total + head_l1(key, at[mask], target, self.config)
         return total
+
+    def _select_loss(self, logits: Tensor, batch: Batch, rows: Tensor) -> Tensor | None:
+        """-log of the attention mass on the prompted object's cells, (b, h·w) logits of the
+        rows `rows`; None when no row's object owns a cell (e.g. wholly hidden)."""
+        assert batch.dense_cells is not None and batch.dense_target is not None
+        owned = batch.dense_target[rows]  # (b, M)
+        counts = torch.zeros(logits.shape, dtype=torch.long, device=logits.device)  # (b, hw)
+        on_target = counts.scatter_add_(1, batch.dense_cells[rows], owned.long()) > 0
+        has = on_target.any(-1)
+        if not bool(has.any()):
+            return None
+        masked = logits.masked_fill(~on_target, float("-inf"))
+        return (logits.logsumexp(-1) - masked.logsumexp(-1))[has].mean()

@@ -281,44 +281,81 @@ def test_lora_only_trainable_where_config_says() -> None:
     assert full.num_parameters(trainable_only=True) == full.num_parameters()
 
 
-def test_dense_targets_cover_every_object_and_the_nearest_wins_a_shared_cell() -> None:
-    """Two objects on one ray share a centre cell: the dense target there is the nearer one's,
-    and a third object elsewhere gets its own cell; `target_cell` is the prompted object's."""
-    config = LLMI3DConfig(dense_heads=True)
+def _three_object_scene() -> tuple[Scene, ObjectAnnotation, ObjectAnnotation, ObjectAnnotation]:
+    """A far car hidden right behind a near chair (one ray), and a lamp off to the side."""
     sample = make_sample()
-    near = sample.scene.objects[0]  # centre (0.5, 0.3, 6.0)
-    far = ObjectAnnotation(
-        "car",
-        near.center * 2.0,
-        np.array([4.0, 1.5, 1.8]),
-        near.rotation,
-        near.bbox_2d,
-        near.center_2d,
-        colour="blue",
+    K = torch.from_numpy(sample.scene.K)
+
+    def annotate(category, center, size, R):
+        corners = geometry.box_corners(*(torch.from_numpy(a) for a in (center, size, R)))
+        uv = geometry.project_points(corners, K).numpy()
+        box = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])
+        return ObjectAnnotation(category, center, size, R, box, uv.mean(0))
+
+    R = sample.scene.objects[0].rotation
+    near = annotate("chair", np.array([0.25, 0.15, 3.0]), np.array([0.9, 1.2, 0.9]), R)
+    far = annotate("car", near.center * 4.0, np.array([4.0, 1.5, 1.8]), R)
+    aside = annotate("lamp", np.array([-2.5, 0.0, 8.0]), np.array([0.3, 1.6, 0.3]), np.eye(3))
+    return (
+        Scene(image=sample.scene.image, K=sample.scene.K, objects=[far, near, aside]),
+        far,
+        near,
+        aside,
     )
-    aside = ObjectAnnotation(
-        "lamp",
-        np.array([-2.0, 0.0, 8.0]),
-        np.array([0.3, 1.6, 0.3]),
-        np.eye(3),
-        near.bbox_2d,
-        near.center_2d,
-        colour="white",
-    )
-    scene = Scene(image=sample.scene.image, K=sample.scene.K, objects=[far, near, aside])
-    item = prepare_training_input(
-        GroundingSample(scene, 0, "caption", "the blue car"), config, LLMI3D(config).tokenizer
-    )
-    t = item.targets
+
+
+@pytest.mark.parametrize("assign", ["center", "box"])
+def test_dense_targets_cover_every_object_and_the_nearest_wins_a_shared_cell(assign: str) -> None:
+    config = LLMI3DConfig(hr_size=128, dense_heads=True, dense_assign=assign)  # 16 × 16 cells
+    scene, far, near, aside = _three_object_scene()
+    tok = LLMI3D(config).tokenizer
+    by_target = {
+        target: prepare_training_input(GroundingSample(scene, target, "caption", "it"), config, tok)
+        for target in range(3)
+    }
+    t = by_target[1].targets  # the near chair
     assert t is not None and t.dense_cells is not None and t.dense_head is not None
-    assert len(t.dense_cells) == 2 and len(set(t.dense_cells.tolist())) == 2
-    shared = int(np.flatnonzero(t.dense_cells == t.target_cell)[0])
-    want = {"size": np.log(near.size / np.array(config.size_prior))}
-    np.testing.assert_allclose(t.dense_head["size"][shared], want["size"], rtol=1e-5)
-    # the prompted (far) object's own head target is still its own box
-    np.testing.assert_allclose(
-        t.head["size"], np.log(far.size / np.array(config.size_prior)), rtol=1e-5
-    )
+    assert t.dense_target is not None and len(set(t.dense_cells.tolist())) == len(t.dense_cells)
+    log_size = {
+        o.category: np.log(o.size / np.array(config.size_prior)) for o in (far, near, aside)
+    }
+    owners = [
+        min(log_size, key=lambda c: np.abs(log_size[c] - row).sum()) for row in t.dense_head["size"]
+    ]
+    # the chair's cells carry the chair's targets; the lamp owns its own cells
+    assert {o for o, mine in zip(owners, t.dense_target, strict=True) if mine} == {"chair"}
+    assert "lamp" in owners
+    # every owned cell's (u, v) offset points back to its owner's projected centre
     g = config.hr_grid
-    uv_cell = (t.head["uv"] * g).astype(int)
-    assert t.target_cell == uv_cell[1] * g + uv_cell[0]
+    cell_xy = np.stack([t.dense_cells % g, t.dense_cells // g], -1) + 0.5
+    uv = (cell_xy + t.dense_head["uv"]) / g
+    np.testing.assert_allclose(
+        uv[t.dense_target], np.broadcast_to(t.head["uv"], uv[t.dense_target].shape), atol=1e-5
+    )
+    n_chair = int(t.dense_target.sum())
+    if assign == "center":
+        assert len(t.dense_cells) == 2 and n_chair == 1  # the car's centre cell went to the chair
+    else:
+        assert n_chair > 1 and len(t.dense_cells) > 2  # a whole patch of cells per object
+    far_item = by_target[0].targets
+    assert far_item is not None and far_item.dense_target is not None
+    if assign == "center":
+        assert not far_item.dense_target.any()  # hidden: the car owns no cell, no select loss
+    # the prompted (far) object's own head target is still its own box
+    np.testing.assert_allclose(far_item.head["size"], log_size["car"], rtol=1e-5)
+
+
+def test_select_loss_is_minus_log_attention_mass_on_the_prompted_objects_cells() -> None:
+    config = LLMI3DConfig(dense_heads=True, dense_assign="box")
+    model = LLMI3D(config)
+    scene, *_ = _three_object_scene()
+    item = prepare_training_input(
+        GroundingSample(scene, 1, "caption", "it"), config, model.tokenizer
+    )
+    batch = model.collate([item])
+    g2 = config.hr_grid**2
+    logits = torch.randn(1, g2)
+    owned = torch.from_numpy(item.targets.dense_cells[item.targets.dense_target])
+    want = -torch.log(torch.softmax(logits, -1)[0, owned].sum())
+    got = model._select_loss(logits, batch, torch.tensor([0]))
+    torch.testing.assert_close(got, want)
