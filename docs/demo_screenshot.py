@@ -3,8 +3,9 @@
 Serves the shipped `default` model on a loopback port, opens the demo page in headless Chromium
 (`make browser-deps`), uploads the first scene from INDEX on of the test split (dataset seed
 1 000 000, caption prompts: never trained on) that is at least --min-width px wide, types its
-camera intrinsics and caption, presses Ground and takes a full-page screenshot. Prints the prediction's exact 3D IoU with the ground truth, so the picture
-is never mistaken for a typical result.
+camera intrinsics and caption, presses Ground and takes a full-page screenshot. Prints the
+prediction's exact 3D IoU with the ground truth, so the picture is never mistaken for a typical
+result.
 
     .venv/bin/python docs/demo_screenshot.py [--index 3] [--out docs/images/demo.png]
 """
