@@ -22,9 +22,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import fcntl
 import json
 import logging
 import math
+import os
 import random
 import time
 from collections.abc import Iterator, Sequence
@@ -715,16 +717,31 @@ def eval_samples(
 
 
 def record_metrics(checkpoint: str | Path, key: str, metrics: dict[str, Any]) -> Path:
-    """Store `metrics` under `card["metrics"][key]` of checkpoint `X` (its weights unchanged)."""
+    """Store `metrics` under `card["metrics"][key]` of checkpoint `X` (its weights unchanged).
+
+    The read-modify-write holds an exclusive lock on `<card>.lock`, so evaluations recording
+    into one card at the same time (one per prompt kind, say) all keep their metrics."""
     from model.checkpoint import checkpoint_paths, read_model_card
 
-    card = read_model_card(checkpoint)
-    card["metrics"][key] = json_safe(metrics)
     _, card_path = checkpoint_paths(checkpoint)
-    tmp = card_path.with_name(card_path.name + ".tmp")
-    tmp.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
-    tmp.replace(card_path)
+    with _locked(card_path.with_name(card_path.name + ".lock")):
+        card = read_model_card(checkpoint)
+        card["metrics"][key] = json_safe(metrics)
+        tmp = card_path.with_name(f"{card_path.name}.{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(card, indent=2, sort_keys=True) + "\n")
+        tmp.replace(card_path)
     return card_path
+
+
+@contextlib.contextmanager
+def _locked(path: Path) -> Iterator[None]:
+    """An exclusive advisory lock on `path` (created if missing) for the `with` block."""
+    with open(path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def resolve_checkpoint(name_or_path: str) -> Path | None:

@@ -233,3 +233,26 @@ def test_turning_the_dense_heads_on_keeps_the_trained_network_and_restarts_the_h
     assert math.isfinite(result.final_loss)
     card = json.loads((tmp_path / "dense" / "run" / "checkpoint.json").read_text())
     assert card["config"]["dense_heads"] is True
+
+
+def _record_in_process(args) -> None:
+    from model.train import record_metrics
+
+    checkpoint, key = args
+    for i in range(5):
+        record_metrics(checkpoint, f"{key}-{i}", {"n": i})
+
+
+def test_concurrent_records_into_one_card_keep_every_metric(tmp_path):
+    """Four processes recording into one card at once (e.g. one `eval --record` per prompt
+    kind): the lock keeps every key; without it read-modify-write loses some."""
+    import multiprocessing
+
+    Trainer(_settings(tmp_path / "base", steps=1)).train()
+    ckpt = str(tmp_path / "base" / "run" / "checkpoint.safetensors")
+    keys = ["caption", "box", "point", "vqa"]
+    with multiprocessing.get_context("fork").Pool(4) as pool:
+        pool.map(_record_in_process, [(ckpt, k) for k in keys])
+    card = json.loads((tmp_path / "base" / "run" / "checkpoint.json").read_text())
+    assert {f"{k}-{i}" for k in keys for i in range(5)} <= set(card["metrics"])
+    Grounder.from_pretrained(ckpt)  # the card still matches its weights
