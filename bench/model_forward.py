@@ -1,6 +1,7 @@
 """Benchmark: LLMI3D parameter counts, grounding forward latency and VQA decode throughput.
 
-For `tiny` and `small` (random init, the `default` model's size): parameters in total and
+For `tiny`, `default` and `small` (random init; `default` has the shipped model's numbers,
+dense heads included): parameters in total and
 trainable under the paper's LoRA recipe (LoRA + encoder fusion + projector + heads + 3D Query),
 median `Grounder.ground` time at batch 1 and 16, and greedy VQA decoding tokens/s at batch 1
 and 8 (`Grounder.step`, one batched step per token). Prints JSON and writes
@@ -88,7 +89,7 @@ def main() -> None:
         "cpu_count": os.cpu_count(),
         "models": {},
     }
-    for name in ("tiny", "small"):
+    for name in ("tiny", "default", "small"):
         # A long budget so that no random-weight generation stops early inside the timed steps.
         config = LLMI3DConfig.from_name(name, max_new_tokens=args.decode_steps + 8)
         torch.manual_seed(config.seed)

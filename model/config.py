@@ -395,7 +395,8 @@ def small() -> LLMI3DConfig:
 def default() -> LLMI3DConfig:
     # The shipped checkpoint's numbers (model/checkpoints/default.json records the same):
     # smaller than `small`, whose 6-12 s batch-16 training steps did not fit a CPU budget
-    # (docs/RESULTS.md). 16×16 F_spatial_local cells for the 3D Query readout at 128 px.
+    # (docs/RESULTS.md). 16×16 F_spatial_local cells for the 3D Query readout and the dense
+    # heads at 128 px.
     return LLMI3DConfig(
         name="default",
         hr_size=128,
@@ -412,6 +413,8 @@ def default() -> LLMI3DConfig:
         n_embd=128,
         lora_rank=8,
         lora_alpha=16.0,
+        dense_heads=True,
+        dense_assign="box",
     )
 
 
