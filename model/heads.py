@@ -135,7 +135,7 @@ class DenseHeads(nn.Module):
     A small conv net (3×3, dilated 3×3, 1×1) on F_spatial_local. At a cell, "uv" is the offset
     of the object's projected centre from the cell centre in cell units, "depth" is a residual on
     M_depth when the readout reads it, and the other keys are the head space of `encode_targets`.
-    Trained at the centre cell of every object (`dense_targets`), not only the prompted one.
+    Trained at the cells every object owns (`config.dense_assign`), not only the prompted one.
     """
 
     def __init__(self, config: LLMI3DConfig, map_dim: int) -> None:
@@ -178,16 +178,26 @@ def dense_readout(maps: Mapping[str, Tensor], attn: Tensor, grid: Tensor) -> dic
     return out
 
 
+def centre_cells(uv: Tensor, grid_side: int) -> Tensor:
+    """Normalised canvas (u, v) (N, 2) → the h·w index of the cell each falls in (N,); points
+    off the canvas are clamped to the border cell."""
+    col_row = (uv * grid_side).floor().clamp(0, grid_side - 1)  # (N, 2)
+    return (col_row[:, 1] * grid_side + col_row[:, 0]).long()
+
+
+def cell_offsets(uv: Tensor, cells: Tensor, grid_side: int) -> Tensor:
+    """Offset of normalised canvas (u, v) (N, 2) from the centres of `cells` (N,), in cell
+    units: what the dense "uv" map predicts at a cell."""
+    cell_xy = torch.stack([cells % grid_side, cells // grid_side], dim=-1).to(uv.dtype) + 0.5
+    return uv * grid_side - cell_xy
+
+
 def dense_targets(head: Mapping[str, Tensor], grid_side: int) -> tuple[Tensor, dict[str, Tensor]]:
     """Per-object head-space targets {key: (N, dim)} → (centre cell index (N,), targets at
     that cell: "uv" turned into the offset from the cell centre in cell units). Centres off the
     canvas are clamped to the border cell."""
-    uv = head["uv"]  # (N, 2) normalised canvas
-    col_row = (uv * grid_side).floor().clamp(0, grid_side - 1)  # (N, 2)
-    cell = (col_row[:, 1] * grid_side + col_row[:, 0]).long()  # (N,)
-    out = dict(head)
-    out["uv"] = uv * grid_side - (col_row + 0.5)
-    return cell, out
+    cell = centre_cells(head["uv"], grid_side)
+    return cell, {**head, "uv": cell_offsets(head["uv"], cell, grid_side)}
 
 
 class BoxHeads(nn.Module):

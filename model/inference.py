@@ -36,7 +36,7 @@ from model import geometry
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
-from model.heads import decode_boxes, dense_targets, encode_targets, head_dims
+from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
 from model.text3d import format_box_text, parse_box_text
@@ -427,7 +427,7 @@ def _dense_training_targets(
     }
     canvas_size = (float(config.hr_size), float(config.hr_size))
     head = encode_targets(boxes, K_canvas.expand(len(keep), 3, 3), canvas_size, config)
-    centre_cells, _ = dense_targets(head, g)  # (N,)
+    centre = centre_cells(head["uv"], g)  # (N,)
     sx, sy, pad_x, pad_y = letterbox_params
     centres = (np.arange(g) + 0.5) * (config.hr_size / g)  # cell centres, canvas px
     owner = np.full((g, g), -1, dtype=np.int64)  # row in `keep` per cell
@@ -441,13 +441,12 @@ def _dense_training_targets(
             rows_in = np.abs(centres - ((my * sy) + pad_y)) <= hh * sy
             inside = rows_in[:, None] & cols[None, :]
         if not inside.any():
-            inside.flat[int(centre_cells[row])] = True
+            inside.flat[int(centre[row])] = True
         owner[inside] = row
     cells = np.flatnonzero(owner >= 0)  # (M,) h·w indices
     rows = owner.flat[cells]
     at_cell = {k: v[rows].float().numpy() for k, v in head.items()}
-    cell_xy = np.stack([cells % g, cells // g], axis=-1) + 0.5  # (M, 2) in cell units
-    at_cell["uv"] = (head["uv"][rows].numpy() * g - cell_xy).astype(np.float32)
+    at_cell["uv"] = cell_offsets(head["uv"][rows], torch.from_numpy(cells), g).float().numpy()
     owned_by_target = rows == keep.index(target) if target in keep else np.zeros(len(cells), bool)
     return {
         "dense_cells": cells.astype(np.int64),
