@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,13 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-# The shared folder sits beside the repo root (/X/main -> /X/shared); LLMI3D_SHARED_DATA
-# points at the data folder directly when it lives elsewhere.
-_DEFAULT_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
-
-
-def shared_data_dir() -> Path:
-    return Path(os.environ.get("LLMI3D_SHARED_DATA", _DEFAULT_DATA)).resolve()
+from tests.shared_data import shared_data_dir
 
 
 @dataclass(frozen=True)

@@ -16,10 +16,9 @@ from model.data.types import GroundingSample, ObjectAnnotation, Scene
 from model.heads import decode_boxes
 from model.inference import Box3DPrediction, Grounder, GroundingInput, PreparedInput, letterbox
 from model.llmi3d import LLMI3D
+from tests.shared_data import shared_data_dir
 
-KITTI = Path(__file__).resolve().parents[3] / "shared" / "data" / "kitti_000007"
-if not KITTI.is_dir():
-    KITTI = Path("/work/shared/data/kitti_000007")
+KITTI = shared_data_dir() / "kitti_000007"
 
 
 @pytest.fixture(scope="module")

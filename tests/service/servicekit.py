@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import base64
 import contextlib
-import os
 import socket
 import struct
 import threading
@@ -29,14 +28,14 @@ from fastapi import FastAPI
 
 from service.main import create_app
 from service.settings import Settings
+from tests.shared_data import shared_data_dir
 
 REPO = Path(__file__).resolve().parents[2]
-DEFAULT_DATA = REPO.parent / "shared" / "data"
 KITTI_K = {"fx": 721.5377, "fy": 721.5377, "cx": 609.5593, "cy": 172.854}  # P2 of frame 000007
 
 
 def shared_data() -> Path:
-    return Path(os.environ.get("LLMI3D_SHARED_DATA", DEFAULT_DATA)).resolve()
+    return shared_data_dir()
 
 
 def tiny_settings(**overrides: Any) -> Settings:
