@@ -10,10 +10,9 @@ import pytest
 
 from model.cli import add_eval_command, add_train_command, main
 from model.evaluate import REQUIRED_KEYS
+from tests.shared_data import shared_data_dir
 
-KITTI_MONO3D = (
-    Path(__file__).resolve().parents[3] / "shared/data/kitti_000007/annotations_mono3d.json"
-)
+KITTI_MONO3D = shared_data_dir() / "kitti_000007" / "annotations_mono3d.json"
 
 
 def _train(tmp_path: Path, *extra: str) -> list[str]:
