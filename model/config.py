@@ -115,6 +115,10 @@ class LLMI3DConfig:
     # Which cells an object supervises: "center" (its projected centre's cell) or "box" (the
     # cells in the inner part of its 2D box, as FCOS; far more supervision per object).
     dense_assign: str = "center"
+    # How the attention reads the dense maps: 0 averages them under the whole softmax (a split
+    # attention blends two objects into a box between them); k > 0 keeps only the (2k+1)² cells
+    # around the attention's peak, renormalised, so the box is the peak object's.
+    dense_window: int = 0
     # A cuboid turned 180° about its own vertical axis is the same box and renders the same, so
     # the rotation L1 takes the smaller of the target and its flip (6D rotations only; Euler
     # angles keep the plain L1). Without it the regression averages the two and yaw stalls.
@@ -233,6 +237,10 @@ class LLMI3DConfig:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {self.rotation!r}")
         if self.dense_assign not in ("center", "box"):
             raise ValueError(f"dense_assign must be 'center' or 'box', got {self.dense_assign!r}")
+        if isinstance(self.dense_window, bool) or not isinstance(self.dense_window, int):
+            raise ValueError(f"dense_window must be an int, got {self.dense_window!r}")
+        if self.dense_window < 0:
+            raise ValueError(f"dense_window must be >= 0, got {self.dense_window}")
         if self.box_decoding not in BOX_DECODINGS:
             raise ValueError(
                 f"box_decoding must be one of {BOX_DECODINGS}, got {self.box_decoding!r}"

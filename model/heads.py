@@ -178,6 +178,18 @@ def dense_readout(maps: Mapping[str, Tensor], attn: Tensor, grid: Tensor) -> dic
     return out
 
 
+def peak_window(attn: Tensor, h: int, w: int, k: int) -> Tensor:
+    """Attention (B, h·w) kept on the (2k+1)² cells around its peak and renormalised; k = 0
+    returns it unchanged."""
+    if k == 0:
+        return attn
+    peak = attn.argmax(-1, keepdim=True)  # (B, 1)
+    cells = torch.arange(h * w, device=attn.device)
+    near = ((cells // w - peak // w).abs() <= k) & ((cells % w - peak % w).abs() <= k)
+    kept = attn * near
+    return kept / kept.sum(-1, keepdim=True)
+
+
 def centre_cells(uv: Tensor, grid_side: int) -> Tensor:
     """Normalised canvas (u, v) (N, 2) → the h·w index of the cell each falls in (N,); points
     off the canvas are clamped to the border cell."""
@@ -263,6 +275,7 @@ class BoxHeads(nn.Module):
             logits, attended = self.readout.attend(f_3d, spatial)
             h, w = spatial.shape[-2:]
             attn = torch.softmax(logits, dim=-1).to(f_3d.dtype)
+            attn = peak_window(attn, h, w, self.config.dense_window)
             base = dense_readout(dense, attn, self.readout.grid(h, w, attn))
             feats = torch.cat([f_3d, attended.to(f_3d.dtype)], dim=-1)
             return {key: base[key] + mlp(feats) for key, mlp in self.heads.items()}, logits

@@ -8,7 +8,14 @@ import pytest
 import torch
 
 from model.config import LLMI3DConfig
-from model.heads import BoxHeads, QueryReadout, dense_readout, dense_targets, head_l1
+from model.heads import (
+    BoxHeads,
+    QueryReadout,
+    dense_readout,
+    dense_targets,
+    head_l1,
+    peak_window,
+)
 
 
 def _peaked_readout(dim: int) -> QueryReadout:
@@ -132,6 +139,50 @@ def test_dense_box_heads_add_a_residual_that_starts_near_zero() -> None:
     torch.testing.assert_close(far["depth"] - out["depth"], torch.full((2, 1), math.log(3.0)))
     with pytest.raises(ValueError, match="dense_heads is off"):
         BoxHeads(LLMI3DConfig.from_name("tiny"), c).dense_maps(spatial, depth_map)
+
+
+def test_peak_window_keeps_the_peak_object_when_attention_is_split() -> None:
+    """60 % of the attention on one object, 40 % on another far away: the soft read-out lands
+    between them, the windowed one on the peak object."""
+    g = 8
+    attn = torch.zeros(2, g * g)
+    attn[0, 1 * g + 1], attn[0, 1 * g + 2], attn[0, 6 * g + 6] = 0.45, 0.15, 0.4
+    attn[1, 0], attn[1, g * g - 1] = 0.7, 0.3  # the peak in a corner: its window is clipped
+    depth = torch.zeros(2, 1, g, g)
+    depth[:, 0, :4, :4], depth[:, 0, 4:, 4:] = 2.0, -3.0
+    windowed = peak_window(attn, g, g, 1)
+    torch.testing.assert_close(windowed.sum(-1), torch.ones(2))
+    assert windowed[0, 6 * g + 6] == 0 and windowed[1, g * g - 1] == 0
+    torch.testing.assert_close(windowed[0, 1 * g + 1], torch.tensor(0.45 / 0.6))
+    grid = QueryReadout(4, 4, 4).grid(g, g, attn)
+    soft = dense_readout({"depth": depth}, attn, grid)["depth"]
+    peak = dense_readout({"depth": depth}, windowed, grid)["depth"]
+    torch.testing.assert_close(peak, torch.full((2, 1), 2.0))
+    assert bool((soft < 1.0).all())  # blended with the other object's -3
+    assert peak_window(attn, g, g, 0) is attn
+
+
+def test_dense_window_reads_the_maps_around_the_attention_peak() -> None:
+    config = LLMI3DConfig.from_name("tiny", dense_heads=True, dense_window=1)
+    heads = BoxHeads(config, map_dim=config.convnext_dims[-1])
+    for mlp in heads.heads.values():
+        torch.nn.init.zeros_(mlp[2].weight)  # the residual exactly zero: output = read-out
+    g, c = config.hr_grid, config.convnext_dims[-1]
+    torch.manual_seed(0)
+    f_3d, spatial = torch.randn(2, config.n_embd), torch.randn(2, c, g, g)
+    depth_map = torch.randn(2, 1, g, g)
+    out, logits = heads.predict(f_3d, spatial, depth_map)
+    assert logits is not None
+    maps = heads.dense_maps(spatial, depth_map)
+    attn = peak_window(torch.softmax(logits, dim=-1), g, g, 1)
+    assert int((attn > 0).sum(-1).max()) <= 9
+    want = dense_readout(maps, attn, heads.readout.grid(g, g, attn))
+    for key in out:
+        torch.testing.assert_close(out[key], want[key])
+    with pytest.raises(ValueError, match="dense_window"):
+        config.replace(dense_window=-1)
+    with pytest.raises(ValueError, match="dense_window"):
+        config.replace(dense_window=True)
 
 
 def test_rotation_loss_treats_a_box_and_its_half_turn_as_the_same() -> None:
