@@ -10,10 +10,14 @@ scored with the same exact oriented IoU as `llmi3d eval`. Two questions:
    the category-typical one. `scale_oracle` is that prediction.
 2. **Error budget.** Gaussian errors on log depth (the whole box slides along its ray), log
    size and yaw: which accuracy does each level of error allow?
+3. **Where a model loses** (`--model NAME`): its boxes with one part replaced by the truth at
+   a time (depth along the predicted ray, the whole centre, size, rotation). The accuracy each
+   swap gains is what perfecting that part alone would buy.
 
     python bench/oracles.py [--data synthetic:1000000:500] [--prompt caption]
+    python bench/oracles.py --model default --data synthetic:2000000:300 --prompt box
 
-Writes bench/results/oracles.json.
+Writes bench/results/oracles.json (with `--model`: oracles-MODEL-PROMPT.json).
 """
 
 from __future__ import annotations
@@ -68,13 +72,61 @@ def perturbed(gt: BoxArrays, levels: tuple[float, float, float], seed: int) -> B
     return BoxArrays(center, size, _yaw(rng.normal(0, sd_yaw, n)) @ gt.rotation)
 
 
+def component_swaps(pred: BoxArrays, gt: BoxArrays) -> dict[str, BoxArrays]:
+    """The predicted boxes, and the same with one part (or all but one) set to the truth."""
+    along_ray = pred.center * (gt.center[:, 2] / pred.center[:, 2])[:, None]
+    return {
+        "model": pred,
+        "true depth": BoxArrays(along_ray, pred.size, pred.rotation),
+        "true centre": BoxArrays(gt.center, pred.size, pred.rotation),
+        "true size": BoxArrays(pred.center, gt.size, pred.rotation),
+        "true rotation": BoxArrays(pred.center, pred.size, gt.rotation),
+        "true depth + size": BoxArrays(along_ray, gt.size, pred.rotation),
+        "true depth + rotation": BoxArrays(along_ray, pred.size, gt.rotation),
+        "only the model's rotation": BoxArrays(gt.center, gt.size, pred.rotation),
+        "only the model's size": BoxArrays(gt.center, pred.size, gt.rotation),
+    }
+
+
+def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str, object]:
+    """Ground `samples` with `model` (as `llmi3d eval`), then score `component_swaps`."""
+    import torch
+
+    from model.evaluate import grounding_input
+    from model.train import load_grounder
+
+    grounder = load_grounder(model)
+    grounder.model.eval()
+    boxes = []
+    with torch.no_grad():
+        for start in range(0, len(samples), 32):
+            chunk = [samples[i] for i in range(start, min(start + 32, len(samples)))]
+            boxes += grounder.ground([grounder.prepare(grounding_input(s, prompt)) for s in chunk])
+    gt = BoxArrays.from_annotations([s.object for s in samples])
+    swaps = component_swaps(BoxArrays.from_predictions(boxes), gt)
+    return {
+        "model": model,
+        "swaps": {name: _accuracy(box_ious(b, gt)) for name, b in swaps.items()},
+    }
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", default="synthetic:1000000:500", help="synthetic:SEED:N")
-    parser.add_argument("--prompt", default="caption", choices=("caption", "box", "point", "vqa"))
+    parser.add_argument("--prompt", default="caption", choices=("caption", "box", "point"))
+    parser.add_argument("--model", help="also score this model's boxes with parts swapped")
     args = parser.parse_args(argv)
     _, seed, n = args.data.split(":")
     samples = SyntheticDataset(int(seed), int(n), prompt_kinds=(args.prompt,))
+    if args.model:
+        out = RESULTS.with_name(f"oracles-{Path(args.model).stem}-{args.prompt}.json")
+        result = {"data": args.data, "prompt": args.prompt} | model_swaps(
+            args.model, samples, args.prompt
+        )
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2) + "\n")
+        print(json.dumps(result, indent=2))
+        return 0
     objects = [s.object for s in samples]
     gt = BoxArrays.from_annotations(objects)
     scaled = scale_oracle(gt, [o.category for o in objects])

@@ -1,0 +1,55 @@
+"""bench/oracles.py: the scale oracle and the component swaps score what they claim to."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench.oracles import _yaw, component_swaps, model_swaps, scale_oracle
+from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
+from model.evaluate import BoxArrays, box_ious
+
+
+@pytest.fixture(scope="module")
+def truth() -> tuple[BoxArrays, list[str]]:
+    objects = [s.object for s in SyntheticDataset(5, 12, prompt_kinds=("box",))]
+    return BoxArrays.from_annotations(objects), [o.category for o in objects]
+
+
+def test_scale_oracle_keeps_the_ray_and_reaches_the_category_size(
+    truth: tuple[BoxArrays, list[str]],
+) -> None:
+    gt, categories = truth
+    scaled = scale_oracle(gt, categories)
+    prior = np.array([CATEGORY_SIZES[c] for c in categories])
+    np.testing.assert_allclose(np.exp(np.log(scaled.size / prior).mean(1)), 1.0, rtol=1e-9)
+    rays = gt.center / np.linalg.norm(gt.center, axis=1, keepdims=True)
+    np.testing.assert_allclose(scaled.center / np.linalg.norm(scaled.center, axis=1)[:, None], rays)
+    assert bool((box_ious(scaled, gt) < 1 - 1e-6).any())  # sizes are jittered, not the prior
+
+
+def test_swapping_in_the_wrong_part_restores_the_box(truth: tuple[BoxArrays, list[str]]) -> None:
+    gt, _ = truth
+    n = len(gt.center)
+    far = BoxArrays(gt.center * 1.4, gt.size, gt.rotation)  # only depth wrong, along the ray
+    turned = BoxArrays(gt.center, gt.size, _yaw(np.full(n, 0.6)) @ gt.rotation)
+    for pred, fixed, untouched in (
+        (far, "true depth", "true size"),
+        (turned, "true rotation", "true depth"),
+    ):
+        ious = {name: box_ious(b, gt) for name, b in component_swaps(pred, gt).items()}
+        np.testing.assert_allclose(ious[fixed], 1.0, atol=1e-6)
+        np.testing.assert_allclose(ious[untouched], ious["model"], atol=1e-9)
+        assert bool((ious["model"] < 0.9).all())
+    wrong_size = BoxArrays(gt.center, gt.size * 1.5, gt.rotation)
+    ious = {k: box_ious(b, gt) for k, b in component_swaps(wrong_size, gt).items()}
+    np.testing.assert_allclose(ious["only the model's rotation"], 1.0, atol=1e-6)
+    np.testing.assert_allclose(ious["only the model's size"], ious["model"], atol=1e-9)
+
+
+def test_model_swaps_scores_a_model_on_every_swap() -> None:
+    samples = SyntheticDataset(6, 3, prompt_kinds=("box",))
+    out = model_swaps("tiny", samples, "box")
+    swaps = out["swaps"]
+    assert isinstance(swaps, dict) and "model" in swaps and "true centre" in swaps
+    assert all(0.0 <= v["Acc@0.25"] <= 1.0 for v in swaps.values())
