@@ -7,7 +7,11 @@ scored with the same exact oriented IoU as `llmi3d eval`. Two questions:
    at depth kZ with size kS (the image changes only through its ground contact and shadow). A
    model that perceives everything in 2D perfectly but knows an object's size only from its
    category can do no better than scaling the true box about the camera centre until its size is
-   the category-typical one. `scale_oracle` is that prediction.
+   the category-typical one. `scale_oracle` is that prediction. In our scenes every object
+   stands on one ground plane, so ground contact against the horizon fixes all depths up to
+   one common factor, the camera height: a reasoner that uses it can pool the category priors
+   of all the scene's objects into that one factor. `scene_scale_oracle` scales the true box
+   by the scene's mean log scale, the best such a reasoner can do without knowing sizes.
 2. **Error budget.** Gaussian errors on log depth (the whole box slides along its ray), log
    size and yaw: which accuracy does each level of error allow?
 3. **Where a model loses** (`--model NAME`): its boxes with one part replaced by the truth at
@@ -29,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
+from model.data.types import ObjectAnnotation
 from model.evaluate import BoxArrays, box_ious
 
 RESULTS = Path(__file__).resolve().parent / "results" / "oracles.json"
@@ -110,6 +115,18 @@ def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str,
     }
 
 
+def scene_scale_oracle(gt: BoxArrays, scenes: list[list[ObjectAnnotation]]) -> BoxArrays:
+    """The true box scaled about the camera centre by one factor per scene: the mean over the
+    scene's objects of their log (category-typical / true) size."""
+    factors = []
+    for objects in scenes:
+        prior = np.array([CATEGORY_SIZES[o.category] for o in objects])  # (n, 3)
+        size = np.array([o.size for o in objects])
+        factors.append(np.exp(np.log(prior / size).mean()))
+    scale = np.array(factors)[:, None]  # (N, 1)
+    return BoxArrays(gt.center * scale, gt.size * scale, gt.rotation)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--data", default="synthetic:1000000:500", help="synthetic:SEED:N")
@@ -131,6 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     gt = BoxArrays.from_annotations(objects)
     scaled = scale_oracle(gt, [o.category for o in objects])
     depth_error = np.abs(scaled.center[:, 2] - gt.center[:, 2])
+    pooled = scene_scale_oracle(gt, [list(s.scene.objects) for s in samples])
     result: dict[str, object] = {
         "data": args.data,
         "prompt": args.prompt,
@@ -142,6 +160,14 @@ def main(argv: list[str] | None = None) -> int:
             "mean_abs_log_scale": float(
                 np.abs(np.log(scaled.center[:, 2] / gt.center[:, 2])).mean()
             ),
+        },
+        "scene_scale_oracle": {
+            **_accuracy(box_ious(pooled, gt)),
+            "DepthError": float(np.abs(pooled.center[:, 2] - gt.center[:, 2]).mean()),
+            "mean_abs_log_scale": float(
+                np.abs(np.log(pooled.center[:, 2] / gt.center[:, 2])).mean()
+            ),
+            "mean_objects_per_scene": float(np.mean([len(s.scene.objects) for s in samples])),
         },
         "error_budget": [
             {"sigma_log_depth": d, "sigma_log_size": s, "sigma_yaw_rad": y}

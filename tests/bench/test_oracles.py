@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
-from bench.oracles import _yaw, component_swaps, model_swaps, scale_oracle
+from bench.oracles import _yaw, component_swaps, model_swaps, scale_oracle, scene_scale_oracle
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
 from model.evaluate import BoxArrays, box_ious
 
@@ -53,3 +55,22 @@ def test_model_swaps_scores_a_model_on_every_swap() -> None:
     swaps = out["swaps"]
     assert isinstance(swaps, dict) and "model" in swaps and "true centre" in swaps
     assert all(0.0 <= v["Acc@0.25"] <= 1.0 for v in swaps.values())
+
+
+def test_scene_scale_oracle_pools_one_factor_over_the_scene() -> None:
+    samples = list(SyntheticDataset(5, 12, prompt_kinds=("box",)))
+    objects = [s.object for s in samples]
+    gt = BoxArrays.from_annotations(objects)
+    alone = scene_scale_oracle(gt, [[o] for o in objects])  # one-object scenes: no pooling
+    np.testing.assert_allclose(alone.center, scale_oracle(gt, [o.category for o in objects]).center)
+    # A scene whose objects are all 1.2× their category size: the pooled factor undoes it.
+    big = [
+        dataclasses.replace(o, size=tuple(1.2 * np.array(CATEGORY_SIZES[o.category])))
+        for o in objects[:4]
+    ]
+    pooled = scene_scale_oracle(BoxArrays.from_annotations(big), [big] * 4)
+    np.testing.assert_allclose(pooled.size, [CATEGORY_SIZES[o.category] for o in big])
+    # Pooled over the real scenes, the scale error is smaller than one object's own prior gives.
+    scenes = [list(s.scene.objects) for s in samples]
+    err = np.abs(np.log(scene_scale_oracle(gt, scenes).center[:, 2] / gt.center[:, 2]))
+    assert err.mean() < np.abs(np.log(alone.center[:, 2] / gt.center[:, 2])).mean()
