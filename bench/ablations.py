@@ -18,7 +18,8 @@ Groups:
 - focal: the same depth modes trained on FOV 50-60 degrees, tested on 50-60 and on 80-100;
 - decoding: Text3D (box as digits) vs 3D Query, accuracy and latency per box; and the 3D Query
   with the paper's plain MLP heads on F_3D (`query_readout=False`) vs with our spatial readout,
-  and the readout over our dense heads (`dense_heads=True`);
+  and the readout over our dense heads (`dense_heads=True`), with cell rays and the scene's mean
+  feature as their extra input (`dense_context=True`);
 - rotation: Euler vs 6D allocentric vs 6D egocentric, and the 6D allocentric loss that treats a
   box and its 180° turn as the same (`rotation_flip_symmetric`);
 - encoder: without the HR branch / the depth branch / SECBA vs the full encoder.
@@ -71,6 +72,11 @@ RUNS: tuple[Run, ...] = (
     Run("plain_heads", ("decoding",), {"query_readout": False}),
     Run("dense_heads", ("decoding",), {"dense_heads": True}),
     Run("dense_heads_box", ("decoding",), {"dense_heads": True, "dense_assign": "box"}),
+    Run(
+        "dense_context",
+        ("decoding",),
+        {"dense_heads": True, "dense_assign": "box", "dense_context": True},
+    ),
     Run("euler", ("rotation",), {"rotation": "euler"}),
     Run("6d_egocentric", ("rotation",), {"rotation": "6d_egocentric"}),
     Run("flip_symmetric", ("rotation",), {"rotation_flip_symmetric": True}),

@@ -119,6 +119,11 @@ class LLMI3DConfig:
     # attention blends two objects into a box between them); k > 0 keeps only the (2k+1)² cells
     # around the attention's peak, renormalised, so the box is the peak object's.
     dense_window: int = 0
+    # The dense heads see where each cell looks and the whole scene: the camera ray of the cell
+    # centre ((u - cx) / fx, (v - cy) / fy on the canvas) and the map's mean feature (the
+    # horizon, the ground) beside the local features. Ground contact against the horizon is a
+    # depth cue that a translation-invariant conv cannot read.
+    dense_context: bool = False
     # A cuboid turned 180° about its own vertical axis is the same box and renders the same, so
     # the rotation L1 takes the smaller of the target and its flip (6D rotations only; Euler
     # angles keep the plain L1). Without it the regression averages the two and yaw stalls.
@@ -251,11 +256,14 @@ class LLMI3DConfig:
             "use_secba",
             "query_readout",
             "dense_heads",
+            "dense_context",
             "rotation_flip_symmetric",
         )
         for flag in flags:
             if not isinstance(getattr(self, flag), bool):
                 raise ValueError(f"{flag} must be a bool, got {getattr(self, flag)!r}")
+        if self.dense_context and not self.dense_heads:
+            raise ValueError("dense_context needs dense_heads")
         if self.dense_heads and not (
             self.query_readout
             and self.use_hr_branch

@@ -129,6 +129,24 @@ class QueryReadout(nn.Module):
         return uv, attended, depth
 
 
+def dense_in_channels(config: LLMI3DConfig, map_dim: int) -> int:
+    """Input channels of the dense heads' first conv: the map, and with `config.dense_context`
+    the cell rays (2) and the map's mean (map_dim) too."""
+    return 2 * map_dim + 2 if config.dense_context else map_dim
+
+
+def cell_rays(K: Tensor, spatial: Tensor, canvas: int) -> Tensor:
+    """The camera ray (x / z, y / z) through each cell centre of `spatial` (B, C, h, w) on a
+    square canvas of side `canvas` px with intrinsics K (B, 3, 3) → (B, 2, h, w)."""
+    h, w = spatial.shape[-2:]
+    K = K.to(spatial.dtype)
+    us = (torch.arange(w, device=spatial.device, dtype=spatial.dtype) + 0.5) * (canvas / w)
+    vs = (torch.arange(h, device=spatial.device, dtype=spatial.dtype) + 0.5) * (canvas / h)
+    x = (us[None, :] - K[:, 0, 2, None]) / K[:, 0, 0, None]  # (B, w)
+    y = (vs[None, :] - K[:, 1, 2, None]) / K[:, 1, 1, None]  # (B, h)
+    return torch.stack([x[:, None, :].expand(-1, h, -1), y[:, :, None].expand(-1, -1, w)], 1)
+
+
 class DenseHeads(nn.Module):
     """Every head-space quantity at every cell of the spatial map (`config.dense_heads`).
 
@@ -144,7 +162,7 @@ class DenseHeads(nn.Module):
         self.dims = head_dims(config)
         width = max(map_dim, 96)
         self.net = nn.Sequential(
-            nn.Conv2d(map_dim, width, 3, padding=1),
+            nn.Conv2d(dense_in_channels(config, map_dim), width, 3, padding=1),
             nn.GELU(),
             nn.Conv2d(width, width, 3, padding=2, dilation=2),
             nn.GELU(),
@@ -156,9 +174,18 @@ class DenseHeads(nn.Module):
         with torch.no_grad():
             out.bias.copy_(torch.tensor(bias))
 
-    def forward(self, spatial: Tensor, depth_map: Tensor | None) -> dict[str, Tensor]:
-        """spatial (B, C, h, w), M_depth (B, 1, h, w) or None → {key: (B, dim, h, w)}."""
-        parts = self.net(spatial).split(list(self.dims.values()), dim=1)
+    def forward(
+        self, spatial: Tensor, depth_map: Tensor | None, K: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """spatial (B, C, h, w), M_depth (B, 1, h, w) or None, the HR canvas K (B, 3, 3)
+        (`config.dense_context` only) → {key: (B, dim, h, w)}."""
+        x = spatial
+        if self.config.dense_context:
+            if K is None:
+                raise ValueError("config.dense_context needs the HR canvas intrinsics K")
+            scene = spatial.mean(dim=(2, 3), keepdim=True).expand_as(spatial)
+            x = torch.cat([spatial, cell_rays(K, spatial, self.config.hr_size), scene], dim=1)
+        parts = self.net(x).split(list(self.dims.values()), dim=1)
         maps = dict(zip(self.dims, parts, strict=True))
         if depth_map is not None and "depth" in maps:
             maps["depth"] = maps["depth"] + depth_map - math.log(self.config.depth_prior)
@@ -239,11 +266,14 @@ class BoxHeads(nn.Module):
             self.heads[key] = mlp
         self.read_depth = reads_depth_map(config)
 
-    def dense_maps(self, spatial: Tensor, depth_map: Tensor | None) -> dict[str, Tensor]:
-        """{key: (B, dim, h, w)} from the dense heads (config.dense_heads only)."""
+    def dense_maps(
+        self, spatial: Tensor, depth_map: Tensor | None, K: Tensor | None = None
+    ) -> dict[str, Tensor]:
+        """{key: (B, dim, h, w)} from the dense heads (config.dense_heads only); K (B, 3, 3)
+        the HR canvas intrinsics, needed with config.dense_context."""
         if self.dense is None:
             raise ValueError("config.dense_heads is off: there are no dense maps")
-        return self.dense(spatial, depth_map if self.read_depth else None)
+        return self.dense(spatial, depth_map if self.read_depth else None, K)
 
     def forward(
         self,
@@ -251,11 +281,12 @@ class BoxHeads(nn.Module):
         spatial: Tensor | None = None,
         depth_map: Tensor | None = None,
         dense: Mapping[str, Tensor] | None = None,
+        K: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """f_3d (B, n_embd); with the readout also spatial (B, C, h, w) and M_depth
-        (B, 1, h, w); `dense` the rows' `dense_maps` if already computed → {key: (B, dim)}
-        head-space values."""
-        return self.predict(f_3d, spatial, depth_map, dense)[0]
+        (B, 1, h, w); `dense` the rows' `dense_maps` if already computed; K (B, 3, 3) the HR
+        canvas intrinsics (config.dense_context) → {key: (B, dim)} head-space values."""
+        return self.predict(f_3d, spatial, depth_map, dense, K)[0]
 
     def predict(
         self,
@@ -263,6 +294,7 @@ class BoxHeads(nn.Module):
         spatial: Tensor | None = None,
         depth_map: Tensor | None = None,
         dense: Mapping[str, Tensor] | None = None,
+        K: Tensor | None = None,
     ) -> tuple[dict[str, Tensor], Tensor | None]:
         """`forward` plus the readout's attention logits (B, h·w) (dense heads only, else None)."""
         if self.readout is None:
@@ -271,7 +303,7 @@ class BoxHeads(nn.Module):
             raise ValueError("config.query_readout needs the spatial map")
         if self.dense is not None:
             if dense is None:
-                dense = self.dense_maps(spatial, depth_map)
+                dense = self.dense_maps(spatial, depth_map, K)
             logits, attended = self.readout.attend(f_3d, spatial)
             h, w = spatial.shape[-2:]
             attn = torch.softmax(logits, dim=-1).to(f_3d.dtype)

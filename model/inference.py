@@ -482,7 +482,7 @@ class Grounder:
 
     @classmethod
     def from_pretrained(
-        cls, name_or_path: str, device: str = "cpu", num_threads: int | None = None
+        cls, name_or_path: str | Path, device: str = "cpu", num_threads: int | None = None
     ) -> Grounder:
         """A registry name (`tiny`, `small`: seeded random init; a name with a shipped checkpoint
         `model/checkpoints/<name>.safetensors`: its weights) or a path to a .safetensors file.
@@ -490,6 +490,7 @@ class Grounder:
         The model is put in eval mode with LoRA merged, ready to serve.
         """
         path = Path(name_or_path)
+        name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
         if name_or_path.endswith(".safetensors") or path.is_file():
             model, name = _load_checkpoint(path)
@@ -690,8 +691,10 @@ class Grounder:
                     if all(g.depth_map is not None for g in queried)
                     else None
                 )  # (q, 1, h, w)
-                heads = model.heads(hidden[query_rows, 0], spatial, depth_map)  # {key: (q, dim)}
                 K = torch.from_numpy(np.stack([feed[j][1].item.K for j in query_rows])).to(device)
+                heads = model.heads(
+                    hidden[query_rows, 0], spatial, depth_map, K=K
+                )  # {key: (q, dim)}
                 boxes = self._decode(heads, K)
         for j, ((i, g, is_q), row_cache, token) in enumerate(
             zip(feed, cache.split(), next_tokens, strict=True)

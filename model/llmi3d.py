@@ -253,7 +253,7 @@ class LLMI3D(nn.Module):
         hidden, _ = self.decoder(x, batch.positions, batch.key_mask)  # (B, T, C)
         rows = torch.arange(batch.batch_size, device=hidden.device)
         f_3d = hidden[rows, batch.query_index.clamp(min=0)]  # (B, C)
-        heads = self.heads(f_3d, spatial, m_depth)
+        heads = self.heads(f_3d, spatial, m_depth, K=batch.K)
         out: dict[str, Any] = {"heads": heads, "depth_map": m_depth, "hidden": hidden}
         if with_logits:
             out["logits"] = self.decoder.logits(hidden)  # (B, T, V)
@@ -272,7 +272,7 @@ class LLMI3D(nn.Module):
 
         dense = None
         if self.config.dense_heads and batch.dense_cells is not None:
-            dense = self.heads.dense_maps(spatial, m_depth)  # {key: (B, dim, h, w)}
+            dense = self.heads.dense_maps(spatial, m_depth, batch.K)  # {key: (B, dim, h, w)}
             losses["dense"] = self._dense_loss(dense, batch)
 
         has_query = batch.box_mask & (batch.query_index >= 0)  # (B,)
@@ -284,6 +284,7 @@ class LLMI3D(nn.Module):
                 spatial[rows],
                 None if m_depth is None else m_depth[rows],
                 None if dense is None else {k: v[rows] for k, v in dense.items()},
+                batch.K[rows],
             )
             for key in head_keys(self.config):
                 losses[key] = head_l1(key, pred[key], batch.head_targets[key][rows], self.config)

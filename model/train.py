@@ -649,6 +649,13 @@ def build_grounder(settings: TrainSettings, device: torch.device) -> Any:
         state = {k: v for k, v in state.items() if not _is_head_output(k)}
         allow_missing += ("heads.dense.", *(f"heads.heads.{k}.2." for k in head_keys(config)))
         logger.info("dense heads added to %s: new dense maps, residual MLP outputs", path)
+    if config.dense_context and not base.config.dense_context and base.config.dense_heads:
+        # Context channels added after the map's: zero weights, so the function is unchanged.
+        key = "heads.dense.net.0.weight"
+        w = state[key]  # (out, map_dim, 3, 3)
+        extra = model.state_dict()[key].shape[1] - w.shape[1]
+        state[key] = torch.cat([w, w.new_zeros(w.shape[0], extra, *w.shape[2:])], dim=1)
+        logger.info("dense context added to %s: %d zero-initialised input channels", path, extra)
     load_state_dict_strict(model, state, allow_missing=allow_missing)
     return Grounder(model, device=device)
 

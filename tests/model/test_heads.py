@@ -10,7 +10,9 @@ import torch
 from model.config import LLMI3DConfig
 from model.heads import (
     BoxHeads,
+    DenseHeads,
     QueryReadout,
+    cell_rays,
     dense_readout,
     dense_targets,
     head_l1,
@@ -183,6 +185,44 @@ def test_dense_window_reads_the_maps_around_the_attention_peak() -> None:
         config.replace(dense_window=-1)
     with pytest.raises(ValueError, match="dense_window"):
         config.replace(dense_window=True)
+
+
+def test_cell_rays_are_the_back_projected_cell_centres() -> None:
+    from model.geometry import back_project
+
+    K = torch.tensor(
+        [[[100.0, 0, 60], [0, 90.0, 70], [0, 0, 1]], [[50.0, 0, 64], [0, 50, 64], [0, 0, 1]]]
+    )
+    spatial = torch.zeros(2, 3, 4, 4)  # 4 × 4 cells on a 128 px canvas: centres at 16 + 32 k
+    rays = cell_rays(K, spatial, 128)
+    assert rays.shape == (2, 2, 4, 4)
+    centres = (torch.arange(4) + 0.5) * 32
+    v, u = torch.meshgrid(centres, centres, indexing="ij")
+    for b in range(2):
+        uv = torch.stack([u, v], -1).reshape(-1, 2).double()
+        want = back_project(uv, torch.ones(16, dtype=torch.float64), K[b].double())[:, :2]
+        torch.testing.assert_close(rays[b].flatten(1).T.double(), want, atol=1e-6, rtol=0)
+
+
+def test_dense_context_lets_the_maps_depend_on_the_camera_and_the_scene() -> None:
+    config = LLMI3DConfig.from_name("tiny", dense_heads=True, dense_context=True)
+    c, g = config.convnext_dims[-1], config.hr_grid
+    heads = DenseHeads(config, c)
+    torch.nn.init.normal_(heads.net[-1].weight)  # non-trivial output layer
+    torch.manual_seed(0)
+    spatial = torch.randn(1, c, g, g)
+    K = torch.tensor([[[80.0, 0, 48], [0, 80, 48], [0, 0, 1]]])
+    base = heads(spatial, None, K)["depth"]
+    longer = heads(spatial, None, K * torch.tensor([[2.0], [2.0], [1.0]]))["depth"]
+    assert not torch.allclose(base, longer)  # another focal length: other rays
+    elsewhere = spatial.clone()
+    elsewhere[..., : g // 2, :] = torch.randn(1, c, g // 2, g)  # change the top half only
+    bottom = heads(elsewhere, None, K)["depth"][..., -1, :]
+    assert not torch.allclose(bottom, base[..., -1, :])  # seen through the scene's mean
+    with pytest.raises(ValueError, match="needs the HR canvas intrinsics"):
+        heads(spatial, None)
+    with pytest.raises(ValueError, match="dense_context needs dense_heads"):
+        LLMI3DConfig.from_name("tiny", dense_context=True)
 
 
 def test_rotation_loss_treats_a_box_and_its_half_turn_as_the_same() -> None:

@@ -235,6 +235,30 @@ def test_turning_the_dense_heads_on_keeps_the_trained_network_and_restarts_the_h
     assert card["config"]["dense_heads"] is True
 
 
+def test_adding_dense_context_keeps_the_function_then_trains(tmp_path):
+    """`--from CKPT --set dense_context=true` over dense heads: the new input channels of the
+    dense heads' first conv start at zero, so the boxes are unchanged until it trains."""
+    dense = {"dense_heads": True, "dense_assign": "box"}
+    Trainer(_settings(tmp_path / "base", overrides=dense, steps=2)).train()
+    ckpt = str(tmp_path / "base" / "run" / "checkpoint.safetensors")
+    loaded = Grounder.from_pretrained(ckpt)
+    tuned = Trainer(
+        _settings(tmp_path / "ctx", init_from=ckpt, overrides={"dense_context": True}, steps=3)
+    )
+    assert tuned.grounder.config.dense_context
+    sample = SyntheticDataset(1_000_000, 1, prompt_kinds=("box",))[0]
+    tuned.model.eval()
+    want = loaded.ground([loaded.prepare(grounding_input(sample))])[0]
+    got = tuned.grounder.ground([tuned.grounder.prepare(grounding_input(sample))])[0]
+    np.testing.assert_allclose(got.center, want.center, rtol=1e-5, atol=1e-5)
+    tuned.model.train()
+    assert math.isfinite(tuned.train().final_loss)
+    trained = Grounder.from_pretrained(tmp_path / "ctx" / "run" / "checkpoint.safetensors")
+    w = trained.model.state_dict()["heads.dense.net.0.weight"]
+    map_dim = loaded.model.state_dict()["heads.dense.net.0.weight"].shape[1]
+    assert w.shape[1] == 2 * map_dim + 2 and bool(w[:, map_dim:].abs().sum() > 0)
+
+
 def _record_in_process(args) -> None:
     from model.train import record_metrics
 
