@@ -22,7 +22,9 @@ Groups:
   feature as their extra input (`dense_context=True`);
 - rotation: Euler vs 6D allocentric vs 6D egocentric, and the 6D allocentric loss that treats a
   box and its 180° turn as the same (`rotation_flip_symmetric`);
-- encoder: without the HR branch / the depth branch / SECBA vs the full encoder.
+- encoder: without the HR branch / the depth branch / SECBA vs the full encoder;
+- context: the dense heads with and without `dense_context` on a fixed rig where ground contact,
+  not apparent size, tells depth (`run --only rig_dense,rig_context --steps 1200`).
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 WORK = ROOT / "runs" / "ablations"
 RESULTS = ROOT / "bench" / "results" / "ablations.json"
 SMALL_SCENES = {"width_range": [128, 224], "max_side": 224}
+RIG_SCENES = {**SMALL_SCENES, "camera_height_range": [1.5, 1.5], "size_jitter": 0.4}
 # name: (seed, scenes, SyntheticConfig overrides)
 DATASETS: dict[str, tuple[int, int, dict[str, Any]]] = {
     "train_vary": (500_000, 1200, SMALL_SCENES),
@@ -47,6 +50,10 @@ DATASETS: dict[str, tuple[int, int, dict[str, Any]]] = {
     "eval_vary": (1_000_000, 150, SMALL_SCENES),
     "eval_narrow": (1_200_000, 150, {**SMALL_SCENES, "hfov_deg_range": [50.0, 60.0]}),
     "eval_wide": (1_100_000, 150, {**SMALL_SCENES, "hfov_deg_range": [80.0, 100.0]}),
+    # A fixed rig (one camera height, as on a car or a robot) and sizes jittered ±40 %: ground
+    # contact against the horizon gives depth, an object's apparent size hardly does.
+    "train_rig": (700_000, 1200, RIG_SCENES),
+    "eval_rig": (1_300_000, 150, RIG_SCENES),
 }
 # The ablations were run before the flip-symmetric rotation loss existed: they keep the plain L1
 # (the "flip_symmetric" run measures the change).
@@ -76,6 +83,20 @@ RUNS: tuple[Run, ...] = (
         "dense_context",
         ("decoding",),
         {"dense_heads": True, "dense_assign": "box", "dense_context": True},
+    ),
+    Run(
+        "rig_dense",
+        ("context",),
+        {"dense_heads": True, "dense_assign": "box"},
+        train="train_rig",
+        evals=("eval_rig",),
+    ),
+    Run(
+        "rig_context",
+        ("context",),
+        {"dense_heads": True, "dense_assign": "box", "dense_context": True},
+        train="train_rig",
+        evals=("eval_rig",),
     ),
     Run("euler", ("rotation",), {"rotation": "euler"}),
     Run("6d_egocentric", ("rotation",), {"rotation": "6d_egocentric"}),
@@ -216,6 +237,7 @@ def report() -> str:
         "decoding": "Box decoding",
         "rotation": "Rotation parameterisation",
         "encoder": "Encoder",
+        "context": "Dense context on a fixed rig (camera height 1.5 m, sizes ±40 %)",
     }
     for group, title in titles.items():
         runs = [r for r in RUNS if group in r.groups and r.name in results]
@@ -223,17 +245,18 @@ def report() -> str:
             continue
         lines += [f"#### {title}", ""]
         lines.append(
-            "| run | eval set | n | Acc@0.25 | Acc@0.5 | mIoU | Depth err (m) | L / W / H err (m) "
-            "| ms/box |"
+            "| run | steps | eval set | n | Acc@0.25 | Acc@0.5 | mIoU | Depth err (m) "
+            "| rel. depth err | L / W / H err (m) | ms/box |"
         )
-        lines.append("|---|---|---|---|---|---|---|---|---|")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
         for run in runs:
             for eval_name, m in results[run.name]["evals"].items():
                 lines.append(
-                    f"| {run.name} | {eval_name} | {m['n']} "
+                    f"| {run.name} | {results[run.name]['steps']} | {eval_name} | {m['n']} "
                     f"| {m['Acc@0.25']:.3f} ± {m['Acc@0.25_se']:.3f} "
                     f"| {m['Acc@0.5']:.3f} ± {m['Acc@0.5_se']:.3f} | {m['mean_iou']:.3f} "
-                    f"| {_fmt(m, 'DepthError')} | {_fmt(m, 'LengthError')} / "
+                    f"| {_fmt(m, 'DepthError')} | {_fmt(m, 'DepthRelError')} "
+                    f"| {_fmt(m, 'LengthError')} / "
                     f"{_fmt(m, 'WidthError')} / {_fmt(m, 'HeightError')} "
                     f"| {m['latency_ms_per_box']:.1f} |"
                 )
