@@ -16,7 +16,8 @@ scored with the same exact oriented IoU as `llmi3d eval`. Two questions:
    size and yaw: which accuracy does each level of error allow?
 3. **Where a model loses** (`--model NAME`): its boxes with one part replaced by the truth at
    a time (depth along the predicted ray, the whole centre, size, rotation). The accuracy each
-   swap gains is what perfecting that part alone would buy.
+   swap gains is what perfecting that part alone would buy. For captions also how often it
+   picks the right object (its box's centre inside the object's 2D box), by caption form.
 
     python bench/oracles.py [--data synthetic:1000000:500] [--prompt caption]
     python bench/oracles.py --model default --data synthetic:2000000:300 --prompt box
@@ -32,8 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from model.data.prompts import parse_caption
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
-from model.data.types import ObjectAnnotation
+from model.data.types import GroundingSample, ObjectAnnotation
 from model.evaluate import BoxArrays, box_ious
 
 RESULTS = Path(__file__).resolve().parent / "results" / "oracles.json"
@@ -109,10 +111,33 @@ def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str,
             boxes += grounder.ground([grounder.prepare(grounding_input(s, prompt)) for s in chunk])
     gt = BoxArrays.from_annotations([s.object for s in samples])
     swaps = component_swaps(BoxArrays.from_predictions(boxes), gt)
-    return {
+    out: dict[str, object] = {
         "model": model,
         "swaps": {name: _accuracy(box_ious(b, gt)) for name, b in swaps.items()},
     }
+    if prompt == "caption":
+        out["selection"] = selection_by_caption(list(samples), [b.center_2d for b in boxes])
+    return out
+
+
+def selection_by_caption(
+    samples: list[GroundingSample], centres: list[tuple[float, float]]
+) -> dict[str, dict[str, float]]:
+    """How often the predicted box's projected centre lies inside the prompted object's 2D box,
+    overall and by the caption's form (category only, + colour, or its relation)."""
+    groups: dict[str, list[bool]] = {"all": []}
+    for sample, (u, v) in zip(samples, centres, strict=True):
+        ref = parse_caption(
+            sample.text,
+            [o.category for o in sample.scene.objects],
+            [o.colour for o in sample.scene.objects if o.colour],
+        )
+        form = ref.relation or ("colour" if ref.colour else "category")
+        x1, y1, x2, y2 = sample.object.bbox_2d
+        hit = bool(x1 <= u <= x2 and y1 <= v <= y2)
+        groups["all"].append(hit)
+        groups.setdefault(form, []).append(hit)
+    return {k: {"n": len(v), "selected": float(np.mean(v))} for k, v in groups.items()}
 
 
 def scene_scale_oracle(gt: BoxArrays, scenes: list[list[ObjectAnnotation]]) -> BoxArrays:

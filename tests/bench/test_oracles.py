@@ -7,7 +7,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bench.oracles import _yaw, component_swaps, model_swaps, scale_oracle, scene_scale_oracle
+from bench.oracles import (
+    _yaw,
+    component_swaps,
+    model_swaps,
+    scale_oracle,
+    scene_scale_oracle,
+    selection_by_caption,
+)
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
 from model.evaluate import BoxArrays, box_ious
 
@@ -74,3 +81,14 @@ def test_scene_scale_oracle_pools_one_factor_over_the_scene() -> None:
     scenes = [list(s.scene.objects) for s in samples]
     err = np.abs(np.log(scene_scale_oracle(gt, scenes).center[:, 2] / gt.center[:, 2]))
     assert err.mean() < np.abs(np.log(alone.center[:, 2] / gt.center[:, 2])).mean()
+
+
+def test_selection_counts_a_centre_inside_the_prompted_box() -> None:
+    samples = list(SyntheticDataset(7, 10, prompt_kinds=("caption",)))
+    inside = [tuple((s.object.bbox_2d[:2] + s.object.bbox_2d[2:]) / 2) for s in samples]
+    outside = [(-5.0, -5.0)] * len(samples)
+    right = selection_by_caption(samples, inside)
+    assert right["all"] == {"n": 10, "selected": 1.0}
+    assert sum(v["n"] for k, v in right.items() if k != "all") == 10
+    mixed = selection_by_caption(samples, inside[:5] + outside[5:])
+    assert mixed["all"]["selected"] == 0.5
