@@ -180,6 +180,14 @@ def add_eval_command(subparsers: Any) -> None:
         metavar="KEY=VALUE",
         help="override a SyntheticConfig field, e.g. --synthetic 'hfov_deg_range=[80,100]'",
     )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an inference-only setting, e.g. --set dense_window=0 (not with --record)",
+    )
     p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     p.add_argument(
         "--record",
@@ -210,7 +218,11 @@ def run_eval(args: argparse.Namespace) -> int:
                 raise ValueError(f"--threads must be >= 1, got {args.threads}")
             torch.set_num_threads(args.threads)
         samples = eval_samples(args.data, args.prompt, parse_overrides(args.synthetic))
+        settings = parse_overrides(args.overrides)
+        if args.record and settings:
+            raise ValueError("--record keeps the model card's metrics as shipped: drop --set")
         grounder = load_grounder(args.model, args.device)
+        grounder.reconfigure(**settings)
         checkpoint = resolve_checkpoint(args.model) if args.record else None
         if args.record and checkpoint is None:
             raise ValueError(f"--record needs a checkpoint, but {args.model!r} is not one")
@@ -219,7 +231,13 @@ def run_eval(args: argparse.Namespace) -> int:
     grounder.model.eval()
     with torch.inference_mode():
         metrics = evaluate(grounder, samples, args.prompt, args.iou, args.batch_size)
-    metrics = {"model": grounder.name, "data": args.data, "synthetic": args.synthetic, **metrics}
+    metrics = {
+        "model": grounder.name,
+        "data": args.data,
+        "synthetic": args.synthetic,
+        "settings": settings,
+        **metrics,
+    }
     if checkpoint is not None:
         key = args.prompt if args.iou == "exact" else f"{args.prompt}/{args.iou}"
         record_metrics(checkpoint, key, {k: v for k, v in metrics.items() if k != "model"})

@@ -25,7 +25,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -46,6 +46,8 @@ from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_po
 logger = logging.getLogger(__name__)
 
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
+# Config fields that change no weight and may differ from the card at inference time.
+INFERENCE_SETTINGS = ("dense_window",)
 Task = Literal["ground", "vqa"]
 
 
@@ -518,6 +520,18 @@ class Grounder:
         return cls(model, name=name, device=device, num_threads=num_threads)
 
     # ------------------------------------------------------------------------- preparation
+
+    def reconfigure(self, **changes: Any) -> None:
+        """Change inference-only settings (`INFERENCE_SETTINGS`: they alter no weight), e.g.
+        `reconfigure(dense_window=0)` to compare read-outs of one trained model."""
+        bad = sorted(set(changes) - set(INFERENCE_SETTINGS))
+        if bad:
+            raise ValueError(f"{bad} cannot change after training; these can: {INFERENCE_SETTINGS}")
+        new = self.config.replace(**changes)
+        holders = [m for m in self.model.modules() if getattr(m, "config", None) is self.config]
+        for module in holders:
+            module.config = new
+        self.config = new
 
     def prepare(self, item: GroundingInput) -> PreparedInput:
         """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""

@@ -75,12 +75,33 @@ def test_eval_vqa_reports_answer_accuracy(capsys):
         (["eval", "--model", "/nonexistent/x.safetensors", "--data", "synthetic:1:2"], "x."),
         (["eval", "--model", "huge", "--data", "synthetic:1:2"], "unknown model"),
         (["eval", "--model", "tiny", "--data", "synthetic:1:2", "--batch-size", "0"], "batch"),
+        (
+            ["eval", "--model", "tiny", "--data", "synthetic:1:2", "--set", "depth_mode=height"],
+            "cannot change after training",
+        ),
+        (
+            ["eval", "--data", "synthetic:1:2", "--record", "--set", "dense_window=1"],
+            "drop --set",
+        ),
     ],
 )
 def test_eval_bad_input_exits_2(capsys, argv, message):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("llmi3d eval: error:") and message in err
+
+
+def test_eval_set_changes_the_read_out_of_a_trained_model(tmp_path, capsys):
+    assert main(_train(tmp_path, "--set", "dense_heads=true")) == 0
+    ckpt = str(tmp_path / "run" / "checkpoint.safetensors")
+    results = []
+    for window in ("0", "1"):
+        argv = ["eval", "--model", ckpt, "--data", "synthetic:1000000:4", "--prompt", "box"]
+        capsys.readouterr()
+        assert main([*argv, "--set", f"dense_window={window}", "--json", "--threads", "1"]) == 0
+        results.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
+    assert [r["settings"] for r in results] == [{"dense_window": 0}, {"dense_window": 1}]
+    assert results[0]["DepthError"] != results[1]["DepthError"]
 
 
 def test_eval_on_the_shared_kitti_frame(capsys):
