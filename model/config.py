@@ -431,6 +431,7 @@ def default() -> LLMI3DConfig:
         lora_alpha=16.0,
         dense_heads=True,
         dense_assign="box",
+        dense_window=1,
     )
 
 
