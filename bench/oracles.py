@@ -99,16 +99,13 @@ def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str,
     """Ground `samples` with `model` (as `llmi3d eval`), then score `component_swaps`."""
     import torch
 
-    from model.evaluate import grounding_input
+    from model.evaluate import ground_batched
     from model.train import load_grounder
 
     grounder = load_grounder(model)
     grounder.model.eval()
-    boxes = []
     with torch.no_grad():
-        for start in range(0, len(samples), 32):
-            chunk = [samples[i] for i in range(start, min(start + 32, len(samples)))]
-            boxes += grounder.ground([grounder.prepare(grounding_input(s, prompt)) for s in chunk])
+        boxes, _ = ground_batched(grounder, samples, prompt, batch_size=32)
     gt = BoxArrays.from_annotations([s.object for s in samples])
     swaps = component_swaps(BoxArrays.from_predictions(boxes), gt)
     out: dict[str, object] = {

@@ -28,6 +28,13 @@ def _fail(command: str, err: BaseException) -> int:
     return EXIT_USAGE
 
 
+def _add_set_option(p: argparse.ArgumentParser, help_text: str) -> None:
+    """The repeatable `--set KEY=VALUE` (parsed by `model.train.parse_overrides`)."""
+    p.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text
+    )
+
+
 def _kinds(text: str) -> tuple[str, ...]:
     kinds = tuple(k.strip() for k in text.split(",") if k.strip())
     bad = [k for k in kinds if k not in _PROMPTS]
@@ -71,14 +78,7 @@ def add_train_command(subparsers: Any) -> None:
     p.add_argument("--out", default="runs/train", help="output directory")
     p.add_argument("--resume", metavar="DIR", help="continue the run saved in DIR exactly")
     p.add_argument("--checkpoint-every", type=int, default=200, help="steps between checkpoints")
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a config field, e.g. --set depth_mode=virtual (repeatable)",
-    )
+    _add_set_option(p, "override a config field, e.g. --set depth_mode=virtual (repeatable)")
     p.add_argument(
         "--synthetic",
         action="append",
@@ -180,14 +180,7 @@ def add_eval_command(subparsers: Any) -> None:
         metavar="KEY=VALUE",
         help="override a SyntheticConfig field, e.g. --synthetic 'hfov_deg_range=[80,100]'",
     )
-    p.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="an inference-only setting, e.g. --set dense_window=0 (not with --record)",
-    )
+    _add_set_option(p, "an inference-only setting, e.g. --set dense_window=0 (not with --record)")
     p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     p.add_argument(
         "--record",

@@ -213,6 +213,28 @@ def grounding_input(sample: GroundingSample, kind: PromptKind | None = None) -> 
     )
 
 
+def ground_batched(
+    grounder: Grounder,
+    samples: Sequence[GroundingSample],
+    kind: PromptKind | None = None,
+    batch_size: int = 16,
+) -> tuple[list[Box3DPrediction], float]:
+    """`Grounder.ground` over `samples` (re-prompted as `kind`) in batches → (one box per
+    sample, seconds spent in the model)."""
+    boxes: list[Box3DPrediction] = []
+    model_seconds = 0.0
+    for start in range(0, len(samples), batch_size):
+        chunk = [samples[i] for i in range(start, min(start + batch_size, len(samples)))]
+        prepared = [grounder.prepare(grounding_input(s, kind)) for s in chunk]
+        t0 = time.perf_counter()
+        out = grounder.ground(prepared)
+        model_seconds += time.perf_counter() - t0
+        if len(out) != len(chunk):
+            raise RuntimeError(f"ground() returned {len(out)} boxes for {len(chunk)} inputs")
+        boxes += out
+    return boxes, model_seconds
+
+
 def evaluate(
     grounder: Grounder,
     samples: Sequence[GroundingSample],
@@ -231,17 +253,11 @@ def evaluate(
     answers_right: list[bool] = []
     ground_idx = [i for i, s in enumerate(samples) if (kind or s.kind) != "vqa"]
     vqa_idx = [i for i, s in enumerate(samples) if (kind or s.kind) == "vqa"]
-    model_seconds = 0.0
-    for start in range(0, len(ground_idx), batch_size):
-        chunk = ground_idx[start : start + batch_size]
-        prepared = [grounder.prepare(grounding_input(samples[i], kind)) for i in chunk]
-        t0 = time.perf_counter()
-        boxes = grounder.ground(prepared)
-        model_seconds += time.perf_counter() - t0
-        if len(boxes) != len(chunk):
-            raise RuntimeError(f"ground() returned {len(boxes)} boxes for {len(chunk)} inputs")
-        for i, box in zip(chunk, boxes, strict=True):
-            predictions[i] = box
+    boxes, model_seconds = ground_batched(
+        grounder, [samples[i] for i in ground_idx], kind, batch_size
+    )
+    for i, box in zip(ground_idx, boxes, strict=True):
+        predictions[i] = box
     for i in vqa_idx:
         prepared = grounder.prepare(grounding_input(samples[i], "vqa"))
         t0 = time.perf_counter()

@@ -119,16 +119,26 @@ def test_dense_readout_under_one_hot_attention_returns_the_targets_it_was_traine
     torch.testing.assert_close(out["depth"], head["depth"])
 
 
-def test_dense_box_heads_add_a_residual_that_starts_near_zero() -> None:
-    config = LLMI3DConfig.from_name("tiny", dense_heads=True)
+def _zero_residual_heads(
+    config: LLMI3DConfig,
+) -> tuple[BoxHeads, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Dense BoxHeads whose MLP residual is exactly zero (output = read-out), and seeded
+    inputs: F_3D (2, n_embd), spatial map (2, C, g, g), M_depth (2, 1, g, g)."""
     heads = BoxHeads(config, map_dim=config.convnext_dims[-1])
     for mlp in heads.heads.values():
-        assert bool((mlp[2].bias == 0).all())
-        torch.nn.init.zeros_(mlp[2].weight)  # the residual exactly zero: output = read-out
+        torch.nn.init.zeros_(mlp[2].weight)  # the bias starts at zero with dense heads
     g, c = config.hr_grid, config.convnext_dims[-1]
     torch.manual_seed(0)
     f_3d, spatial = torch.randn(2, config.n_embd), torch.randn(2, c, g, g)
-    depth_map = torch.randn(2, 1, g, g)
+    return heads, f_3d, spatial, torch.randn(2, 1, g, g)
+
+
+def test_dense_box_heads_add_a_residual_that_starts_near_zero() -> None:
+    config = LLMI3DConfig.from_name("tiny", dense_heads=True)
+    for mlp in BoxHeads(config, map_dim=config.convnext_dims[-1]).heads.values():
+        assert bool((mlp[2].bias == 0).all())
+    heads, f_3d, spatial, depth_map = _zero_residual_heads(config)
+    g, c = config.hr_grid, config.convnext_dims[-1]
     out, logits = heads.predict(f_3d, spatial, depth_map)
     assert logits is not None and logits.shape == (2, g * g)
     maps = heads.dense_maps(spatial, depth_map)
@@ -166,13 +176,8 @@ def test_peak_window_keeps_the_peak_object_when_attention_is_split() -> None:
 
 def test_dense_window_reads_the_maps_around_the_attention_peak() -> None:
     config = LLMI3DConfig.from_name("tiny", dense_heads=True, dense_window=1)
-    heads = BoxHeads(config, map_dim=config.convnext_dims[-1])
-    for mlp in heads.heads.values():
-        torch.nn.init.zeros_(mlp[2].weight)  # the residual exactly zero: output = read-out
-    g, c = config.hr_grid, config.convnext_dims[-1]
-    torch.manual_seed(0)
-    f_3d, spatial = torch.randn(2, config.n_embd), torch.randn(2, c, g, g)
-    depth_map = torch.randn(2, 1, g, g)
+    heads, f_3d, spatial, depth_map = _zero_residual_heads(config)
+    g = config.hr_grid
     out, logits = heads.predict(f_3d, spatial, depth_map)
     assert logits is not None
     maps = heads.dense_maps(spatial, depth_map)
