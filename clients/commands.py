@@ -93,6 +93,14 @@ def _add_camera_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--cx", type=float, help="principal point x, px (default: width / 2)")
     group.add_argument("--cy", type=float, help="principal point y, px (default: height / 2)")
     group.add_argument("--fov", type=_positive, metavar="DEG", help="horizontal field of view")
+    group.add_argument(
+        "--ground-plane",
+        type=float,
+        nargs=4,
+        metavar=("A", "B", "C", "D"),
+        help="the ground a X + b Y + c Z + d = 0 in camera metres, e.g. 0 -1 0 1.65 for a level "
+        "camera 1.65 m up: boxes are moved along their rays to rest on it",
+    )
 
 
 def _add_server_arguments(parser: argparse.ArgumentParser, url_help: str) -> None:
@@ -107,6 +115,18 @@ def _add_server_arguments(parser: argparse.ArgumentParser, url_help: str) -> Non
 
 def camera_from_args(args: argparse.Namespace, width: int, height: int) -> dict[str, Any] | None:
     """The request's ``camera`` object from the flags; ``UsageError`` on a bad combination."""
+    camera = _intrinsics_from_args(args, width, height)
+    plane = getattr(args, "ground_plane", None)
+    if plane is None:
+        return camera
+    if not all(math.isfinite(v) for v in plane):
+        raise UsageError(f"--ground-plane must be finite, got {plane}")
+    return {**(camera or {}), "ground_plane": list(plane)}
+
+
+def _intrinsics_from_args(
+    args: argparse.Namespace, width: int, height: int
+) -> dict[str, Any] | None:
     pinhole = (args.fx, args.fy, args.cx, args.cy)
     if args.fov is not None:
         if any(v is not None for v in pinhole):
@@ -213,7 +233,7 @@ def _ground_local(args: argparse.Namespace, camera: dict[str, Any] | None, rgb: 
         loaded = time.perf_counter()  # timings as the server reports them: loading excluded
         item = GroundingInput(
             image=rgb, K=K, text=prompt.text, box_2d=prompt.box_2d, point_2d=prompt.point_2d,
-            task=args.task,
+            task=args.task, ground_plane=camera_out.ground_plane,
         )  # fmt: skip
         prepared = grounder.prepare(item)
         prepared_at = time.perf_counter()

@@ -181,6 +181,12 @@ def add_eval_command(subparsers: Any) -> None:
         help="override a SyntheticConfig field, e.g. --synthetic 'hfov_deg_range=[80,100]'",
     )
     _add_set_option(p, "an inference-only setting, e.g. --set dense_window=0 (not with --record)")
+    p.add_argument(
+        "--ground-plane",
+        action="store_true",
+        help="give the model each scene's ground plane, as a calibrated camera would "
+        "(synthetic scenes know theirs); recorded as metrics.<prompt>+ground_plane",
+    )
     p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     p.add_argument(
         "--record",
@@ -211,6 +217,8 @@ def run_eval(args: argparse.Namespace) -> int:
                 raise ValueError(f"--threads must be >= 1, got {args.threads}")
             torch.set_num_threads(args.threads)
         samples = eval_samples(args.data, args.prompt, parse_overrides(args.synthetic))
+        if args.ground_plane and samples[0].scene.ground_plane is None:
+            raise ValueError(f"--ground-plane: the scenes of {args.data} have no ground plane")
         settings = parse_overrides(args.overrides)
         if args.record and settings:
             raise ValueError("--record keeps the model card's metrics as shipped: drop --set")
@@ -223,7 +231,9 @@ def run_eval(args: argparse.Namespace) -> int:
         return _fail("eval", err)
     grounder.model.eval()
     with torch.inference_mode():
-        metrics = evaluate(grounder, samples, args.prompt, args.iou, args.batch_size)
+        metrics = evaluate(
+            grounder, samples, args.prompt, args.iou, args.batch_size, args.ground_plane
+        )
     metrics = {
         "model": grounder.name,
         "data": args.data,
@@ -232,7 +242,8 @@ def run_eval(args: argparse.Namespace) -> int:
         **metrics,
     }
     if checkpoint is not None:
-        key = args.prompt if args.iou == "exact" else f"{args.prompt}/{args.iou}"
+        key = args.prompt + ("+ground_plane" if args.ground_plane else "")
+        key = key if args.iou == "exact" else f"{key}/{args.iou}"
         record_metrics(checkpoint, key, {k: v for k, v in metrics.items() if k != "model"})
     sys.stdout.write(format_table(metrics) + "\n")
     if args.json:

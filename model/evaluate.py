@@ -187,8 +187,11 @@ def answer_matches(predicted: str, expected: str) -> bool:
     return bool(want) and (got == want or f" {want} " in f" {got} ")
 
 
-def grounding_input(sample: GroundingSample, kind: PromptKind | None = None) -> Any:
-    """The `GroundingInput` a user would send for `sample`, re-prompted as `kind` if given.
+def grounding_input(
+    sample: GroundingSample, kind: PromptKind | None = None, ground_plane: bool = False
+) -> Any:
+    """The `GroundingInput` a user would send for `sample`, re-prompted as `kind` if given;
+    with `ground_plane` also the scene's ground plane (ValueError if the scene has none).
 
     `kind` drops the visual prompts the kind does not use ("caption" keeps only the text) and
     keeps those the sample carries; a "box"/"point" kind needs the sample to have that prompt.
@@ -202,14 +205,17 @@ def grounding_input(sample: GroundingSample, kind: PromptKind | None = None) -> 
         box_2d = tuple(float(x) for x in sample.object.bbox_2d)  # type: ignore[assignment]
     if kind == "point" and point_2d is None:
         point_2d = tuple(float(x) for x in sample.object.center_2d)  # type: ignore[assignment]
-    text = sample.text
+    plane = sample.scene.ground_plane if ground_plane else None
+    if ground_plane and plane is None:
+        raise ValueError(f"scene {sample.scene.image_id or '?'} has no ground plane")
     return GroundingInput(
         image=sample.scene.image,
         K=np.asarray(sample.scene.K, dtype=np.float64),
-        text=text,
+        text=sample.text,
         box_2d=box_2d,
         point_2d=point_2d,
         task="vqa" if kind == "vqa" else "ground",
+        ground_plane=None if plane is None else tuple(float(x) for x in plane),
     )
 
 
@@ -218,14 +224,15 @@ def ground_batched(
     samples: Sequence[GroundingSample],
     kind: PromptKind | None = None,
     batch_size: int = 16,
+    ground_plane: bool = False,
 ) -> tuple[list[Box3DPrediction], float]:
-    """`Grounder.ground` over `samples` (re-prompted as `kind`) in batches → (one box per
-    sample, seconds spent in the model)."""
+    """`Grounder.ground` over `samples` (re-prompted as `kind`, given their scenes' ground
+    planes with `ground_plane`) in batches → (one box per sample, seconds in the model)."""
     boxes: list[Box3DPrediction] = []
     model_seconds = 0.0
     for start in range(0, len(samples), batch_size):
         chunk = [samples[i] for i in range(start, min(start + batch_size, len(samples)))]
-        prepared = [grounder.prepare(grounding_input(s, kind)) for s in chunk]
+        prepared = [grounder.prepare(grounding_input(s, kind, ground_plane)) for s in chunk]
         t0 = time.perf_counter()
         out = grounder.ground(prepared)
         model_seconds += time.perf_counter() - t0
@@ -241,10 +248,12 @@ def evaluate(
     kind: PromptKind | None = None,
     iou: IoUMode = "exact",
     batch_size: int = 16,
+    ground_plane: bool = False,
 ) -> dict[str, Any]:
     """Ground every sample with `grounder` (batched) and score it; `kind=None` keeps each
-    sample's own prompt kind. VQA samples go through `Grounder.answer` one at a time and add
-    `answer_accuracy`. Adds `latency_ms_per_box`: model wall time per prompt."""
+    sample's own prompt kind; `ground_plane` gives the model each scene's ground plane. VQA
+    samples go through `Grounder.answer` one at a time and add `answer_accuracy`. Adds
+    `latency_ms_per_box`: model wall time per prompt."""
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if not samples:
@@ -254,12 +263,12 @@ def evaluate(
     ground_idx = [i for i, s in enumerate(samples) if (kind or s.kind) != "vqa"]
     vqa_idx = [i for i, s in enumerate(samples) if (kind or s.kind) == "vqa"]
     boxes, model_seconds = ground_batched(
-        grounder, [samples[i] for i in ground_idx], kind, batch_size
+        grounder, [samples[i] for i in ground_idx], kind, batch_size, ground_plane
     )
     for i, box in zip(ground_idx, boxes, strict=True):
         predictions[i] = box
     for i in vqa_idx:
-        prepared = grounder.prepare(grounding_input(samples[i], "vqa"))
+        prepared = grounder.prepare(grounding_input(samples[i], "vqa", ground_plane))
         t0 = time.perf_counter()
         text, box = grounder.answer(prepared)
         model_seconds += time.perf_counter() - t0
@@ -268,6 +277,7 @@ def evaluate(
     metrics = compute_metrics(predictions, [s.object for s in samples], iou)
     metrics["latency_ms_per_box"] = 1000.0 * model_seconds / len(samples)
     metrics["prompt"] = kind or "mixed"
+    metrics["ground_plane"] = ground_plane
     if vqa_idx:
         metrics["answer_accuracy"] = float(np.mean(answers_right))
     return metrics

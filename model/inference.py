@@ -36,6 +36,7 @@ from model import geometry
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
+from model.ground import ground_contact_scale, normalise_plane, scale_boxes
 from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
@@ -60,6 +61,9 @@ class GroundingInput:
     point_2d: tuple[float, float] | None = None  # x, y, image pixels
     task: Task = "ground"
     history: tuple[tuple[str, str], ...] = ()  # earlier (user, assistant) turns
+    # a X + b Y + c Z + d = 0, camera frame, metres: the ground the objects stand on, if known
+    # (model/ground.py); the boxes are then moved along their rays to rest on it
+    ground_plane: tuple[float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -100,6 +104,7 @@ class PreparedInput:
     task: Task
     label: str  # the caption (ground) or the question (vqa)
     targets: TrainingTargets | None = None
+    ground_plane: np.ndarray | None = None  # (4,) float64, as `GroundingInput.ground_plane`
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""
@@ -271,6 +276,10 @@ def prepare_input(
     generates = item.task == "vqa" or config.box_decoding == "text"
     _check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
     height, width = item.image.shape[:2]
+    plane = None
+    if item.ground_plane is not None:
+        plane = np.asarray(item.ground_plane, dtype=np.float64)
+        normalise_plane(torch.from_numpy(plane))  # raises ValueError on a degenerate plane
     return PreparedInput(
         hr_image=canvas.hr,
         lr_image=canvas.lr,
@@ -281,6 +290,7 @@ def prepare_input(
         token_ids=np.asarray(ids, dtype=np.int64),
         task=item.task,
         label=item.text,
+        ground_plane=plane,
     )
 
 
@@ -567,14 +577,21 @@ class Grounder:
     def _prediction(
         item: PreparedInput, boxes: dict[str, np.ndarray], i: int, label: str
     ) -> Box3DPrediction:
-        center = boxes["center"][i]
+        center, size = boxes["center"][i], boxes["size"][i]
+        if item.ground_plane is not None:
+            center_t, size_t = torch.from_numpy(center), torch.from_numpy(size)
+            scale = ground_contact_scale(
+                center_t, size_t, torch.from_numpy(boxes["rotation"][i]),
+                torch.from_numpy(item.ground_plane),
+            )  # fmt: skip
+            center, size = (t.numpy() for t in scale_boxes(center_t, size_t, scale))
         uv = item.to_image_pixels(boxes["center_2d"][i])
         return Box3DPrediction(
             label=label,
             center_2d=(float(uv[0]), float(uv[1])),
             depth=float(center[2]),
             center=(float(center[0]), float(center[1]), float(center[2])),
-            size=tuple(float(s) for s in boxes["size"][i]),  # type: ignore[arg-type]
+            size=tuple(float(s) for s in size),  # type: ignore[arg-type]
             rotation=tuple(tuple(float(r) for r in row) for row in boxes["rotation"][i]),
         )
 

@@ -23,6 +23,7 @@ from pydantic import (
 )
 
 from model import geometry
+from model.ground import normalise_plane
 from service.errors import ProblemError
 
 if TYPE_CHECKING:
@@ -47,7 +48,8 @@ _EXAMPLE_IMAGE = (
 
 
 class Camera(BaseModel):
-    """Intrinsics of the image as uploaded: ``fx, fy, cx, cy``, or ``K``, or ``fov_deg``."""
+    """Intrinsics of the image as uploaded: ``fx, fy, cx, cy``, or ``K``, or ``fov_deg``
+    (none: the default FOV), and optionally the ground plane the objects stand on."""
 
     model_config = ConfigDict(
         extra="forbid",
@@ -56,6 +58,7 @@ class Camera(BaseModel):
                 {"fx": 721.5377, "fy": 721.5377, "cx": 609.5593, "cy": 172.854},
                 {"K": [[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]]},
                 {"fov_deg": 60},
+                {"fov_deg": 80, "ground_plane": [0, -1, 0, 1.65]},
             ]
         },
     )
@@ -73,13 +76,21 @@ class Camera(BaseModel):
         | None
     ) = None
     fov_deg: Annotated[float, Field(gt=0, lt=180, allow_inf_nan=False)] | None = None
+    ground_plane: tuple[Finite, Finite, Finite, Finite] | None = Field(
+        None,
+        description="a X + b Y + c Z + d = 0 in the camera frame (metres), e.g. [0, -1, 0, 1.65] "
+        "for a level camera 1.65 m above the ground: boxes are moved along their rays to rest "
+        "on it (objects that clearly do not stand on it keep the model's depth)",
+    )
 
     @model_validator(mode="after")
     def _one_form(self) -> Camera:
         pinhole = (self.fx, self.fy, self.cx, self.cy)
         forms = [any(v is not None for v in pinhole), self.K is not None, self.fov_deg is not None]
-        if sum(forms) != 1:
+        if sum(forms) > 1 or (sum(forms) == 0 and self.ground_plane is None):
             raise ValueError("give exactly one of: fx/fy/cx/cy, K, fov_deg")
+        if self.ground_plane is not None:
+            normalise_plane(torch.tensor(self.ground_plane, dtype=torch.float64))
         if forms[0] and any(v is None for v in pinhole):
             raise ValueError("fx, fy, cx and cy must all be given")
         if self.K is not None:
@@ -219,6 +230,16 @@ class CameraOut(BaseModel):
     cx: float
     cy: float
     source: Literal["provided", "default_fov"]
+    # the request's plane as n · X = d with n the unit normal towards the ground: [n, -d];
+    # left out of the response when the request gave none
+    ground_plane: tuple[float, float, float, float] | None = None
+
+    @model_serializer(mode="wrap")
+    def _drop_no_plane(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        if self.ground_plane is None:
+            data.pop("ground_plane", None)
+        return data
 
 
 class Timing(BaseModel):
@@ -271,10 +292,11 @@ def _field_error(loc: list[str | int], msg: str) -> ProblemError:
 
 def resolve_camera(camera: Camera | None, width: int, height: int) -> tuple[np.ndarray, CameraOut]:
     """(3, 3) float64 K of the uploaded image and its echo; 422 for implausible intrinsics."""
-    if camera is None or camera.fov_deg is not None:
-        fov = DEFAULT_FOV_DEG if camera is None else camera.fov_deg
+    if camera is None or (camera.K is None and camera.fx is None):
+        fov = DEFAULT_FOV_DEG if camera is None or camera.fov_deg is None else camera.fov_deg
         K = geometry.default_intrinsics(width, height, fov).numpy()  # (3, 3)
-        source: Literal["provided", "default_fov"] = "default_fov" if camera is None else "provided"
+        given = camera is not None and camera.fov_deg is not None
+        source: Literal["provided", "default_fov"] = "provided" if given else "default_fov"
     elif camera.K is not None:
         K = np.asarray(camera.K, dtype=np.float64)  # (3, 3)
         source = "provided"
@@ -301,7 +323,11 @@ def resolve_camera(camera: Camera | None, width: int, height: int) -> tuple[np.n
                 ["body", "camera", name],
                 f"principal point {c:g} is far outside the image (0 to {extent})",
             )
-    return K, CameraOut(fx=fx, fy=fy, cx=cx, cy=cy, source=source)
+    plane = None
+    if camera is not None and camera.ground_plane is not None:
+        normal, distance = normalise_plane(torch.tensor(camera.ground_plane, dtype=torch.float64))
+        plane = (*(float(x) for x in normal), -float(distance))
+    return K, CameraOut(fx=fx, fy=fy, cx=cx, cy=cy, source=source, ground_plane=plane)
 
 
 def check_prompt_geometry(prompt: Prompt, width: int, height: int) -> None:

@@ -520,6 +520,7 @@ def generate_scene(seed: int, config: SyntheticConfig | None = None) -> Scene:
         depth_map=_depth_map(cam, annotations),
         instance_mask=ids,
         image_id=f"synthetic-{seed}",
+        ground_plane=np.r_[cam.R_wc[:, 1], -cam.camera_height],  # n · X = h, n = R_wc (0, 1, 0)
     )
 
 

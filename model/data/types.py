@@ -41,6 +41,9 @@ class Scene:
     # (H, W) uint8: 1 + index of the object seen at each pixel, 0 = none (synthetic scenes only)
     instance_mask: np.ndarray | None = None
     image_id: str = ""
+    # (4,) a X + b Y + c Z + d = 0 in the camera frame: the ground the objects stand on, when
+    # known (synthetic scenes; KITTI ships it per frame). Only an input option, never a target.
+    ground_plane: np.ndarray | None = None
 
 
 @dataclass

@@ -685,6 +685,7 @@ def _prepare_vqa(
             point_2d=frame.point_2d,
             task="vqa",
             history=tuple(history),
+            ground_plane=image.camera.ground_plane,
         )
         try:
             return grounder.prepare(item)
@@ -712,6 +713,7 @@ def _prepare_ground(
         box_2d=prompt.box_2d,
         point_2d=prompt.point_2d,
         task=frame.task,
+        ground_plane=image.camera.ground_plane,
     )
     try:
         return grounder.prepare(item)

@@ -339,6 +339,7 @@ def prepare_request(
         box_2d=prompt.box_2d,
         point_2d=prompt.point_2d,
         task=params.task,
+        ground_plane=camera.ground_plane,
     )
     try:
         prepared = prepare(item)

@@ -40,6 +40,18 @@ def test_ground_in_process_writes_overlay_and_json(kitti_frame, tmp_path, capsys
     assert (np.abs(overlay.astype(int) - kitti_frame.image.astype(int)).sum(axis=2) > 30).sum() > 50
 
 
+def test_ground_in_process_with_a_ground_plane(kitti_frame, capsys):
+    argv = ["ground", str(kitti_frame.image_path), "--text", "this car", "--model", "tiny",
+            "--box", "565,175,617,225", "--fov", "80", "--json"]  # fmt: skip
+    depths = []
+    for plane in ([], ["--ground-plane", "0", "-1", "0", "1.65"]):
+        assert main([*argv, *plane]) == 0
+        response = json.loads(capsys.readouterr().out)
+        depths.append(response["detections"][0]["depth"])
+    assert response["camera"]["ground_plane"] == pytest.approx([0, 1, 0, -1.65])
+    assert depths[0] != pytest.approx(depths[1], rel=1e-3)
+
+
 def test_ground_in_process_summary_with_prompt(kitti_frame, capsys):
     code = main(
         ["ground", str(kitti_frame.image_path), "--text", "this car", "--model", "tiny",
@@ -62,6 +74,8 @@ def test_ground_in_process_summary_with_prompt(kitti_frame, capsys):
         (["--url", "http://x", "--model", "tiny"], "--model"),
         (["--url", "127.0.0.1:8000"], "http://"),
         (["--box", "10,10,5,5"], "x1 < x2"),
+        (["--ground-plane", "0", "0", "0", "1.65"], "non-zero normal"),
+        (["--ground-plane", "0", "-1", "0", "nan"], "finite"),
     ],
 )
 def test_ground_usage_errors_exit_2(kitti_frame, capsys, extra, message):

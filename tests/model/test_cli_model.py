@@ -83,6 +83,10 @@ def test_eval_vqa_reports_answer_accuracy(capsys):
             ["eval", "--data", "synthetic:1:2", "--record", "--set", "dense_window=1"],
             "drop --set",
         ),
+        (
+            ["eval", "--model", "tiny", "--data", str(KITTI_MONO3D), "--ground-plane"],
+            "have no ground plane",
+        ),
     ],
 )
 def test_eval_bad_input_exits_2(capsys, argv, message):
@@ -102,6 +106,21 @@ def test_eval_set_changes_the_read_out_of_a_trained_model(tmp_path, capsys):
         results.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
     assert [r["settings"] for r in results] == [{"dense_window": 0}, {"dense_window": 1}]
     assert results[0]["DepthError"] != results[1]["DepthError"]
+
+
+def test_eval_ground_plane_gives_the_scenes_plane_and_says_so(tmp_path, capsys):
+    assert main(_train(tmp_path, "--set", "dense_heads=true")) == 0
+    ckpt = str(tmp_path / "run" / "checkpoint.safetensors")
+    argv = ["eval", "--model", ckpt, "--data", "synthetic:1000000:4", "--prompt", "box"]
+    results = []
+    for extra in ([], ["--ground-plane"]):
+        capsys.readouterr()
+        assert main([*argv, *extra, "--json", "--threads", "1", "--record"]) == 0
+        results.append(json.loads(capsys.readouterr().out.strip().splitlines()[-1]))
+    assert [r["ground_plane"] for r in results] == [False, True]
+    assert results[0]["DepthError"] != results[1]["DepthError"]
+    card = json.loads((tmp_path / "run" / "checkpoint.json").read_text())
+    assert {"box", "box+ground_plane"} <= set(card["metrics"])  # recorded apart
 
 
 def test_eval_on_the_shared_kitti_frame(capsys):

@@ -13,6 +13,7 @@ from model import geometry
 from model.checkpoint import save_checkpoint
 from model.config import LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation, Scene
+from model.ground import ground_contact_scale, lowest_corners
 from model.heads import decode_boxes
 from model.inference import Box3DPrediction, Grounder, GroundingInput, PreparedInput, letterbox
 from model.llmi3d import LLMI3D
@@ -143,6 +144,9 @@ def test_letterbox_keeps_aspect_ratio() -> None:
         ({"image": np.zeros((10, 10, 3), np.float32)}, "uint8"),
         ({"task": "segment"}, "task"),
         ({"history": (("q", "a" * 3000),)}, "context"),
+        ({"ground_plane": (0.0, 0.0, 0.0, 1.0)}, "non-zero normal"),
+        ({"ground_plane": (0.0, 1.0, 1.65)}, r"\(a, b, c, d\)"),
+        ({"ground_plane": (0.0, 1.0, 0.0, float("inf"))}, "finite"),
     ],
 )
 def test_prepare_rejects_bad_input(grounder: Grounder, changes: dict, message: str) -> None:
@@ -150,6 +154,36 @@ def test_prepare_rejects_bad_input(grounder: Grounder, changes: dict, message: s
     bad = GroundingInput(**{**base.__dict__, **changes})
     with pytest.raises(ValueError, match=message):
         grounder.prepare(bad)
+
+
+def test_a_ground_plane_slides_every_box_along_its_ray(vqa_grounder) -> None:
+    grounder, _ = vqa_grounder
+    sample = vqa_sample(*VQA[0])
+    for task in ("ground", "vqa"):
+        base = GroundingInput(sample.scene.image, sample.scene.K, sample.text, task=task)
+
+        def run(item: GroundingInput, task: str = task) -> Box3DPrediction:
+            prepared = grounder.prepare(item)
+            box = (
+                grounder.ground([prepared])[0] if task == "ground" else grounder.answer(prepared)[1]
+            )
+            assert box is not None
+            return box
+
+        plain = run(base)
+        c, s, R = (
+            torch.tensor(v, dtype=torch.float64) for v in (plain.center, plain.size, plain.rotation)
+        )
+        down = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64)
+        lowest = float(lowest_corners(c, s, R, down) @ down)
+        plane = (0.0, -1.0, 0.0, 1.3 * lowest)  # the ground 30 % lower than the box's bottom
+        moved = run(GroundingInput(**{**base.__dict__, "ground_plane": plane}))
+        scale = float(ground_contact_scale(c, s, R, torch.tensor(plane, dtype=torch.float64)))
+        assert 1.05 < scale < 1.3  # towards the contact, held back by the model's own depth
+        np.testing.assert_allclose(moved.center, np.array(plain.center) * scale)
+        np.testing.assert_allclose(moved.size, np.array(plain.size) * scale)
+        assert moved.center_2d == pytest.approx(plain.center_2d)
+        assert moved.rotation == plain.rotation
 
 
 def test_prepare_accepts_the_longest_allowed_text(grounder: Grounder) -> None:

@@ -291,3 +291,51 @@ def test_unknown_route_and_method_are_problems(live_server):
     with live_server.client() as client:
         assert_problem(client.get("/nope"), 404)
         assert_problem(client.get("/ground"), 405)
+
+
+def test_a_ground_plane_moves_the_box_onto_it_and_is_echoed(
+    live_server, kitti_url, kitti_png, tiny_grounder
+):
+    plane = [0.0, -2.0, 0.0, 3.3]  # KITTI's level camera 1.65 m over the road, scaled by 2
+    camera = {**KITTI_K, "ground_plane": plane}
+    body = {"image": kitti_url, "camera": camera, "prompt": {"text": "the car"}}
+    with live_server.client() as client:
+        r = client.post("/ground", json=body)
+        only_plane = client.post(
+            "/ground",
+            json={**body, "camera": {"ground_plane": plane}},
+        )
+    assert r.status_code == 200, r.text
+    out = r.json()
+    assert out["camera"]["ground_plane"] == pytest.approx([0.0, 1.0, 0.0, -1.65])
+    (det,) = out["detections"]
+    ref = direct(tiny_grounder, kitti_png, kitti_K(), "the car", ground_plane=tuple(plane))
+    np.testing.assert_allclose(det["box_3d"]["center"], ref.center, atol=1e-5)
+    plain = direct(tiny_grounder, kitti_png, kitti_K(), "the car")
+    assert det["depth"] != pytest.approx(plain.depth, rel=1e-3)  # the plane did something
+    np.testing.assert_allclose(det["center_2d"], plain.center_2d, atol=1e-3)  # on the same ray
+    # a plane alone means: default intrinsics, with the plane
+    assert only_plane.status_code == 200, only_plane.text
+    assert only_plane.json()["camera"]["source"] == "default_fov"
+    assert only_plane.json()["camera"]["ground_plane"] == pytest.approx([0.0, 1.0, 0.0, -1.65])
+
+
+@pytest.mark.parametrize(
+    ("plane", "message"),
+    [
+        ([0, 0, 0, 1.65], "non-zero normal"),
+        ([0, 1, 0, 0], "through the camera"),
+        ([0, 1, 0], "4"),
+        ([0, 1, 0, "x"], "number"),
+    ],
+)
+def test_a_degenerate_ground_plane_is_a_422(live_server, kitti_url, plane, message):
+    body = {
+        "image": kitti_url,
+        "camera": {**KITTI_K, "ground_plane": plane},
+        "prompt": {"text": "car"},
+    }
+    with live_server.client() as client:
+        problem = assert_problem(client.post("/ground", json=body), 422)
+    assert message in json.dumps(problem)
+    assert problem["errors"][0]["loc"][:2] == ["body", "camera"]
