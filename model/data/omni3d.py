@@ -9,7 +9,9 @@ R_cam, bbox2D_proj, bbox2D_tight, bbox2D_trunc, valid3D, behind_camera, ...}`` a
 ``R_cam`` maps object axes to camera axes, as our ``rotation``.
 
 We add two optional annotation keys of our own, ``caption`` and ``colour``; a loaded object's
-caption is its ``caption`` when present (else the evaluation prompt is its category name).
+caption is its ``caption`` when present (else the evaluation prompt is its category name). An
+image entry may carry ``ground_plane`` ``[a, b, c, d]`` (``a X + b Y + c Z + d = 0``, camera
+frame), the ground its objects stand on (`llmi3d eval --ground-plane`).
 ``bbox_2d`` and ``center_2d`` are recomputed from the 3D box with ``model.geometry`` so that
 they follow our definitions exactly (projected corners' extent clipped to the image).
 """
@@ -196,7 +198,18 @@ def load_omni3d(
             )
         if objects:
             image = load_image(root, str(require(img, "file_path", where)), width, height)
-            scenes.append(Scene(image, K, objects, image_id=str(img.get("name", img["id"]))))
+            plane = img.get("ground_plane")
+            scenes.append(
+                Scene(
+                    image,
+                    K,
+                    objects,
+                    image_id=str(img.get("name", img["id"])),
+                    ground_plane=None
+                    if plane is None
+                    else _array(plane, (4,), f"{where}.ground_plane"),
+                )
+            )
     return scenes
 
 
@@ -239,6 +252,11 @@ def write_omni3d(
                 "src_90_rotate": 0,
                 "src_flagged": False,
             }
+            | (
+                {}
+                if scene.ground_plane is None
+                else {"ground_plane": np.asarray(scene.ground_plane, dtype=np.float64).tolist()}
+            )
         )
         for j, obj in enumerate(scene.objects):
             t = [

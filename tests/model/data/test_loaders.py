@@ -105,6 +105,7 @@ def test_omni3d_export_then_load_reproduces_the_scenes(exported):
         assert scene.image_id == original.image_id
         np.testing.assert_array_equal(scene.image, original.image)  # PNG is lossless
         np.testing.assert_allclose(scene.K, original.K, atol=1e-12)
+        np.testing.assert_allclose(scene.ground_plane, original.ground_plane, atol=1e-12)
         assert len(scene.objects) == len(original.objects)
         for a, b in zip(scene.objects, original.objects, strict=True):
             assert (a.category, a.colour) == (b.category, b.colour)
