@@ -183,9 +183,12 @@ def add_eval_command(subparsers: Any) -> None:
     _add_set_option(p, "an inference-only setting, e.g. --set dense_window=0 (not with --record)")
     p.add_argument(
         "--ground-plane",
-        action="store_true",
-        help="give the model each scene's ground plane, as a calibrated camera would "
-        "(synthetic scenes know theirs); recorded as metrics.<prompt>+ground_plane",
+        nargs="*",
+        type=float,
+        metavar="A B C D",
+        help="give the model the ground plane, as a calibrated camera would: alone, each "
+        "scene's own (synthetic scenes know theirs); with a X + b Y + c Z + d = 0, that one "
+        "for all (e.g. 0 -1 0 1.65, KITTI's rig). Recorded as metrics.<prompt>+ground_plane",
     )
     p.add_argument("--json", action="store_true", help="last stdout line: one JSON object")
     p.add_argument(
@@ -199,7 +202,8 @@ def add_eval_command(subparsers: Any) -> None:
 def run_eval(args: argparse.Namespace) -> int:
     import torch
 
-    from model.evaluate import evaluate, format_table
+    from model.evaluate import GroundPlaneUse, evaluate, format_table
+    from model.ground import normalise_plane
     from model.train import (
         eval_samples,
         json_safe,
@@ -217,8 +221,15 @@ def run_eval(args: argparse.Namespace) -> int:
                 raise ValueError(f"--threads must be >= 1, got {args.threads}")
             torch.set_num_threads(args.threads)
         samples = eval_samples(args.data, args.prompt, parse_overrides(args.synthetic))
-        if args.ground_plane and samples[0].scene.ground_plane is None:
-            raise ValueError(f"--ground-plane: the scenes of {args.data} have no ground plane")
+        plane: GroundPlaneUse = False
+        if args.ground_plane is not None:
+            if len(args.ground_plane) not in (0, 4):
+                raise ValueError("--ground-plane takes no values or four: A B C D")
+            plane = tuple(args.ground_plane) if args.ground_plane else True  # type: ignore[assignment]
+            if isinstance(plane, tuple):
+                normalise_plane(torch.tensor(plane, dtype=torch.float64))
+            elif samples[0].scene.ground_plane is None:
+                raise ValueError(f"--ground-plane: the scenes of {args.data} have no ground plane")
         settings = parse_overrides(args.overrides)
         if args.record and settings:
             raise ValueError("--record keeps the model card's metrics as shipped: drop --set")
@@ -231,9 +242,7 @@ def run_eval(args: argparse.Namespace) -> int:
         return _fail("eval", err)
     grounder.model.eval()
     with torch.inference_mode():
-        metrics = evaluate(
-            grounder, samples, args.prompt, args.iou, args.batch_size, args.ground_plane
-        )
+        metrics = evaluate(grounder, samples, args.prompt, args.iou, args.batch_size, plane)
     metrics = {
         "model": grounder.name,
         "data": args.data,
@@ -242,7 +251,7 @@ def run_eval(args: argparse.Namespace) -> int:
         **metrics,
     }
     if checkpoint is not None:
-        key = args.prompt + ("+ground_plane" if args.ground_plane else "")
+        key = args.prompt + ("" if plane is False else "+ground_plane")
         key = key if args.iou == "exact" else f"{key}/{args.iou}"
         record_metrics(checkpoint, key, {k: v for k, v in metrics.items() if k != "model"})
     sys.stdout.write(format_table(metrics) + "\n")

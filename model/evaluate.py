@@ -38,6 +38,8 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 IoUMode = Literal["exact", "axis-aligned"]
+# False: no plane; True: each scene's own; (a, b, c, d): one plane for all (a fixed rig)
+GroundPlaneUse = bool | tuple[float, float, float, float]
 IOU_MODES: tuple[str, ...] = ("exact", "axis-aligned")
 THRESHOLDS: tuple[float, ...] = (0.25, 0.5)
 REQUIRED_KEYS: tuple[str, ...] = (
@@ -188,10 +190,11 @@ def answer_matches(predicted: str, expected: str) -> bool:
 
 
 def grounding_input(
-    sample: GroundingSample, kind: PromptKind | None = None, ground_plane: bool = False
+    sample: GroundingSample, kind: PromptKind | None = None, ground_plane: GroundPlaneUse = False
 ) -> Any:
     """The `GroundingInput` a user would send for `sample`, re-prompted as `kind` if given;
-    with `ground_plane` also the scene's ground plane (ValueError if the scene has none).
+    `ground_plane` True gives it the scene's ground plane (ValueError if the scene has none),
+    an (a, b, c, d) that plane for every scene (a fixed rig, as KITTI's).
 
     `kind` drops the visual prompts the kind does not use ("caption" keeps only the text) and
     keeps those the sample carries; a "box"/"point" kind needs the sample to have that prompt.
@@ -205,8 +208,10 @@ def grounding_input(
         box_2d = tuple(float(x) for x in sample.object.bbox_2d)  # type: ignore[assignment]
     if kind == "point" and point_2d is None:
         point_2d = tuple(float(x) for x in sample.object.center_2d)  # type: ignore[assignment]
-    plane = sample.scene.ground_plane if ground_plane else None
-    if ground_plane and plane is None:
+    plane = ground_plane if isinstance(ground_plane, tuple) else None
+    if ground_plane is True:
+        plane = sample.scene.ground_plane
+    if ground_plane is not False and plane is None:
         raise ValueError(f"scene {sample.scene.image_id or '?'} has no ground plane")
     return GroundingInput(
         image=sample.scene.image,
@@ -224,10 +229,10 @@ def ground_batched(
     samples: Sequence[GroundingSample],
     kind: PromptKind | None = None,
     batch_size: int = 16,
-    ground_plane: bool = False,
+    ground_plane: GroundPlaneUse = False,
 ) -> tuple[list[Box3DPrediction], float]:
-    """`Grounder.ground` over `samples` (re-prompted as `kind`, given their scenes' ground
-    planes with `ground_plane`) in batches → (one box per sample, seconds in the model)."""
+    """`Grounder.ground` over `samples` (re-prompted as `kind`, with `ground_plane` as in
+    `grounding_input`) in batches → (one box per sample, seconds spent in the model)."""
     boxes: list[Box3DPrediction] = []
     model_seconds = 0.0
     for start in range(0, len(samples), batch_size):
@@ -248,10 +253,10 @@ def evaluate(
     kind: PromptKind | None = None,
     iou: IoUMode = "exact",
     batch_size: int = 16,
-    ground_plane: bool = False,
+    ground_plane: GroundPlaneUse = False,
 ) -> dict[str, Any]:
     """Ground every sample with `grounder` (batched) and score it; `kind=None` keeps each
-    sample's own prompt kind; `ground_plane` gives the model each scene's ground plane. VQA
+    sample's own prompt kind; `ground_plane` as in `grounding_input`. VQA
     samples go through `Grounder.answer` one at a time and add `answer_accuracy`. Adds
     `latency_ms_per_box`: model wall time per prompt."""
     if batch_size < 1:
@@ -277,7 +282,9 @@ def evaluate(
     metrics = compute_metrics(predictions, [s.object for s in samples], iou)
     metrics["latency_ms_per_box"] = 1000.0 * model_seconds / len(samples)
     metrics["prompt"] = kind or "mixed"
-    metrics["ground_plane"] = ground_plane
+    metrics["ground_plane"] = (
+        list(ground_plane) if isinstance(ground_plane, tuple) else ground_plane
+    )
     if vqa_idx:
         metrics["answer_accuracy"] = float(np.mean(answers_right))
     return metrics

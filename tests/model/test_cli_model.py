@@ -87,6 +87,25 @@ def test_eval_vqa_reports_answer_accuracy(capsys):
             ["eval", "--model", "tiny", "--data", str(KITTI_MONO3D), "--ground-plane"],
             "have no ground plane",
         ),
+        (
+            ["eval", "--model", "tiny", "--data", "synthetic:1:2", "--ground-plane", "0", "1"],
+            "no values or four",
+        ),
+        (
+            [
+                "eval",
+                "--model",
+                "tiny",
+                "--data",
+                "synthetic:1:2",
+                "--ground-plane",
+                "0",
+                "0",
+                "0",
+                "1",
+            ],
+            "non-zero normal",
+        ),
     ],
 )
 def test_eval_bad_input_exits_2(capsys, argv, message):
@@ -130,6 +149,13 @@ def test_eval_on_the_shared_kitti_frame(capsys):
     assert code == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert result["n"] >= 1 and set(REQUIRED_KEYS) <= set(result)
+    # KITTI's rig: the camera 1.65 m over a level road, one plane for every frame
+    rig = ["--ground-plane", "0", "-1", "0", "1.65"]
+    code = main(["eval", "--model", "tiny", "--data", str(KITTI_MONO3D), *rig, "--json"])
+    assert code == 0
+    on_plane = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert on_plane["ground_plane"] == [0, -1, 0, 1.65]
+    assert on_plane["DepthError"] != pytest.approx(result["DepthError"])
 
 
 def test_train_writes_checkpoint_metrics_and_curve(tmp_path, capsys):
