@@ -755,3 +755,17 @@ def test_not_ready_closes_1013_and_ready_again_serves(server: Server) -> None:
         server.app.state.ready = True
     assert code == 1013 and "not ready" in reason
     assert asyncio.run(pong()) == "pong"
+
+
+def test_a_ground_request_uses_the_cameras_ground_plane(server: Server, kitti_url: str) -> None:
+    async def ask(camera: dict[str, Any], request_id: str) -> dict[str, Any]:
+        async with await _connect(server.url) as ws:
+            body = {"image": kitti_url, "camera": camera, "prompt": {"text": "the car"}}
+            await _send(ws, {"type": "ground.request", "request_id": request_id, **body})
+            (detection,) = _of_type(await _until_done(ws, request_id), "response.detection")
+            return detection["detection"]
+
+    plain = asyncio.run(ask(KITTI_CAMERA, "a"))
+    on_plane = asyncio.run(ask({**KITTI_CAMERA, "ground_plane": [0, -1, 0, 1.65]}, "b"))
+    assert on_plane["depth"] != pytest.approx(plain["depth"], rel=1e-3)
+    assert on_plane["center_2d"] == pytest.approx(plain["center_2d"], abs=1e-3)  # same ray
