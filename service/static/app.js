@@ -88,6 +88,16 @@
 
   /** The request's camera object, or null for the server's default; throws on bad input. */
   function cameraBody() {
+    const intrinsics = intrinsicsBody();
+    const raw = $("ground-height").value.trim();
+    if (raw === "") return intrinsics;
+    const height = parseFloat(raw);
+    if (!(height > 0)) throw new Error("the camera height must be a positive number of metres");
+    // a level camera `height` metres over the ground: the plane Y = height, i.e. -Y + h = 0
+    return { ...(intrinsics || {}), ground_plane: [0, -1, 0, height] };
+  }
+
+  function intrinsicsBody() {
     if (state.cameraMode === "fov") {
       const fov = parseFloat($("fov").value);
       if (!(fov > 0 && fov < 180)) throw new Error("FOV must be between 0 and 180 degrees");

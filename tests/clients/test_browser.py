@@ -169,6 +169,20 @@ def test_ground_the_car(browser, live_server, kitti_frame):
 
     _screenshot(driver, "ground.png")  # artifacts/browser/: tests never write tracked files
 
+    # a level camera 1.65 m over the road: the request carries the plane, the reply echoes it
+    driver.find_element(By.ID, "ground-height").send_keys("1.65")
+    driver.find_element(By.ID, "ground-btn").click()
+    _wait(
+        driver,
+        lambda d: "ground_plane" in json.loads(d.find_element(By.ID, "json-output").text)["camera"],
+    )
+    body = json.loads(driver.find_element(By.ID, "json-output").text)
+    assert body["camera"]["ground_plane"] == pytest.approx([0, 1, 0, -1.65])
+    driver.find_element(By.ID, "ground-height").clear()
+    driver.find_element(By.ID, "ground-height").send_keys("-2")
+    driver.find_element(By.ID, "ground-btn").click()
+    assert "camera height" in driver.find_element(By.ID, "status").text
+
 
 def test_ground_errors_are_shown(browser, live_server, kitti_frame):
     from selenium.webdriver.common.by import By
