@@ -88,7 +88,9 @@ class Camera(BaseModel):
         pinhole = (self.fx, self.fy, self.cx, self.cy)
         forms = [any(v is not None for v in pinhole), self.K is not None, self.fov_deg is not None]
         if sum(forms) > 1 or (sum(forms) == 0 and self.ground_plane is None):
-            raise ValueError("give exactly one of: fx/fy/cx/cy, K, fov_deg")
+            raise ValueError(
+                "give exactly one of: fx/fy/cx/cy, K, fov_deg (or none, beside a ground_plane)"
+            )
         if self.ground_plane is not None:
             normalise_plane(torch.tensor(self.ground_plane, dtype=torch.float64))
         if forms[0] and any(v is None for v in pinhole):
