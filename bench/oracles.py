@@ -17,7 +17,10 @@ scored with the same exact oriented IoU as `llmi3d eval`. Two questions:
 3. **Where a model loses** (`--model NAME`): its boxes with one part replaced by the truth at
    a time (depth along the predicted ray, the whole centre, size, rotation). The accuracy each
    swap gains is what perfecting that part alone would buy. For captions also how often it
-   picks the right object (its box's centre inside the object's 2D box), by caption form.
+   picks the right object (its box's centre inside the object's 2D box), by caption form. And
+   how its log depth error follows the scene's camera height (which the image does not show),
+   and its boxes moved onto the scene's true ground plane (`model/ground.py`, what
+   `llmi3d eval --ground-plane` measures).
 
     python bench/oracles.py [--data synthetic:1000000:500] [--prompt caption]
     python bench/oracles.py --model default --data synthetic:2000000:300 --prompt box
@@ -95,8 +98,35 @@ def component_swaps(pred: BoxArrays, gt: BoxArrays) -> dict[str, BoxArrays]:
     }
 
 
+def camera_height_dependence(
+    pred: BoxArrays, gt: BoxArrays, planes: np.ndarray
+) -> dict[str, float]:
+    """Correlation and least-squares slope of the log depth error log(Z_pred / Z_true) against
+    the log camera height over the ground, planes (N, 4) as `Scene.ground_plane`. A slope of
+    -1 is a model that reads depth from ground contact with one fixed camera height."""
+    err = np.log(pred.center[:, 2] / gt.center[:, 2])
+    log_h = np.log(np.abs(planes[:, 3]) / np.linalg.norm(planes[:, :3], axis=1))
+    slope, _ = np.polyfit(log_h, err, 1)
+    return {"corr": float(np.corrcoef(log_h, err)[0, 1]), "slope": float(slope)}
+
+
+def on_ground_plane(pred: BoxArrays, planes: np.ndarray) -> BoxArrays:
+    """The boxes moved onto their scenes' ground planes (N, 4), as `Grounder` does with one."""
+    import torch
+
+    from model.ground import ground_contact_scale, scale_boxes
+
+    center, size = (torch.from_numpy(a) for a in (pred.center, pred.size))
+    scale = ground_contact_scale(
+        center, size, torch.from_numpy(pred.rotation), torch.from_numpy(planes)
+    )
+    center, size = scale_boxes(center, size, scale)
+    return BoxArrays(center.numpy(), size.numpy(), pred.rotation)
+
+
 def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str, object]:
-    """Ground `samples` with `model` (as `llmi3d eval`), then score `component_swaps`."""
+    """Ground `samples` with `model` (as `llmi3d eval`), then score `component_swaps`, the
+    boxes on the true ground plane and the depth error's dependence on the camera height."""
     import torch
 
     from model.evaluate import ground_batched
@@ -107,10 +137,13 @@ def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str,
     with torch.no_grad():
         boxes, _ = ground_batched(grounder, samples, prompt, batch_size=32)
     gt = BoxArrays.from_annotations([s.object for s in samples])
-    swaps = component_swaps(BoxArrays.from_predictions(boxes), gt)
+    pred = BoxArrays.from_predictions(boxes)
+    planes = np.array([s.scene.ground_plane for s in samples], dtype=np.float64)  # (N, 4)
+    swaps = component_swaps(pred, gt) | {"the true ground plane": on_ground_plane(pred, planes)}
     out: dict[str, object] = {
         "model": model,
         "swaps": {name: _accuracy(box_ious(b, gt)) for name, b in swaps.items()},
+        "depth_error_vs_camera_height": camera_height_dependence(pred, gt, planes),
     }
     if prompt == "caption":
         out["selection"] = selection_by_caption(list(samples), [b.center_2d for b in boxes])

@@ -9,8 +9,10 @@ import pytest
 
 from bench.oracles import (
     _yaw,
+    camera_height_dependence,
     component_swaps,
     model_swaps,
+    on_ground_plane,
     scale_oracle,
     scene_scale_oracle,
     selection_by_caption,
@@ -61,7 +63,26 @@ def test_model_swaps_scores_a_model_on_every_swap() -> None:
     out = model_swaps("tiny", samples, "box")
     swaps = out["swaps"]
     assert isinstance(swaps, dict) and "model" in swaps and "true centre" in swaps
+    assert "the true ground plane" in swaps
     assert all(0.0 <= v["Acc@0.25"] <= 1.0 for v in swaps.values())
+    assert -1.0 <= out["depth_error_vs_camera_height"]["corr"] <= 1.0
+
+
+def test_a_model_that_assumes_one_camera_height_shows_slope_minus_one() -> None:
+    samples = list(SyntheticDataset(8, 12, prompt_kinds=("box",)))
+    gt = BoxArrays.from_annotations([s.object for s in samples])
+    planes = np.array([s.scene.ground_plane for s in samples])
+    h = -planes[:, 3]  # synthetic planes have unit normals
+    # depth from ground contact with h taken as 1.5 m: Z scales by 1.5 / h
+    assumed = BoxArrays(gt.center * (1.5 / h)[:, None], gt.size * (1.5 / h)[:, None], gt.rotation)
+    dependence = camera_height_dependence(assumed, gt, planes)
+    assert dependence["slope"] == pytest.approx(-1.0) and dependence["corr"] == pytest.approx(-1.0)
+    # and the true plane puts those boxes back (within the 2x gate they all are)
+    restored = on_ground_plane(assumed, planes)
+    assert (
+        np.abs(np.log(restored.center[:, 2] / gt.center[:, 2])).mean()
+        < 0.5 * np.abs(np.log(assumed.center[:, 2] / gt.center[:, 2])).mean()
+    )
 
 
 def test_scene_scale_oracle_pools_one_factor_over_the_scene() -> None:
