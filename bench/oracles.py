@@ -104,8 +104,12 @@ def camera_height_dependence(
     """Correlation and least-squares slope of the log depth error log(Z_pred / Z_true) against
     the log camera height over the ground, planes (N, 4) as `Scene.ground_plane`. A slope of
     -1 is a model that reads depth from ground contact with one fixed camera height."""
+    import torch
+
+    from model.ground import normalise_plane
+
     err = np.log(pred.center[:, 2] / gt.center[:, 2])
-    log_h = np.log(np.abs(planes[:, 3]) / np.linalg.norm(planes[:, :3], axis=1))
+    log_h = np.log(normalise_plane(torch.from_numpy(planes))[1].numpy())
     slope, _ = np.polyfit(log_h, err, 1)
     return {"corr": float(np.corrcoef(log_h, err)[0, 1]), "slope": float(slope)}
 
@@ -114,13 +118,11 @@ def on_ground_plane(pred: BoxArrays, planes: np.ndarray) -> BoxArrays:
     """The boxes moved onto their scenes' ground planes (N, 4), as `Grounder` does with one."""
     import torch
 
-    from model.ground import ground_contact_scale, scale_boxes
+    from model.ground import rest_on_plane
 
-    center, size = (torch.from_numpy(a) for a in (pred.center, pred.size))
-    scale = ground_contact_scale(
-        center, size, torch.from_numpy(pred.rotation), torch.from_numpy(planes)
+    center, size = rest_on_plane(
+        *(torch.from_numpy(a) for a in (pred.center, pred.size, pred.rotation, planes))
     )
-    center, size = scale_boxes(center, size, scale)
     return BoxArrays(center.numpy(), size.numpy(), pred.rotation)
 
 

@@ -104,3 +104,11 @@ def scale_boxes(center: Tensor, size: Tensor, scale: Tensor) -> tuple[Tensor, Te
     """Boxes scaled about the camera centre by ``scale`` (...): same projection, same
     rotation; → (center, size)."""
     return center * scale[..., None], size * scale[..., None]
+
+
+def rest_on_plane(
+    center: Tensor, size: Tensor, rotation: Tensor, plane: Tensor
+) -> tuple[Tensor, Tensor]:
+    """The boxes moved along their rays onto the ground plane with the default weights:
+    `scale_boxes` by `ground_contact_scale`; → (center, size)."""
+    return scale_boxes(center, size, ground_contact_scale(center, size, rotation, plane))

@@ -36,7 +36,7 @@ from model import geometry
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
-from model.ground import ground_contact_scale, normalise_plane, scale_boxes
+from model.ground import normalise_plane, rest_on_plane
 from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
@@ -579,12 +579,11 @@ class Grounder:
     ) -> Box3DPrediction:
         center, size = boxes["center"][i], boxes["size"][i]
         if item.ground_plane is not None:
-            center_t, size_t = torch.from_numpy(center), torch.from_numpy(size)
-            scale = ground_contact_scale(
-                center_t, size_t, torch.from_numpy(boxes["rotation"][i]),
+            moved = rest_on_plane(
+                *(torch.from_numpy(a) for a in (center, size, boxes["rotation"][i])),
                 torch.from_numpy(item.ground_plane),
-            )  # fmt: skip
-            center, size = (t.numpy() for t in scale_boxes(center_t, size_t, scale))
+            )
+            center, size = (t.numpy() for t in moved)
         uv = item.to_image_pixels(boxes["center_2d"][i])
         return Box3DPrediction(
             label=label,

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import numpy as np
 import pytest
 import torch
 
 from model import geometry
 from model.data.synthetic import generate_scene
+from model.evaluate import BoxArrays
 from model.ground import (
     ground_contact_scale,
     lowest_corners,
@@ -20,10 +20,10 @@ def scene_boxes(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, to
     """The true boxes of a synthetic scene (N, ...) and its ground plane (4,), float64."""
     scene = generate_scene(seed)
     assert scene.ground_plane is not None
-    objs = scene.objects
-    center = torch.tensor(np.array([o.center for o in objs]))
-    size = torch.tensor(np.array([o.size for o in objs]))
-    rotation = torch.tensor(np.array([o.rotation for o in objs]))
+    boxes = BoxArrays.from_annotations(scene.objects)
+    center, size, rotation = (
+        torch.from_numpy(a) for a in (boxes.center, boxes.size, boxes.rotation)
+    )
     return center, size, rotation, torch.from_numpy(scene.ground_plane)
 
 
