@@ -3,6 +3,8 @@
     python bench/ablations.py data            # render the train / eval sets once (Omni3D JSON)
     python bench/ablations.py run [--only full,text3d] [--steps 400] [--lr 2e-3]
     python bench/ablations.py report          # markdown tables (docs/RESULTS.md)
+    python bench/ablations.py run --round dense   # the same questions over the dense heads
+    python bench/ablations.py report --round dense
     python bench/ablations.py latency         # ms/box of 3D Query vs Text3D, nothing else running
 
 Every run trains the `tiny` config at hr_size=96 from scratch on box prompts (the 2D box is
@@ -25,6 +27,13 @@ Groups:
 - encoder: without the HR branch / the depth branch / SECBA vs the full encoder;
 - context: the dense heads with and without `dense_context` on a fixed rig where ground contact,
   not apparent size, tells depth (`run --only rig_dense,rig_context --steps 1200`).
+
+Two rounds. "paper" (the default) is the list above on the paper's 3D Query at 400 steps. At
+that budget most runs barely learn (Acc@0.25 0.00-0.07), so "dense" asks the questions again on
+the architecture the shipped model uses (dense heads, box assignment, flip-symmetric rotation
+loss) with 4x the steps (1 600): geometry, focal generalisation, rotation and encoder over the
+dense heads, and decoding (Text3D, plain heads, the readout) against them. Runs the dense heads
+cannot take (direct_xyz, no HR branch) stay in the paper round only.
 """
 
 from __future__ import annotations
@@ -58,6 +67,14 @@ DATASETS: dict[str, tuple[int, int, dict[str, Any]]] = {
 # The ablations were run before the flip-symmetric rotation loss existed: they keep the plain L1
 # (the "flip_symmetric" run measures the change).
 BASE_OVERRIDES: dict[str, Any] = {"hr_size": 96, "rotation_flip_symmetric": False}
+# The dense round's baseline: the shipped model's box decoding on the same tiny network.
+DENSE_OVERRIDES: dict[str, Any] = {
+    "hr_size": 96,
+    "rotation_flip_symmetric": True,
+    "dense_heads": True,
+    "dense_assign": "box",
+}
+NO_DENSE: dict[str, Any] = {"dense_heads": False, "dense_assign": "center"}
 
 
 @dataclass(frozen=True)
@@ -117,6 +134,55 @@ RUNS: tuple[Run, ...] = (
 )
 
 
+DEPTH_MODES = ("virtual+height", "metric", "virtual", "height")
+DENSE_RUNS: tuple[Run, ...] = (
+    Run("full", ("geometry", "decoding", "rotation", "encoder")),
+    *(Run(mode, ("geometry",), {"depth_mode": mode}) for mode in DEPTH_MODES[1:]),
+    Run("readout", ("decoding",), NO_DENSE),
+    Run("plain_heads", ("decoding",), {**NO_DENSE, "query_readout": False}),
+    Run("text3d", ("decoding",), {**NO_DENSE, "box_decoding": "text"}),
+    Run("euler", ("rotation",), {"rotation": "euler"}),
+    Run("6d_egocentric", ("rotation",), {"rotation": "6d_egocentric"}),
+    Run("no_flip_symmetric", ("rotation",), {"rotation_flip_symmetric": False}),
+    Run("no_depth_branch", ("encoder",), {"use_depth_branch": False}),
+    Run("no_secba", ("encoder",), {"use_secba": False}),
+    *(
+        Run(
+            f"focal_{mode}",
+            ("focal",),
+            {"depth_mode": mode},
+            train="train_narrow",
+            evals=("eval_narrow", "eval_wide"),
+        )
+        for mode in DEPTH_MODES
+    ),
+)
+
+
+@dataclass(frozen=True)
+class Round:
+    """One set of runs over one baseline: where they are kept and how long each trains."""
+
+    base: dict[str, Any]
+    runs: tuple[Run, ...]
+    steps: int
+    work: Path
+    results: Path
+
+
+ROUNDS: dict[str, Round] = {
+    "paper": Round(BASE_OVERRIDES, RUNS, 400, WORK, RESULTS),
+    "dense": Round(
+        DENSE_OVERRIDES, DENSE_RUNS, 1600, WORK / "dense", RESULTS.with_name("ablations-dense.json")
+    ),
+}
+
+
+def run_overrides(round_: Round, run: Run) -> dict[str, Any]:
+    """The config overrides of one run: the round's baseline with the run's change on top."""
+    return {**round_.base, **run.overrides}
+
+
 def dataset_path(name: str) -> Path:
     return WORK / "data" / name / "annotations.json"
 
@@ -135,17 +201,19 @@ def make_data() -> None:
         print(f"{name}: {n} scenes in {time.perf_counter() - t0:.0f} s")
 
 
-def _load_results() -> dict[str, Any]:
-    """Every finished run's result (runs/ablations/<name>/result.json), in RUNS order."""
+def _load_results(round_: Round) -> dict[str, Any]:
+    """Every finished run's result (<round's work>/<name>/result.json), in the round's order."""
     runs = {}
-    for run in RUNS:
-        path = WORK / run.name / "result.json"
+    for run in round_.runs:
+        path = round_.work / run.name / "result.json"
         if path.is_file():
             runs[run.name] = json.loads(path.read_text())
     return {"runs": runs}
 
 
-def run_one(run: Run, steps: int, batch_size: int, lr: float, eval_batch: int) -> dict[str, Any]:
+def run_one(
+    round_: Round, run: Run, steps: int, batch_size: int, lr: float, eval_batch: int
+) -> dict[str, Any]:
     import torch
 
     from model.evaluate import evaluate
@@ -154,14 +222,14 @@ def run_one(run: Run, steps: int, batch_size: int, lr: float, eval_batch: int) -
 
     settings = TrainSettings(
         config="tiny",
-        overrides={**BASE_OVERRIDES, **run.overrides},
+        overrides=run_overrides(round_, run),
         data=str(dataset_path(run.train)),
         prompt_kinds=("box",),
         steps=steps,
         batch_size=batch_size,
         lr=lr,
         threads=1,
-        out=str(WORK / run.name),
+        out=str(round_.work / run.name),
         checkpoint_every=10**9,
         progress=False,
         plot=False,
@@ -169,7 +237,7 @@ def run_one(run: Run, steps: int, batch_size: int, lr: float, eval_batch: int) -
     t0 = time.perf_counter()
     result = Trainer(settings).train()
     train_s = time.perf_counter() - t0
-    grounder = Grounder.from_pretrained(str(WORK / run.name / "checkpoint.safetensors"))
+    grounder = Grounder.from_pretrained(str(round_.work / run.name / "checkpoint.safetensors"))
     evals = {}
     with torch.inference_mode():
         for name in run.evals:
@@ -182,7 +250,7 @@ def run_one(run: Run, steps: int, batch_size: int, lr: float, eval_batch: int) -
                 f"{m['latency_ms_per_box']:.1f} ms/box"
             )
     return {
-        "overrides": {**BASE_OVERRIDES, **run.overrides},
+        "overrides": run_overrides(round_, run),
         "train": run.train,
         "steps": result.steps,
         "batch_size": batch_size,
@@ -201,21 +269,26 @@ def json_safe(value: Any) -> Any:
 
 
 def run_all(
-    only: list[str] | None, steps: int, batch_size: int, lr: float, eval_batch: int
+    round_: Round,
+    only: list[str] | None,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    eval_batch: int,
 ) -> None:
-    order = only or [run.name for run in RUNS]
-    by_name = {run.name: run for run in RUNS}
+    order = only or [run.name for run in round_.runs]
+    by_name = {run.name: run for run in round_.runs}
     unknown = [name for name in order if name not in by_name]
     if unknown:
         raise SystemExit(f"unknown runs {unknown}; known: {list(by_name)}")
     for run in (by_name[name] for name in order):
-        if (WORK / run.name / "result.json").is_file():
-            print(f"{run.name}: done already (delete {WORK / run.name} to rerun)")
+        out = round_.work / run.name
+        if (out / "result.json").is_file():
+            print(f"{run.name}: done already (delete {out} to rerun)")
             continue
         print(f"{run.name}: {run.overrides or 'baseline'}", flush=True)
-        result = run_one(run, steps, batch_size, lr, eval_batch)
-        text = json.dumps(json_safe(result), indent=1)
-        (WORK / run.name / "result.json").write_text(text + "\n")
+        result = run_one(round_, run, steps, batch_size, lr, eval_batch)
+        (out / "result.json").write_text(json.dumps(json_safe(result), indent=1) + "\n")
 
 
 def _fmt(m: dict[str, Any], key: str) -> str:
@@ -225,11 +298,11 @@ def _fmt(m: dict[str, Any], key: str) -> str:
     )
 
 
-def report() -> str:
-    """Markdown tables of every finished run; also writes them all to bench/results/."""
-    results = _load_results()["runs"]
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"runs": results}, indent=1) + "\n")
+def report(round_: Round) -> str:
+    """Markdown tables of every finished run of a round; also writes them to bench/results/."""
+    results = _load_results(round_)["runs"]
+    round_.results.parent.mkdir(parents=True, exist_ok=True)
+    round_.results.write_text(json.dumps({"runs": results}, indent=1) + "\n")
     lines: list[str] = []
     titles = {
         "geometry": "Geometry (train and test FOV 28-100°)",
@@ -240,7 +313,7 @@ def report() -> str:
         "context": "Dense context on a fixed rig (camera height 1.5 m, sizes ±40 %)",
     }
     for group, title in titles.items():
-        runs = [r for r in RUNS if group in r.groups and r.name in results]
+        runs = [r for r in round_.runs if group in r.groups and r.name in results]
         if not runs:
             continue
         lines += [f"#### {title}", ""]
@@ -295,24 +368,27 @@ def main() -> None:
     sub = parser.add_subparsers(dest="command", required=True)
     sub.add_parser("data")
     r = sub.add_parser("run")
+    r.add_argument("--round", choices=tuple(ROUNDS), default="paper")
     r.add_argument("--only", help="comma-separated run names, run in this order")
-    r.add_argument("--steps", type=int, default=400)
+    r.add_argument("--steps", type=int, help="optimizer steps (default: the round's)")
     r.add_argument("--lr", type=float, default=2e-3)
     r.add_argument("--batch-size", type=int, default=16)
     r.add_argument("--eval-batch", type=int, default=32)
-    sub.add_parser("report")
+    sub.add_parser("report").add_argument("--round", choices=tuple(ROUNDS), default="paper")
     sub.add_parser("latency")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if args.command == "data":
         make_data()
     elif args.command == "run":
+        round_ = ROUNDS[args.round]
         only = args.only.split(",") if args.only else None
-        run_all(only, args.steps, args.batch_size, args.lr, args.eval_batch)
+        steps = args.steps or round_.steps
+        run_all(round_, only, steps, args.batch_size, args.lr, args.eval_batch)
     elif args.command == "latency":
         latency(["full", "plain_heads", "text3d"])
     else:
-        print(report())
+        print(report(ROUNDS[args.round]))
 
 
 if __name__ == "__main__":

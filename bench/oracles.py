@@ -20,7 +20,8 @@ scored with the same exact oriented IoU as `llmi3d eval`. Two questions:
    picks the right object (its box's centre inside the object's 2D box), by caption form. And
    how its log depth error follows the scene's camera height (which the image does not show),
    and its boxes moved onto the scene's true ground plane (`model/ground.py`, what
-   `llmi3d eval --ground-plane` measures).
+   `llmi3d eval --ground-plane` measures), and onto a plane with the true normal but the
+   camera height pooled from its own boxes of every object in the scene (`pooled_planes`).
 
     python bench/oracles.py [--data synthetic:1000000:500] [--prompt caption]
     python bench/oracles.py --model default --data synthetic:2000000:300 --prompt box
@@ -33,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -40,6 +42,9 @@ from model.data.prompts import parse_caption
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.evaluate import BoxArrays, box_ious
+
+if TYPE_CHECKING:
+    from model.inference import Grounder
 
 RESULTS = Path(__file__).resolve().parent / "results" / "oracles.json"
 # (sigma log depth, sigma log size, sigma yaw in radians)
@@ -126,6 +131,33 @@ def on_ground_plane(pred: BoxArrays, planes: np.ndarray) -> BoxArrays:
     return BoxArrays(center.numpy(), size.numpy(), pred.rotation)
 
 
+def pooled_planes(grounder: Grounder, samples: list[GroundingSample]) -> np.ndarray:
+    """Each sample's scene plane with its true normal but the camera height pooled from the
+    model's own boxes of every object in the scene (box prompts): the geometric mean of each
+    box's lowest corner along the normal. What a scene-level reasoner built from the model's
+    per-object depths could know → (N, 4)."""
+    import torch
+
+    from model.evaluate import ground_batched
+    from model.ground import lowest_corners, normalise_plane
+
+    prompts = [
+        GroundingSample(s.scene, j, "box", o.category)
+        for s in samples
+        for j, o in enumerate(s.scene.objects)
+    ]
+    owner = np.repeat(np.arange(len(samples)), [len(s.scene.objects) for s in samples])
+    boxes = BoxArrays.from_predictions(ground_batched(grounder, prompts, "box", 32)[0])
+    planes = torch.from_numpy(np.array([s.scene.ground_plane for s in samples], dtype=np.float64))
+    normal = normalise_plane(planes)[0]  # (N, 3)
+    low = lowest_corners(
+        *(torch.from_numpy(a) for a in (boxes.center, boxes.size, boxes.rotation)), normal[owner]
+    )
+    log_h = np.log(np.clip((low * normal[owner]).sum(-1).numpy(), 1e-3, None))  # (M,)
+    height = np.exp(np.bincount(owner, log_h) / np.bincount(owner))  # (N,)
+    return np.concatenate([normal.numpy(), -height[:, None]], axis=1)
+
+
 def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str, object]:
     """Ground `samples` with `model` (as `llmi3d eval`), then score `component_swaps`, the
     boxes on the true ground plane and the depth error's dependence on the camera height."""
@@ -141,7 +173,12 @@ def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str,
     gt = BoxArrays.from_annotations([s.object for s in samples])
     pred = BoxArrays.from_predictions(boxes)
     planes = np.array([s.scene.ground_plane for s in samples], dtype=np.float64)  # (N, 4)
-    swaps = component_swaps(pred, gt) | {"the true ground plane": on_ground_plane(pred, planes)}
+    with torch.no_grad():
+        pooled = pooled_planes(grounder, list(samples))
+    swaps = component_swaps(pred, gt) | {
+        "the true ground plane": on_ground_plane(pred, planes),
+        "a plane pooled from its own boxes": on_ground_plane(pred, pooled),
+    }
     out: dict[str, object] = {
         "model": model,
         "swaps": {name: _accuracy(box_ious(b, gt)) for name, b in swaps.items()},

@@ -13,12 +13,14 @@ from bench.oracles import (
     component_swaps,
     model_swaps,
     on_ground_plane,
+    pooled_planes,
     scale_oracle,
     scene_scale_oracle,
     selection_by_caption,
 )
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
 from model.evaluate import BoxArrays, box_ious
+from model.inference import Box3DPrediction, GroundingInput
 
 
 @pytest.fixture(scope="module")
@@ -63,7 +65,7 @@ def test_model_swaps_scores_a_model_on_every_swap() -> None:
     out = model_swaps("tiny", samples, "box")
     swaps = out["swaps"]
     assert isinstance(swaps, dict) and "model" in swaps and "true centre" in swaps
-    assert "the true ground plane" in swaps
+    assert "the true ground plane" in swaps and "a plane pooled from its own boxes" in swaps
     assert all(0.0 <= v["Acc@0.25"] <= 1.0 for v in swaps.values())
     assert -1.0 <= out["depth_error_vs_camera_height"]["corr"] <= 1.0
 
@@ -113,3 +115,47 @@ def test_selection_counts_a_centre_inside_the_prompted_box() -> None:
     assert sum(v["n"] for k, v in right.items() if k != "all") == 10
     mixed = selection_by_caption(samples, inside[:5] + outside[5:])
     assert mixed["all"]["selected"] == 0.5
+
+
+class _TrueBoxes:
+    """A stand-in grounder that answers each box prompt with the prompted object's true box,
+    scaled about the camera by `scale`."""
+
+    def __init__(self, samples: list, scale: float) -> None:
+        self.objects = {
+            (id(s.scene.image), tuple(float(x) for x in o.bbox_2d)): o
+            for s in samples
+            for o in s.scene.objects
+        }
+        self.scale = scale
+
+    def prepare(self, item: GroundingInput) -> GroundingInput:
+        return item
+
+    def ground(self, items: list[GroundingInput]) -> list[Box3DPrediction]:
+        out = []
+        for item in items:
+            o = self.objects[(id(item.image), item.box_2d)]
+            center = np.asarray(o.center) * self.scale
+            out.append(
+                Box3DPrediction(
+                    label=o.category,
+                    center_2d=tuple(o.center_2d),
+                    depth=float(center[2]),
+                    center=tuple(center),
+                    size=tuple(np.asarray(o.size) * self.scale),
+                    rotation=tuple(map(tuple, o.rotation)),
+                )
+            )
+        return out
+
+
+def test_pooled_planes_read_the_camera_height_off_the_boxes() -> None:
+    samples = list(SyntheticDataset(9, 6, prompt_kinds=("box",)))
+    truth = np.array([s.scene.ground_plane for s in samples])
+    # every object stands on the ground, so true boxes give the true height exactly ...
+    np.testing.assert_allclose(pooled_planes(_TrueBoxes(samples, 1.0), samples), truth, atol=1e-6)
+    # ... and boxes all 1.2x too far give a camera 1.2x too high, with the normal unchanged
+    far = pooled_planes(_TrueBoxes(samples, 1.2), samples)
+    np.testing.assert_allclose(far[:, :3], truth[:, :3], atol=1e-9)
+    np.testing.assert_allclose(far[:, 3], 1.2 * truth[:, 3], rtol=1e-6)
