@@ -39,6 +39,7 @@ cannot take (direct_xyz, no HR branch) stay in the paper round only.
 from __future__ import annotations
 
 import argparse
+import glob
 import json
 import logging
 import math
@@ -201,18 +202,25 @@ def make_data() -> None:
         print(f"{name}: {n} scenes in {time.perf_counter() - t0:.0f} s")
 
 
+def run_dir(round_: Round, run: Run, seed: int) -> Path:
+    """Where a run keeps its checkpoint and result: <work>/<name>, or <name>.seed<N>."""
+    return round_.work / (run.name if seed == 0 else f"{run.name}.seed{seed}")
+
+
 def _load_results(round_: Round) -> dict[str, Any]:
-    """Every finished run's result (<round's work>/<name>/result.json), in the round's order."""
+    """Every finished run's result (<run_dir>/result.json), in the round's order, seed 0 first;
+    keyed by the run directory's name."""
     runs = {}
     for run in round_.runs:
-        path = round_.work / run.name / "result.json"
-        if path.is_file():
-            runs[run.name] = json.loads(path.read_text())
+        seeds = sorted(round_.work.glob(f"{glob.escape(run.name)}.seed*"), key=lambda p: p.name)
+        for path in (round_.work / run.name, *seeds):
+            if (path / "result.json").is_file():
+                runs[path.name] = json.loads((path / "result.json").read_text())
     return {"runs": runs}
 
 
 def run_one(
-    round_: Round, run: Run, steps: int, batch_size: int, lr: float, eval_batch: int
+    round_: Round, run: Run, steps: int, batch_size: int, lr: float, eval_batch: int, seed: int
 ) -> dict[str, Any]:
     import torch
 
@@ -228,8 +236,9 @@ def run_one(
         steps=steps,
         batch_size=batch_size,
         lr=lr,
+        seed=seed,
         threads=1,
-        out=str(round_.work / run.name),
+        out=str(run_dir(round_, run, seed)),
         checkpoint_every=10**9,
         progress=False,
         plot=False,
@@ -237,7 +246,7 @@ def run_one(
     t0 = time.perf_counter()
     result = Trainer(settings).train()
     train_s = time.perf_counter() - t0
-    grounder = Grounder.from_pretrained(str(round_.work / run.name / "checkpoint.safetensors"))
+    grounder = Grounder.from_pretrained(str(run_dir(round_, run, seed) / "checkpoint.safetensors"))
     evals = {}
     with torch.inference_mode():
         for name in run.evals:
@@ -252,6 +261,7 @@ def run_one(
     return {
         "overrides": run_overrides(round_, run),
         "train": run.train,
+        "seed": seed,
         "steps": result.steps,
         "batch_size": batch_size,
         "lr": lr,
@@ -275,6 +285,7 @@ def run_all(
     batch_size: int,
     lr: float,
     eval_batch: int,
+    seed: int = 0,
 ) -> None:
     order = only or [run.name for run in round_.runs]
     by_name = {run.name: run for run in round_.runs}
@@ -282,20 +293,19 @@ def run_all(
     if unknown:
         raise SystemExit(f"unknown runs {unknown}; known: {list(by_name)}")
     for run in (by_name[name] for name in order):
-        out = round_.work / run.name
+        out = run_dir(round_, run, seed)
         if (out / "result.json").is_file():
             print(f"{run.name}: done already (delete {out} to rerun)")
             continue
         print(f"{run.name}: {run.overrides or 'baseline'}", flush=True)
-        result = run_one(round_, run, steps, batch_size, lr, eval_batch)
+        result = run_one(round_, run, steps, batch_size, lr, eval_batch, seed)
         (out / "result.json").write_text(json.dumps(json_safe(result), indent=1) + "\n")
 
 
-def _fmt(m: dict[str, Any], key: str) -> str:
+def _fmt(m: dict[str, Any], key: str, decimals: int = 3) -> str:
     value = m.get(key)
-    return (
-        "—" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.3f}"
-    )
+    missing = value is None or (isinstance(value, float) and math.isnan(value))
+    return "—" if missing else f"{value:.{decimals}f}"
 
 
 def report(round_: Round) -> str:
@@ -313,25 +323,26 @@ def report(round_: Round) -> str:
         "context": "Dense context on a fixed rig (camera height 1.5 m, sizes ±40 %)",
     }
     for group, title in titles.items():
-        runs = [r for r in round_.runs if group in r.groups and r.name in results]
-        if not runs:
+        names = {r.name for r in round_.runs if group in r.groups}
+        keys = [k for k in results if k.partition(".seed")[0] in names]
+        if not keys:
             continue
         lines += [f"#### {title}", ""]
         lines.append(
             "| run | steps | eval set | n | Acc@0.25 | Acc@0.5 | mIoU | Depth err (m) "
-            "| rel. depth err | L / W / H err (m) | ms/box |"
+            "| rel. depth err | L / W / H err (m) | rot. err (°) | ms/box |"
         )
-        lines.append("|---|---|---|---|---|---|---|---|---|---|---|")
-        for run in runs:
-            for eval_name, m in results[run.name]["evals"].items():
+        lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for key in keys:
+            for eval_name, m in results[key]["evals"].items():
                 lines.append(
-                    f"| {run.name} | {results[run.name]['steps']} | {eval_name} | {m['n']} "
+                    f"| {key} | {results[key]['steps']} | {eval_name} | {m['n']} "
                     f"| {m['Acc@0.25']:.3f} ± {m['Acc@0.25_se']:.3f} "
                     f"| {m['Acc@0.5']:.3f} ± {m['Acc@0.5_se']:.3f} | {m['mean_iou']:.3f} "
                     f"| {_fmt(m, 'DepthError')} | {_fmt(m, 'DepthRelError')} "
                     f"| {_fmt(m, 'LengthError')} / "
                     f"{_fmt(m, 'WidthError')} / {_fmt(m, 'HeightError')} "
-                    f"| {m['latency_ms_per_box']:.1f} |"
+                    f"| {_fmt(m, 'RotationError', 1)} | {m['latency_ms_per_box']:.1f} |"
                 )
         lines.append("")
     return "\n".join(lines)
@@ -374,6 +385,7 @@ def main() -> None:
     r.add_argument("--lr", type=float, default=2e-3)
     r.add_argument("--batch-size", type=int, default=16)
     r.add_argument("--eval-batch", type=int, default=32)
+    r.add_argument("--seed", type=int, default=0, help="training seed; not 0: <run>.seed<N>")
     sub.add_parser("report").add_argument("--round", choices=tuple(ROUNDS), default="paper")
     sub.add_parser("latency")
     args = parser.parse_args()
@@ -384,7 +396,7 @@ def main() -> None:
         round_ = ROUNDS[args.round]
         only = args.only.split(",") if args.only else None
         steps = args.steps or round_.steps
-        run_all(round_, only, steps, args.batch_size, args.lr, args.eval_batch)
+        run_all(round_, only, steps, args.batch_size, args.lr, args.eval_batch, args.seed)
     elif args.command == "latency":
         latency(["full", "plain_heads", "text3d"])
     else:

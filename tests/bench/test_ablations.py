@@ -36,3 +36,31 @@ def test_dense_round_keeps_the_shipped_decoding_except_where_it_asks() -> None:
     assert text3d["box_decoding"] == "text" and text3d["dense_heads"] is False
     assert round_.work != ablations.ROUNDS["paper"].work
     assert round_.results != ablations.ROUNDS["paper"].results
+
+
+def test_results_of_every_seed_are_found_and_reported(tmp_path) -> None:
+    import dataclasses
+    import json
+
+    round_ = dataclasses.replace(
+        ablations.ROUNDS["dense"], work=tmp_path, results=tmp_path / "out.json"
+    )
+    full = next(r for r in round_.runs if r.name == "full")
+    assert ablations.run_dir(round_, full, 0) == tmp_path / "full"
+    assert ablations.run_dir(round_, full, 2) == tmp_path / "full.seed2"
+    metrics = {"n": 10, "Acc@0.25": 0.5, "Acc@0.25_se": 0.1, "Acc@0.5": 0.1, "Acc@0.5_se": 0.05}
+    metrics |= {"mean_iou": 0.3, "latency_ms_per_box": 1.0, "RotationError": 12.34}
+    for name in ("full", "full.seed2", "focal_virtual+height.seed1"):
+        (tmp_path / name).mkdir()
+        result = {"steps": 5, "evals": {"eval_vary": metrics}}
+        (tmp_path / name / "result.json").write_text(json.dumps(result))
+    assert list(ablations._load_results(round_)["runs"]) == [
+        "full",
+        "full.seed2",
+        "focal_virtual+height.seed1",
+    ]
+    table = ablations.report(round_)
+    assert "| full.seed2 | 5 | eval_vary | 10 | 0.500 ± 0.100 |" in table
+    assert "| 12.3 |" in table  # the rotation error column
+    assert "focal_virtual.seed" not in table  # a run's seeds are not another run's
+    assert json.loads(round_.results.read_text())["runs"]["full.seed2"]["steps"] == 5
