@@ -43,6 +43,7 @@ import glob
 import json
 import logging
 import math
+import statistics
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -308,6 +309,15 @@ def _fmt(m: dict[str, Any], key: str, decimals: int = 3) -> str:
     return "—" if missing else f"{value:.{decimals}f}"
 
 
+def _means(ms: list[dict[str, Any]], keys: tuple[str, ...]) -> dict[str, float]:
+    """The mean over `ms` of each key, over the entries that have it (NaN if none do)."""
+    out = {}
+    for key in keys:
+        values = [m[key] for m in ms if m.get(key) is not None]
+        out[key] = statistics.fmean(values) if values else math.nan
+    return out
+
+
 def report(round_: Round) -> str:
     """Markdown tables of every finished run of a round; also writes them to bench/results/."""
     results = _load_results(round_)["runs"]
@@ -345,7 +355,35 @@ def report(round_: Round) -> str:
                     f"| {_fmt(m, 'RotationError', 1)} | {m['latency_ms_per_box']:.1f} |"
                 )
         lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines + seed_summary(results))
+
+
+def seed_summary(results: dict[str, Any]) -> list[str]:
+    """Markdown lines: per run and eval set trained with more than one seed, the mean and the
+    sample standard deviation over seeds of Acc@0.25, and the means of mean IoU and errors."""
+    by_run: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for key, result in results.items():
+        for eval_name, m in result["evals"].items():
+            by_run.setdefault((key.partition(".seed")[0], eval_name), []).append(m)
+    rows = [(k, ms) for k, ms in by_run.items() if len(ms) > 1]
+    if not rows:
+        return []
+    lines = [
+        "#### Over seeds",
+        "",
+        "| run | eval set | seeds | Acc@0.25 mean ± sd | mIoU | rel. depth err | rot. err (°) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for (name, eval_name), ms in rows:
+        acc = [m["Acc@0.25"] for m in ms]
+        mean = _means(ms, ("mean_iou", "DepthRelError", "RotationError"))
+        lines.append(
+            f"| {name} | {eval_name} | {len(ms)} "
+            f"| {statistics.fmean(acc):.3f} ± {statistics.stdev(acc):.3f} "
+            f"| {_fmt(mean, 'mean_iou')} | {_fmt(mean, 'DepthRelError')} "
+            f"| {_fmt(mean, 'RotationError', 1)} |"
+        )
+    return [*lines, ""]
 
 
 def latency(names: list[str], n: int = 128, batch: int = 16, repeats: int = 3) -> dict[str, Any]:

@@ -64,3 +64,16 @@ def test_results_of_every_seed_are_found_and_reported(tmp_path) -> None:
     assert "| 12.3 |" in table  # the rotation error column
     assert "focal_virtual.seed" not in table  # a run's seeds are not another run's
     assert json.loads(round_.results.read_text())["runs"]["full.seed2"]["steps"] == 5
+    # two seeds of "full" (Acc@0.25 0.5 both): a summary row; one seed of focal: none
+    assert "| full | eval_vary | 2 | 0.500 ± 0.000 | 0.300 | — | 12.3 |" in table
+    assert "| focal_virtual+height | eval_vary | 1 |" not in table
+
+
+def test_seed_summary_is_the_mean_and_sd_over_seeds() -> None:
+    def result(acc: float) -> dict:
+        return {"evals": {"eval_vary": {"Acc@0.25": acc, "mean_iou": acc / 2}}}
+
+    lines = ablations.seed_summary({"a": result(0.1), "a.seed1": result(0.2), "b": result(0.3)})
+    rows = [line for line in lines if line.startswith("| a |")]
+    assert rows == ["| a | eval_vary | 2 | 0.150 ± 0.071 | 0.075 | — | — |"]
+    assert not any(line.startswith("| b |") for line in lines)
