@@ -5,6 +5,7 @@
     python bench/ablations.py report          # markdown tables (docs/RESULTS.md)
     python bench/ablations.py run --round dense   # the same questions over the dense heads
     python bench/ablations.py report --round dense
+    python bench/ablations.py latency --round dense
     python bench/ablations.py latency         # ms/box of 3D Query vs Text3D, nothing else running
 
 Every run trains the `tiny` config at hr_size=96 from scratch on box prompts (the 2D box is
@@ -386,7 +387,9 @@ def seed_summary(results: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
-def latency(names: list[str], n: int = 128, batch: int = 16, repeats: int = 3) -> dict[str, Any]:
+def latency(
+    round_: Round, names: list[str], n: int = 128, batch: int = 16, repeats: int = 3
+) -> dict[str, Any]:
     """ms per box of `Grounder.ground` for trained runs, measured alone (no training running)."""
     import torch
 
@@ -398,7 +401,7 @@ def latency(names: list[str], n: int = 128, batch: int = 16, repeats: int = 3) -
     samples = list(eval_samples(str(dataset_path("eval_vary")), "box"))[:n]
     out: dict[str, Any] = {"n": n, "batch": batch, "threads": 1}
     for name in names:
-        grounder = Grounder.from_pretrained(str(WORK / name / "checkpoint.safetensors"))
+        grounder = Grounder.from_pretrained(str(round_.work / name / "checkpoint.safetensors"))
         prepared = [grounder.prepare(grounding_input(s, "box")) for s in samples]
         times = []
         for _ in range(repeats):
@@ -408,7 +411,8 @@ def latency(names: list[str], n: int = 128, batch: int = 16, repeats: int = 3) -
             times.append(1000.0 * (time.perf_counter() - t0) / n)
         out[name] = round(min(times), 2)
         print(f"{name}: {out[name]:.2f} ms/box (best of {repeats}, batches of {batch})")
-    (RESULTS.parent / "ablations_latency.json").write_text(json.dumps(out, indent=1) + "\n")
+    path = round_.results.with_name(round_.results.stem + "_latency.json")
+    path.write_text(json.dumps(out, indent=1) + "\n")
     return out
 
 
@@ -425,7 +429,7 @@ def main() -> None:
     r.add_argument("--eval-batch", type=int, default=32)
     r.add_argument("--seed", type=int, default=0, help="training seed; not 0: <run>.seed<N>")
     sub.add_parser("report").add_argument("--round", choices=tuple(ROUNDS), default="paper")
-    sub.add_parser("latency")
+    sub.add_parser("latency").add_argument("--round", choices=tuple(ROUNDS), default="paper")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if args.command == "data":
@@ -436,7 +440,8 @@ def main() -> None:
         steps = args.steps or round_.steps
         run_all(round_, only, steps, args.batch_size, args.lr, args.eval_batch, args.seed)
     elif args.command == "latency":
-        latency(["full", "plain_heads", "text3d"])
+        names = ["full", "plain_heads", "text3d"]
+        latency(ROUNDS[args.round], names + (["readout"] if args.round == "dense" else []))
     else:
         print(report(ROUNDS[args.round]))
 
