@@ -34,7 +34,8 @@ that budget most runs barely learn (Acc@0.25 0.00-0.07), so "dense" asks the que
 the architecture the shipped model uses (dense heads, box assignment, flip-symmetric rotation
 loss) with 4x the steps (1 600): geometry, focal generalisation, rotation and encoder over the
 dense heads, and decoding (Text3D, plain heads, the readout) against them. Runs the dense heads
-cannot take (direct_xyz, no HR branch) stay in the paper round only.
+cannot take (direct_xyz, no HR branch) stay in the paper round only. "rotation" trains the
+dense round's three rotation parameterisations 4x longer again (6 400 steps).
 """
 
 from __future__ import annotations
@@ -177,6 +178,14 @@ ROUNDS: dict[str, Round] = {
     "paper": Round(BASE_OVERRIDES, RUNS, 400, WORK, RESULTS),
     "dense": Round(
         DENSE_OVERRIDES, DENSE_RUNS, 1600, WORK / "dense", RESULTS.with_name("ablations-dense.json")
+    ),
+    # At 1 600 steps no rotation parameterisation learns yaw much past a constant: 4x longer.
+    "rotation": Round(
+        DENSE_OVERRIDES,
+        tuple(r for r in DENSE_RUNS if r.name in ("full", "euler", "6d_egocentric")),
+        6400,
+        WORK / "rotation",
+        RESULTS.with_name("ablations-rotation.json"),
     ),
 }
 
