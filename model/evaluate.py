@@ -126,7 +126,8 @@ def compute_metrics(
     `HeightError` (metres; NaN when no prompt produced a box), `DepthRelError` (fraction of
     the true depth), `RotationError` (degrees, a box's 180° turn about its vertical axis counts
     as the same box), `n`, `n_boxes`, `mean_iou`,
-    the binomial standard error of each accuracy (`Acc@t_se`) and `per_category`.
+    the binomial standard error of each accuracy (`Acc@t_se`) and `per_category` (n, the
+    accuracies, mean IoU and rotation error of each category).
     """
     if len(predictions) != len(targets):
         raise ValueError(f"{len(predictions)} predictions for {len(targets)} targets")
@@ -168,10 +169,12 @@ def compute_metrics(
     categories = np.array([t.category for t in targets])
     for category in sorted(set(categories.tolist())):
         mask = categories == category
+        rotation = errors[categories[has_box] == category, 5]  # of the prompts with a box
         per_category[category] = {
             "n": int(mask.sum()),
             **_accuracies(ious[mask]),
             "mean_iou": float(ious[mask].mean()),
+            "RotationError": float(rotation.mean()) if len(rotation) else math.nan,
         }
     metrics["per_category"] = per_category
     return metrics

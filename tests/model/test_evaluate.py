@@ -53,6 +53,21 @@ def test_perfect_predictor_scores_one_and_zero_errors():
     assert set(m["per_category"]) == {"car", "chair", "table"}
 
 
+def test_rotation_error_per_category_counts_only_that_category():
+    cars = [_target((1.0, 1.5, 10.0 + i), (4.0, 1.5, 1.8), yaw=0.2) for i in range(2)]
+    chair = _target((-2.0, 0.8, 5.0), (0.5, 0.9, 0.5), yaw=-1.0, category="chair")
+    # cars turned 30° and 10° from the truth, the chair exact; a second chair with no box
+    preds = [_pred(cars[0], yaw=0.2 + math.radians(30)), _pred(cars[1], yaw=0.2 - math.radians(10))]
+    m = compute_metrics([*preds, _pred(chair), None], [*cars, chair, chair])
+    assert m["per_category"]["car"]["RotationError"] == pytest.approx(20.0)
+    assert m["per_category"]["chair"]["RotationError"] == pytest.approx(0.0, abs=1e-6)
+    assert m["per_category"]["chair"]["n"] == 2
+    assert m["RotationError"] == pytest.approx(40.0 / 3)
+    # a 180° turn about the vertical axis is the same cuboid
+    turned = compute_metrics([_pred(chair, yaw=-1.0 + math.pi)], [chair])
+    assert turned["per_category"]["chair"]["RotationError"] == pytest.approx(0.0, abs=1e-6)
+
+
 def test_perfect_predictor_bad_input_twins():
     t = _target((0.0, 1.0, 10.0), (2.0, 1.0, 1.0))
     with pytest.raises(ValueError, match="predictions for"):
