@@ -6,6 +6,7 @@
     python bench/ablations.py run --round dense   # the same questions over the dense heads
     python bench/ablations.py report --round dense
     python bench/ablations.py latency --round dense
+    python bench/ablations.py rotation --round dense  # rotation error by footprint shape
     python bench/ablations.py latency         # ms/box of 3D Query vs Text3D, nothing else running
 
 Every run trains the `tiny` config at hr_size=96 from scratch on box prompts (the 2D box is
@@ -396,6 +397,63 @@ def seed_summary(results: dict[str, Any]) -> list[str]:
     return [*lines, ""]
 
 
+def square_footprint(category: str) -> bool:
+    """Whether a category's typical footprint is near square (length / width < 1.25): its yaw
+    is then close to ambiguous by 90°, not only by the 180° the rotation error forgives."""
+    from model.data.synthetic import CATEGORY_SIZES
+
+    length, _, width = CATEGORY_SIZES[category]
+    return max(length, width) / min(length, width) < 1.25
+
+
+def footprint_rotation_error(per_category: dict[str, dict[str, Any]]) -> dict[str, float]:
+    """`per_category` metrics (n, RotationError) → the n-weighted mean rotation error over the
+    elongated and over the near-square categories."""
+    out: dict[str, float] = {}
+    for label, square in (("elongated", False), ("square", True)):
+        rows = [m for c, m in per_category.items() if square_footprint(c) == square]
+        n = sum(m["n"] for m in rows)
+        out[label] = sum(m["RotationError"] * m["n"] for m in rows) / n if n else math.nan
+        out[f"n_{label}"] = n
+    return out
+
+
+def rotation_by_footprint(round_: Round) -> str:
+    """Re-evaluate the round's finished rotation-group runs (every seed) on their first eval
+    set and split the rotation error by footprint; writes <results>_rotation.json and returns
+    a markdown table."""
+    import torch
+
+    from model.evaluate import evaluate
+    from model.inference import Grounder
+    from model.train import eval_samples
+
+    torch.set_num_threads(1)
+    names = {r.name: r for r in round_.runs if "rotation" in r.groups}
+    out: dict[str, Any] = {}
+    for key in _load_results(round_)["runs"]:
+        run = names.get(key.partition(".seed")[0])
+        if run is None:
+            continue
+        grounder = Grounder.from_pretrained(str(round_.work / key / "checkpoint.safetensors"))
+        samples = eval_samples(str(dataset_path(run.evals[0])), "box")
+        with torch.inference_mode():
+            m = evaluate(grounder, samples, "box", batch_size=32)
+        out[key] = {"all": m["RotationError"], **footprint_rotation_error(m["per_category"])}
+    path = round_.results.with_name(round_.results.stem + "_rotation.json")
+    path.write_text(json.dumps(out, indent=1) + "\n")
+    lines = [
+        "| run | rot. err (°), all | elongated footprint (n) | near-square footprint (n) |",
+        "|---|---|---|---|",
+    ]
+    for key, r in out.items():
+        lines.append(
+            f"| {key} | {r['all']:.1f} | {r['elongated']:.1f} ({r['n_elongated']}) "
+            f"| {r['square']:.1f} ({r['n_square']}) |"
+        )
+    return "\n".join(lines)
+
+
 def latency(
     round_: Round, names: list[str], n: int = 128, batch: int = 16, repeats: int = 3
 ) -> dict[str, Any]:
@@ -439,6 +497,7 @@ def main() -> None:
     r.add_argument("--seed", type=int, default=0, help="training seed; not 0: <run>.seed<N>")
     sub.add_parser("report").add_argument("--round", choices=tuple(ROUNDS), default="paper")
     sub.add_parser("latency").add_argument("--round", choices=tuple(ROUNDS), default="paper")
+    sub.add_parser("rotation").add_argument("--round", choices=tuple(ROUNDS), default="dense")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     if args.command == "data":
@@ -451,6 +510,8 @@ def main() -> None:
     elif args.command == "latency":
         names = ["full", "plain_heads", "text3d"]
         latency(ROUNDS[args.round], names + (["readout"] if args.round == "dense" else []))
+    elif args.command == "rotation":
+        print(rotation_by_footprint(ROUNDS[args.round]))
     else:
         print(report(ROUNDS[args.round]))
 

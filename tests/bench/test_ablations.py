@@ -77,3 +77,16 @@ def test_seed_summary_is_the_mean_and_sd_over_seeds() -> None:
     rows = [line for line in lines if line.startswith("| a |")]
     assert rows == ["| a | eval_vary | 2 | 0.150 ± 0.071 | 0.075 | — | — |"]
     assert not any(line.startswith("| b |") for line in lines)
+
+
+def test_footprints_split_the_categories_by_their_yaw_ambiguity() -> None:
+    assert not ablations.square_footprint("car") and not ablations.square_footprint("bed")
+    assert ablations.square_footprint("chair") and ablations.square_footprint("box")
+    split = ablations.footprint_rotation_error(
+        {
+            "car": {"n": 3, "RotationError": 10.0},
+            "sofa": {"n": 1, "RotationError": 30.0},
+            "chair": {"n": 2, "RotationError": 45.0},
+        }
+    )
+    assert split == {"elongated": 15.0, "n_elongated": 4, "square": 45.0, "n_square": 2}
