@@ -420,7 +420,7 @@ def footprint_rotation_error(per_category: dict[str, dict[str, Any]]) -> dict[st
 
 def rotation_by_footprint(round_: Round) -> str:
     """Re-evaluate the round's finished rotation-group runs (every seed) on their first eval
-    set and split the rotation error by footprint; writes <results>_rotation.json and returns
+    set and split the rotation error by footprint; writes <results>_footprint.json and returns
     a markdown table."""
     import torch
 
@@ -440,7 +440,7 @@ def rotation_by_footprint(round_: Round) -> str:
         with torch.inference_mode():
             m = evaluate(grounder, samples, "box", batch_size=32)
         out[key] = {"all": m["RotationError"], **footprint_rotation_error(m["per_category"])}
-    path = round_.results.with_name(round_.results.stem + "_rotation.json")
+    path = round_.results.with_name(round_.results.stem + "_footprint.json")
     path.write_text(json.dumps(out, indent=1) + "\n")
     lines = [
         "| run | rot. err (°), all | elongated footprint (n) | near-square footprint (n) |",
