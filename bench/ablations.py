@@ -91,6 +91,20 @@ class Run:
     evals: tuple[str, ...] = ("eval_vary",)
 
 
+def focal_runs(modes: tuple[str, ...]) -> tuple[Run, ...]:
+    """One run per depth mode trained on FOV 50-60° and tested on 50-60° and 80-100°."""
+    return tuple(
+        Run(
+            f"focal_{mode}",
+            ("focal",),
+            {"depth_mode": mode},
+            train="train_narrow",
+            evals=("eval_narrow", "eval_wide"),
+        )
+        for mode in modes
+    )
+
+
 RUNS: tuple[Run, ...] = (
     Run("full", ("geometry", "decoding", "rotation", "encoder")),
     Run("direct_xyz", ("geometry",), {"depth_mode": "direct_xyz"}),
@@ -126,16 +140,7 @@ RUNS: tuple[Run, ...] = (
     Run("no_hr_branch", ("encoder",), {"use_hr_branch": False}),
     Run("no_depth_branch", ("encoder",), {"use_depth_branch": False}),
     Run("no_secba", ("encoder",), {"use_secba": False}),
-    *(
-        Run(
-            f"focal_{mode}",
-            ("focal",),
-            {"depth_mode": mode},
-            train="train_narrow",
-            evals=("eval_narrow", "eval_wide"),
-        )
-        for mode in ("virtual+height", "direct_xyz", "metric", "virtual", "height")
-    ),
+    *focal_runs(("virtual+height", "direct_xyz", "metric", "virtual", "height")),
 )
 
 
@@ -151,16 +156,7 @@ DENSE_RUNS: tuple[Run, ...] = (
     Run("no_flip_symmetric", ("rotation",), {"rotation_flip_symmetric": False}),
     Run("no_depth_branch", ("encoder",), {"use_depth_branch": False}),
     Run("no_secba", ("encoder",), {"use_secba": False}),
-    *(
-        Run(
-            f"focal_{mode}",
-            ("focal",),
-            {"depth_mode": mode},
-            train="train_narrow",
-            evals=("eval_narrow", "eval_wide"),
-        )
-        for mode in DEPTH_MODES
-    ),
+    *focal_runs(DEPTH_MODES),
 )
 
 
