@@ -1,4 +1,4 @@
-"""Do a 2D box or point make the model better than the caption alone? A paired comparison.
+"""Does a 2D box or point make the model better than the caption alone? A paired comparison.
 
 `llmi3d eval --prompt box` and `--prompt caption` draw their samples separately (the prompt
 kind steers which object of a scene is asked about), so their accuracies come from different
@@ -10,7 +10,7 @@ of per-object differences; its standard error comes from those, and the discorda
 (`better`: right only with the visual prompt, `worse`: right only with the caption) give
 McNemar's z = (better - worse) / sqrt(better + worse).
 
-    python bench/prompt_gain.py --model default --data synthetic:1000000:500
+    python bench/prompt_gain.py --model default --data synthetic:1000000:2000
 
 Writes bench/results/prompt_gain-MODEL.json.
 """
