@@ -34,8 +34,8 @@ Two rounds. "paper" (the default) is the list above on the paper's 3D Query at 4
 that budget most runs barely learn (Acc@0.25 0.00-0.07), so "dense" asks the questions again on
 the architecture the shipped model uses (dense heads, box assignment, flip-symmetric rotation
 loss) with 4x the steps (1 600): geometry, focal generalisation, rotation and encoder over the
-dense heads, and decoding (Text3D, plain heads, the readout) against them. Runs the dense heads
-cannot take (direct_xyz, no HR branch) stay in the paper round only. "rotation" trains the
+dense heads, and decoding (Text3D, plain heads, the readout) against them. What the dense heads
+cannot take (direct_xyz, no HR branch) is asked against the readout instead. "rotation" trains the
 dense round's three rotation parameterisations 4x longer again (6 400 steps).
 """
 
@@ -148,7 +148,10 @@ DEPTH_MODES = ("virtual+height", "metric", "virtual", "height")
 DENSE_RUNS: tuple[Run, ...] = (
     Run("full", ("geometry", "decoding", "rotation", "encoder")),
     *(Run(mode, ("geometry",), {"depth_mode": mode}) for mode in DEPTH_MODES[1:]),
-    Run("readout", ("decoding",), NO_DENSE),
+    Run("readout", ("decoding", "geometry", "encoder"), NO_DENSE),
+    # what the dense heads cannot take, against the readout instead of them
+    Run("readout_direct_xyz", ("geometry",), {**NO_DENSE, "depth_mode": "direct_xyz"}),
+    Run("readout_no_hr_branch", ("encoder",), {**NO_DENSE, "use_hr_branch": False}),
     Run("plain_heads", ("decoding",), {**NO_DENSE, "query_readout": False}),
     Run("text3d", ("decoding",), {**NO_DENSE, "box_decoding": "text"}),
     Run("euler", ("rotation",), {"rotation": "euler"}),
