@@ -172,12 +172,18 @@ class Round:
     steps: int
     work: Path
     results: Path
+    latency: tuple[str, ...] = ("full", "plain_heads", "text3d")  # runs `latency` times
 
 
 ROUNDS: dict[str, Round] = {
     "paper": Round(BASE_OVERRIDES, RUNS, 400, WORK, RESULTS),
     "dense": Round(
-        DENSE_OVERRIDES, DENSE_RUNS, 1600, WORK / "dense", RESULTS.with_name("ablations-dense.json")
+        DENSE_OVERRIDES,
+        DENSE_RUNS,
+        1600,
+        WORK / "dense",
+        RESULTS.with_name("ablations-dense.json"),
+        latency=("full", "plain_heads", "text3d", "readout"),
     ),
     # At 1 600 steps no rotation parameterisation learns yaw much past a constant: 4x longer.
     "rotation": Round(
@@ -218,6 +224,11 @@ def run_dir(round_: Round, run: Run, seed: int) -> Path:
     return round_.work / (run.name if seed == 0 else f"{run.name}.seed{seed}")
 
 
+def run_name(key: str) -> str:
+    """The run a result key (a `run_dir` name: <name> or <name>.seed<N>) belongs to."""
+    return key.partition(".seed")[0]
+
+
 def _load_results(round_: Round) -> dict[str, Any]:
     """Every finished run's result (<run_dir>/result.json), in the round's order, seed 0 first;
     keyed by the run directory's name."""
@@ -239,6 +250,7 @@ def run_one(
     from model.inference import Grounder
     from model.train import Trainer, TrainSettings, eval_samples
 
+    out = run_dir(round_, run, seed)
     settings = TrainSettings(
         config="tiny",
         overrides=run_overrides(round_, run),
@@ -249,7 +261,7 @@ def run_one(
         lr=lr,
         seed=seed,
         threads=1,
-        out=str(run_dir(round_, run, seed)),
+        out=str(out),
         checkpoint_every=10**9,
         progress=False,
         plot=False,
@@ -257,7 +269,7 @@ def run_one(
     t0 = time.perf_counter()
     result = Trainer(settings).train()
     train_s = time.perf_counter() - t0
-    grounder = Grounder.from_pretrained(str(run_dir(round_, run, seed) / "checkpoint.safetensors"))
+    grounder = Grounder.from_pretrained(str(out / "checkpoint.safetensors"))
     evals = {}
     with torch.inference_mode():
         for name in run.evals:
@@ -344,7 +356,7 @@ def report(round_: Round) -> str:
     }
     for group, title in titles.items():
         names = {r.name for r in round_.runs if group in r.groups}
-        keys = [k for k in results if k.partition(".seed")[0] in names]
+        keys = [k for k in results if run_name(k) in names]
         if not keys:
             continue
         lines += [f"#### {title}", ""]
@@ -374,7 +386,7 @@ def seed_summary(results: dict[str, Any]) -> list[str]:
     by_run: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for key, result in results.items():
         for eval_name, m in result["evals"].items():
-            by_run.setdefault((key.partition(".seed")[0], eval_name), []).append(m)
+            by_run.setdefault((run_name(key), eval_name), []).append(m)
     rows = [(k, ms) for k, ms in by_run.items() if len(ms) > 1]
     if not rows:
         return []
@@ -431,7 +443,7 @@ def rotation_by_footprint(round_: Round) -> str:
     names = {r.name: r for r in round_.runs if "rotation" in r.groups}
     out: dict[str, Any] = {}
     for key in _load_results(round_)["runs"]:
-        run = names.get(key.partition(".seed")[0])
+        run = names.get(run_name(key))
         if run is None:
             continue
         grounder = Grounder.from_pretrained(str(round_.work / key / "checkpoint.safetensors"))
@@ -453,10 +465,9 @@ def rotation_by_footprint(round_: Round) -> str:
     return "\n".join(lines)
 
 
-def latency(
-    round_: Round, names: list[str], n: int = 128, batch: int = 16, repeats: int = 3
-) -> dict[str, Any]:
-    """ms per box of `Grounder.ground` for trained runs, measured alone (no training running)."""
+def latency(round_: Round, n: int = 128, batch: int = 16, repeats: int = 3) -> dict[str, Any]:
+    """ms per box of `Grounder.ground` for the round's `latency` runs, measured alone (no training
+    running)."""
     import torch
 
     from model.evaluate import grounding_input
@@ -466,7 +477,7 @@ def latency(
     torch.set_num_threads(1)
     samples = list(eval_samples(str(dataset_path("eval_vary")), "box"))[:n]
     out: dict[str, Any] = {"n": n, "batch": batch, "threads": 1}
-    for name in names:
+    for name in round_.latency:
         grounder = Grounder.from_pretrained(str(round_.work / name / "checkpoint.safetensors"))
         prepared = [grounder.prepare(grounding_input(s, "box")) for s in samples]
         times = []
@@ -507,8 +518,7 @@ def main() -> None:
         steps = args.steps or round_.steps
         run_all(round_, only, steps, args.batch_size, args.lr, args.eval_batch, args.seed)
     elif args.command == "latency":
-        names = ["full", "plain_heads", "text3d"]
-        latency(ROUNDS[args.round], names + (["readout"] if args.round == "dense" else []))
+        latency(ROUNDS[args.round])
     elif args.command == "rotation":
         print(rotation_by_footprint(ROUNDS[args.round]))
     else:
