@@ -68,6 +68,12 @@ def add_train_command(subparsers: Any) -> None:
     p.add_argument("--weight-decay", type=float, default=0.05)
     p.add_argument("--warmup-steps", type=int)
     p.add_argument("--grad-clip", type=float, default=1.0)
+    p.add_argument(
+        "--ema-decay",
+        type=float,
+        default=0.0,
+        help="also keep an EMA of the weights, saved as OUT/ema.safetensors (e.g. 0.999; 0 = off)",
+    )
     p.add_argument("--lora-rank", type=int, help="override the config's LoRA rank")
     p.add_argument("--lora-alpha", type=float, help="override the config's LoRA alpha")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
@@ -125,6 +131,7 @@ def _settings_from_args(args: argparse.Namespace) -> Any:
         warmup_steps=args.warmup_steps,
         weight_decay=args.weight_decay,
         grad_clip=args.grad_clip,
+        ema_decay=args.ema_decay,
         device=args.device,
         amp=args.amp,
         num_workers=args.num_workers,
@@ -154,6 +161,9 @@ def run_train(args: argparse.Namespace) -> int:
         "elapsed_s": round(result.elapsed_s, 1),
         "final_loss": result.final_loss,
         "checkpoint": str(Path(result.out) / "checkpoint.safetensors"),
+        "ema_checkpoint": (
+            str(Path(result.out) / "ema.safetensors") if settings.ema_decay > 0 else None
+        ),
         "metrics": result.metrics,
     }
     sys.stdout.write(json.dumps(summary) + "\n")

@@ -15,7 +15,9 @@ exactly, whatever `num_workers` is.
 
 Outputs in `out/`: `checkpoint.safetensors` + `checkpoint.json` (weights + model card),
 `optimizer.safetensors` + `trainer_state.json` (optimizer moments, schedule, RNG, step; no
-pickles), `metrics.jsonl` (one line per optimizer step) and `loss_curve.png`.
+pickles), `metrics.jsonl` (one line per optimizer step) and `loss_curve.png`. With
+`ema_decay > 0` also `ema.safetensors` + `ema.json`: the same model with an exponential moving
+average of the trainable weights (Polyak averaging), a checkpoint of its own to evaluate or ship.
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ STATE_NAME = "trainer_state.json"
 OPTIMIZER_NAME = "optimizer.safetensors"
 METRICS_NAME = "metrics.jsonl"
 CURVE_NAME = "loss_curve.png"
+EMA_NAME = "ema"  # out/ema.safetensors + out/ema.json when ema_decay > 0
 
 
 @dataclass
@@ -71,6 +74,7 @@ class TrainSettings:
     weight_decay: float = 0.05
     betas: tuple[float, float] = (0.9, 0.95)
     grad_clip: float = 1.0  # max global grad norm; 0 = off
+    ema_decay: float = 0.0  # > 0: keep an EMA of the trainable weights (e.g. 0.999); 0 = off
     device: str = "cpu"
     amp: bool = False  # bf16 autocast (CPU/CUDA), fp16 + GradScaler on CUDA without bf16
     num_workers: int = 0
@@ -107,6 +111,8 @@ class TrainSettings:
                 "weight_decay and grad_clip must be >= 0, got "
                 f"{self.weight_decay}, {self.grad_clip}"
             )
+        if not 0 <= self.ema_decay < 1:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise ValueError(f"threads must be a positive int, got {self.threads!r}")
         if self.num_workers < 0:
@@ -346,6 +352,65 @@ def _set_rng_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any]) -> No
 
 
 # --------------------------------------------------------------------------------------------
+# Weight averaging
+
+
+class WeightEMA:
+    """An exponential moving average of a model's trainable parameters (Polyak averaging).
+
+    After each optimizer step `update` moves the average towards the weights by `1 - d`, with
+    `d = min(decay, (1 + n) / (10 + n))` after `n` updates, so early averages are not dominated
+    by the starting weights. `applied()` swaps the averages into the model for a block
+    (evaluation, saving) and restores the trained weights after it.
+    """
+
+    def __init__(self, model: nn.Module, decay: float) -> None:
+        if not 0 < decay < 1:
+            raise ValueError(f"EMA decay must be in (0, 1), got {decay!r}")
+        self.decay = decay
+        self.updates = 0
+        self.params = {n: p for n, p in model.named_parameters() if p.requires_grad}
+        self.shadow = {n: p.detach().float().clone() for n, p in self.params.items()}
+
+    @torch.no_grad()
+    def update(self) -> None:
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        for name, param in self.params.items():
+            self.shadow[name].lerp_(param.detach().float(), 1.0 - d)
+        self.updates += 1
+
+    @contextlib.contextmanager
+    def applied(self) -> Iterator[None]:
+        with torch.no_grad():
+            saved = {n: p.detach().clone() for n, p in self.params.items()}
+            for name, param in self.params.items():
+                param.copy_(self.shadow[name])
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for name, param in self.params.items():
+                    param.copy_(saved[name])
+
+    def state_tensors(self) -> dict[str, torch.Tensor]:
+        return {f"ema.{n}": t.cpu().contiguous() for n, t in self.shadow.items()}
+
+    def load_state_tensors(self, tensors: dict[str, torch.Tensor], updates: int) -> None:
+        names = {k.removeprefix("ema.") for k in tensors if k.startswith("ema.")}
+        if names != set(self.shadow):
+            missing, extra = sorted(set(self.shadow) - names), sorted(names - set(self.shadow))
+            raise ValueError(
+                f"EMA state does not match the model: missing {missing}, extra {extra}"
+            )
+        for name in self.shadow:
+            value = tensors[f"ema.{name}"]
+            if value.shape != self.shadow[name].shape:
+                raise ValueError(f"EMA state {name} has shape {tuple(value.shape)}")
+            self.shadow[name] = value.to(self.shadow[name].device, torch.float32).clone()
+        self.updates = updates
+
+
+# --------------------------------------------------------------------------------------------
 # The trainer
 
 
@@ -374,6 +439,7 @@ class Trainer:
         self.model = self.grounder.model
         self.model.train()
         self.optimizer = build_optimizer(self.model, settings)
+        self.ema = WeightEMA(self.model, settings.ema_decay) if settings.ema_decay > 0 else None
         self.schedule = WarmupCosine(settings.lr, settings.resolved_warmup, settings.min_lr_ratio)
         self.autocast_dtype, use_scaler = _amp_plan(self.device, settings.amp)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=use_scaler)
@@ -422,20 +488,30 @@ class Trainer:
                 "device": str(self.device),
                 "amp": s.amp,
                 "seed": s.seed,
+                "ema_decay": s.ema_decay,
                 "final_loss": self.history[-1]["total"] if self.history else None,
             },
             "metrics": metrics or {},
         }
 
-    def save(self, metrics: dict[str, Any] | None = None) -> Path:
-        """Write weights + card, optimizer + trainer state (all safetensors / JSON)."""
+    def save(
+        self, metrics: dict[str, Any] | None = None, ema_metrics: dict[str, Any] | None = None
+    ) -> Path:
+        """Write weights + card (and the EMA's), optimizer + trainer state (safetensors / JSON)."""
         from model.checkpoint import save_checkpoint
 
         path = self.out / f"{CHECKPOINT_NAME}.safetensors"
         save_checkpoint(path, self.model, self._card(metrics))
+        ema_tensors: dict[str, torch.Tensor] = {}
+        if self.ema is not None:
+            with self.ema.applied():
+                save_checkpoint(
+                    self.out / f"{EMA_NAME}.safetensors", self.model, self._card(ema_metrics)
+                )
+            ema_tensors = self.ema.state_tensors()
         opt_tensors, opt_meta = optimizer_to_safetensors(self.optimizer)
         rng_tensors, rng_meta = _rng_state()
-        save_file({**opt_tensors, **rng_tensors}, str(self.out / OPTIMIZER_NAME))
+        save_file({**opt_tensors, **rng_tensors, **ema_tensors}, str(self.out / OPTIMIZER_NAME))
         state = {
             "settings": self.settings.to_dict(),
             "step": self.step,
@@ -443,6 +519,7 @@ class Trainer:
             "optimizer": opt_meta,
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
             "rng": rng_meta,
+            "ema_updates": self.ema.updates if self.ema is not None else None,
         }
         tmp = self.out / (STATE_NAME + ".tmp")
         tmp.write_text(json.dumps(state))
@@ -463,6 +540,8 @@ class Trainer:
         if state.get("scaler") and self.scaler.is_enabled():
             self.scaler.load_state_dict(state["scaler"])
         _set_rng_state({k: v for k, v in tensors.items() if k.startswith("rng.")}, state["rng"])
+        if self.ema is not None:
+            self.ema.load_state_tensors(tensors, int(state.get("ema_updates") or 0))
         self.step = int(state["step"])
         self.elapsed_s = float(state["elapsed_s"])
         self.history = [r for r in _read_metrics(self.out / METRICS_NAME) if r["step"] <= self.step]
@@ -530,6 +609,8 @@ class Trainer:
                 self.scaler.step(self.optimizer)
                 self.scaler.update()
                 self.optimizer.zero_grad(set_to_none=True)
+                if self.ema is not None:
+                    self.ema.update()
                 dt = time.perf_counter() - t0
                 self.step += 1
                 self.elapsed_s += dt
@@ -561,7 +642,11 @@ class Trainer:
             del batches  # stop DataLoader workers
         finished = self._done()
         metrics = self.evaluate() if s.eval_data and finished else {}
-        self.save(metrics)
+        ema_metrics: dict[str, Any] = {}
+        if self.ema is not None and s.eval_data and finished:
+            with self.ema.applied():
+                ema_metrics = self.evaluate()
+        self.save(metrics, ema_metrics)
         if s.plot:
             plot_loss_curve(self.history, self.out / CURVE_NAME)
         return TrainResult(

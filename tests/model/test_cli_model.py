@@ -162,6 +162,7 @@ def test_train_writes_checkpoint_metrics_and_curve(tmp_path, capsys):
     assert main(_train(tmp_path)) == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["steps"] == 2 and summary["samples"] == 4
+    assert summary["ema_checkpoint"] is None  # no EMA unless asked
     run = tmp_path / "run"
     for name in ("checkpoint.safetensors", "checkpoint.json", "optimizer.safetensors"):
         assert (run / name).is_file(), name
@@ -177,6 +178,15 @@ def test_train_writes_checkpoint_metrics_and_curve(tmp_path, capsys):
     assert summary["steps"] == 3
 
 
+def test_train_with_ema_writes_a_second_checkpoint_that_evaluates(tmp_path, capsys):
+    assert main(_train(tmp_path, "--ema-decay", "0.9")) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    ema = Path(summary["ema_checkpoint"])
+    assert ema.is_file() and ema.with_suffix(".json").is_file()
+    assert main(["eval", "--model", str(ema), "--data", "synthetic:1000000:2", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["n"] == 2
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
@@ -185,6 +195,7 @@ def test_train_writes_checkpoint_metrics_and_curve(tmp_path, capsys):
         (["--set", "n_layers=3"], "unknown config keys"),
         (["--set", "depth_mode=sideways"], "depth_mode"),
         (["--steps", "0"], "steps"),
+        (["--ema-decay", "1.5"], "ema_decay"),
         (["--synthetic", "fov=3"], "unknown synthetic data settings"),
         (["--from", "/nonexistent/ckpt.safetensors"], "ckpt"),
         (["--resume", "/nonexistent/run"], "trainer_state.json"),

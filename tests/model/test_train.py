@@ -18,6 +18,7 @@ from model.train import (
     Trainer,
     TrainSettings,
     WarmupCosine,
+    WeightEMA,
     load_settings,
     optimizer_from_safetensors,
     optimizer_to_safetensors,
@@ -109,6 +110,61 @@ def test_resume_equals_uninterrupted_training(tmp_path):
     lines = (tmp_path / "b" / "run" / "metrics.jsonl").read_text().splitlines()
     steps = [json.loads(line)["step"] for line in lines]
     assert steps == [1, 2, 3, 4]
+
+
+def test_weight_ema_averages_and_swaps_back():
+    layer = torch.nn.Linear(2, 1, bias=False)
+    frozen = torch.nn.Linear(2, 1, bias=False).requires_grad_(False)
+    model = torch.nn.ModuleDict({"trained": layer, "frozen": frozen})
+    with torch.no_grad():
+        layer.weight.fill_(0.0)
+    ema = WeightEMA(model, decay=0.5)
+    assert set(ema.shadow) == {"trained.weight"}  # only what trains is averaged
+    for _ in range(20):
+        with torch.no_grad():
+            layer.weight.fill_(1.0)
+        ema.update()
+    # warm-up: d = min(0.5, (1+n)/(10+n)) = 0.1, 0.18, ... so the average nears 1 geometrically
+    expected = 1.0 - math.prod(min(0.5, (1 + n) / (10 + n)) for n in range(20))
+    torch.testing.assert_close(ema.shadow["trained.weight"], torch.full((1, 2), expected))
+    with torch.no_grad():
+        layer.weight.fill_(3.0)
+    with ema.applied():
+        torch.testing.assert_close(layer.weight, torch.full((1, 2), expected))
+    torch.testing.assert_close(layer.weight, torch.full((1, 2), 3.0))  # trained weights back
+    with pytest.raises(ValueError, match="decay"):
+        WeightEMA(model, decay=1.0)
+    with pytest.raises(ValueError, match="missing"):
+        ema.load_state_tensors({}, updates=0)
+
+
+def test_ema_checkpoint_is_saved_and_resumes_exactly(tmp_path):
+    straight = Trainer(_settings(tmp_path / "a", ema_decay=0.9))
+    straight.train()
+    run = tmp_path / "a" / "run"
+    ema_card = json.loads((run / "ema.json").read_text())
+    assert ema_card["training"]["ema_decay"] == 0.9
+    from safetensors.torch import load_file
+
+    raw, averaged = (
+        load_file(str(run / "checkpoint.safetensors")),
+        load_file(str(run / "ema.safetensors")),
+    )
+    assert raw.keys() == averaged.keys()
+    assert any(not torch.equal(raw[k], averaged[k]) for k in raw)  # a different set of weights
+    loaded = Grounder.from_pretrained(run / "ema.safetensors")  # and a loadable checkpoint
+    sample = SyntheticDataset(5, 1, prompt_kinds=("box",))[0]
+    assert len(loaded.ground([loaded.prepare(grounding_input(sample))])) == 1
+
+    first = Trainer(_settings(tmp_path / "b", ema_decay=0.9))
+    first.train(until_step=2)
+    resumed = Trainer(load_settings(tmp_path / "b" / "run"), resume=tmp_path / "b" / "run")
+    assert resumed.ema is not None and resumed.ema.updates == 2
+    resumed.train()
+    for name, value in straight.ema.shadow.items():
+        torch.testing.assert_close(resumed.ema.shadow[name], value, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="ema_decay"):
+        _settings(tmp_path, ema_decay=1.0)
 
 
 def test_resume_from_a_directory_that_is_no_run(tmp_path):
