@@ -7,7 +7,7 @@ and each model after the first is scored against the first with `bench.prompt_ga
 the gain in Acc@t, its standard error from the per-object differences, and McNemar's z on the
 objects only one of the two gets right.
 
-    python bench/model_gain.py --model default --model runs/dense7/ema.safetensors \
+    python -m bench.model_gain --model default --model runs/dense7/ema.safetensors \
         --data synthetic:2000000:300 --prompt caption --prompt box --prompt point
 
 Writes bench/results/model_gain-NAME.json, NAME the last model's file stem (or `--name`).
