@@ -14,8 +14,8 @@ infinite stream of per-epoch permutations that can start at any offset: so `--re
 exactly, whatever `num_workers` is.
 
 Outputs in `out/`: `checkpoint.safetensors` + `checkpoint.json` (weights + model card),
-`optimizer.safetensors` + `trainer_state.json` (optimizer moments, schedule, RNG, step; no
-pickles), `metrics.jsonl` (one line per optimizer step) and `loss_curve.png`. With
+`optimizer.safetensors` + `trainer_state.json` (optimizer moments, the EMA if any, schedule,
+RNG, step; no pickles), `metrics.jsonl` (one line per optimizer step) and `loss_curve.png`. With
 `ema_decay > 0` also `ema.safetensors` + `ema.json`: the same model with an exponential moving
 average of the trainable weights (Polyak averaging), a checkpoint of its own to evaluate or ship.
 """
