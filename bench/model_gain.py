@@ -16,10 +16,9 @@ Writes bench/results/model_gain-NAME.json, NAME the last model's file stem (or `
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from bench.prompt_gain import RESULTS, compare
+from bench.prompt_gain import compare, grounded_ious, write_result
 from model.data.types import PromptKind
 
 KINDS: tuple[PromptKind, ...] = ("caption", "box", "point", "vqa")
@@ -41,7 +40,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from model.data.synthetic import SyntheticDataset
-    from model.evaluate import BoxArrays, box_ious, ground_batched
     from model.train import load_grounder
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -67,18 +65,12 @@ def main(argv: list[str] | None = None) -> int:
     }
     for kind in args.prompt or ["caption"]:
         samples = list(SyntheticDataset(int(seed), int(n), prompt_kinds=(kind,)))
-        gt = BoxArrays.from_annotations([s.object for s in samples])
-        ious = {}
-        for name, grounder in zip(names, grounders, strict=True):
-            grounder.model.eval()
-            with torch.inference_mode():
-                boxes, _ = ground_batched(grounder, samples, kind, batch_size=args.batch_size)
-            ious[name] = box_ious(BoxArrays.from_predictions(boxes), gt)
+        ious = {
+            name: grounded_ious(grounder, samples, kind, args.batch_size)
+            for name, grounder in zip(names, grounders, strict=True)
+        }
         result[kind] = compare(ious, base=names[0])
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    out = RESULTS / f"model_gain-{(args.name or names[-1]).replace('/', '-')}.json"
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result, indent=2))
+    write_result(f"model_gain-{(args.name or names[-1]).replace('/', '-')}", result)
     return 0
 
 

@@ -21,11 +21,15 @@ import argparse
 import json
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from model.data.types import GroundingSample, PromptKind
 from model.evaluate import BoxArrays, box_ious
+
+if TYPE_CHECKING:
+    from model.inference import Grounder
 
 RESULTS = Path(__file__).resolve().parent / "results"
 THRESHOLDS = (0.25, 0.5)
@@ -64,11 +68,34 @@ def compare(ious: dict[str, np.ndarray], base: str = "caption") -> dict[str, obj
     return out
 
 
+def grounded_ious(
+    grounder: Grounder, samples: list[GroundingSample], kind: PromptKind, batch_size: int
+) -> np.ndarray:
+    """IoUs (N,) of `grounder`'s boxes for `samples` re-prompted as `kind`, with their objects."""
+    import torch
+
+    from model.evaluate import ground_batched
+
+    grounder.model.eval()
+    with torch.inference_mode():
+        boxes, _ = ground_batched(grounder, samples, kind, batch_size=batch_size)
+    gt = BoxArrays.from_annotations([s.object for s in samples])
+    return box_ious(BoxArrays.from_predictions(boxes), gt)
+
+
+def write_result(name: str, result: dict[str, object]) -> Path:
+    """`result` as bench/results/NAME.json, and printed."""
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    out = RESULTS / f"{name}.json"
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch
 
     from model.data.synthetic import SyntheticDataset
-    from model.evaluate import ground_batched
     from model.train import load_grounder
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -83,18 +110,9 @@ def main(argv: list[str] | None = None) -> int:
         SyntheticDataset(int(seed), int(n), prompt_kinds=("caption",))
     )
     grounder = load_grounder(args.model)
-    grounder.model.eval()
-    gt = BoxArrays.from_annotations([s.object for s in samples])
-    ious = {}
-    with torch.inference_mode():
-        for kind in KINDS:
-            boxes, _ = ground_batched(grounder, samples, kind, batch_size=args.batch_size)
-            ious[kind] = box_ious(BoxArrays.from_predictions(boxes), gt)
+    ious = {kind: grounded_ious(grounder, samples, kind, args.batch_size) for kind in KINDS}
     result = {"model": args.model, "data": args.data} | compare(ious)
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    out = RESULTS / f"prompt_gain-{Path(args.model).stem}.json"
-    out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps(result, indent=2))
+    write_result(f"prompt_gain-{Path(args.model).stem}", result)
     return 0
 
 

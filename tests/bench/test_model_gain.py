@@ -8,6 +8,7 @@ import shutil
 import pytest
 
 import bench.model_gain as model_gain
+import bench.prompt_gain as prompt_gain
 from model.train import Trainer, TrainSettings
 
 
@@ -34,7 +35,7 @@ def test_the_same_weights_twice_gain_exactly_nothing(tmp_path, monkeypatch, caps
     )
     Trainer(settings).train()
     shutil.copytree(tmp_path / "a", tmp_path / "b")
-    monkeypatch.setattr(model_gain, "RESULTS", tmp_path / "results")
+    monkeypatch.setattr(prompt_gain, "RESULTS", tmp_path / "results")  # where results go
     argv = ["--data", "synthetic:1000000:6", "--prompt", "caption", "--prompt", "box"]
     for run in ("a", "b"):
         argv += ["--model", str(tmp_path / run / "checkpoint.safetensors")]
