@@ -19,6 +19,7 @@ from model.train import (
     TrainSettings,
     WarmupCosine,
     WeightEMA,
+    _amp_plan,
     load_settings,
     optimizer_from_safetensors,
     optimizer_to_safetensors,
@@ -110,6 +111,37 @@ def test_resume_equals_uninterrupted_training(tmp_path):
     lines = (tmp_path / "b" / "run" / "metrics.jsonl").read_text().splitlines()
     steps = [json.loads(line)["step"] for line in lines]
     assert steps == [1, 2, 3, 4]
+
+
+def test_mixed_precision_runs_under_bf16_autocast_with_float32_weights(tmp_path):
+    """`--amp` on CPU: bf16 autocast (no GradScaler), losses a little off the fp32 run's, and the
+    weights and the checkpoint stay float32."""
+    full = Trainer(_settings(tmp_path / "fp32", steps=2))
+    full.train()
+    mixed = Trainer(_settings(tmp_path / "bf16", steps=2, amp=True))
+    assert mixed.autocast_dtype == torch.bfloat16 and not mixed.scaler.is_enabled()
+    mixed.train()
+
+    def first_losses(run: str) -> dict[str, float]:
+        line = (tmp_path / run / "run" / "metrics.jsonl").read_text().splitlines()[0]
+        return json.loads(line)
+
+    a, b = first_losses("fp32"), first_losses("bf16")
+    assert math.isfinite(b["total"])
+    assert b["total"] != a["total"]  # autocast really ran the forward in bf16...
+    assert b["total"] == pytest.approx(a["total"], rel=0.05)  # ...and stayed close to fp32
+    assert all(p.dtype == torch.float32 for p in mixed.model.parameters())
+    saved = Grounder.from_pretrained(tmp_path / "bf16" / "run" / "checkpoint.safetensors")
+    assert all(p.dtype == torch.float32 for p in saved.model.parameters())
+
+
+def test_amp_plan_picks_bf16_and_falls_back_to_fp16_with_a_scaler(monkeypatch):
+    assert _amp_plan(torch.device("cpu"), amp=False) == (None, False)
+    assert _amp_plan(torch.device("cpu"), amp=True) == (torch.bfloat16, False)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: True)
+    assert _amp_plan(torch.device("cuda"), amp=True) == (torch.bfloat16, False)
+    monkeypatch.setattr(torch.cuda, "is_bf16_supported", lambda *a, **k: False)  # e.g. a V100
+    assert _amp_plan(torch.device("cuda"), amp=True) == (torch.float16, True)
 
 
 def test_weight_ema_averages_and_swaps_back():
