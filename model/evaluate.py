@@ -17,6 +17,7 @@ the accuracies; the error means are over the prompts that produced a box (`n_box
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import re
@@ -180,6 +181,50 @@ def compute_metrics(
     return metrics
 
 
+def yaw_error_deg(pred: BoxArrays, gt: BoxArrays) -> np.ndarray:
+    """|Δ yaw| about camera y in degrees modulo 180° (a box turned by 180° is the same box),
+    (N,): the heading error of upright objects, blind to pitch and roll."""
+
+    def yaw(R: np.ndarray) -> np.ndarray:
+        return np.arctan2(-R[:, 2, 0], R[:, 0, 0])  # R_y(θ)[:, 0] = (cos θ, 0, −sin θ)
+
+    d = np.remainder(yaw(pred.rotation) - yaw(gt.rotation), np.pi)
+    return np.degrees(np.minimum(d, np.pi - d))
+
+
+def image_metrics(
+    predictions: Sequence[Box3DPrediction | None], samples: Sequence[GroundingSample]
+) -> dict[str, float]:
+    """Metrics that need the image: the median depth error, the yaw error and the 2D IoU of each
+    predicted box's projection (clipped to the image) with the object's 2D box (the box prompt
+    of a box-prompted sample), as mean and median over the prompts that produced a box."""
+    from model.box_fit import box_iou_2d
+    from model.geometry import bbox_2d_from_box
+
+    pairs = [(p, s) for p, s in zip(predictions, samples, strict=True) if p is not None]
+    if not pairs:
+        return {}
+    pred = BoxArrays.from_predictions([p for p, _ in pairs])
+    gt = BoxArrays.from_annotations([s.object for _, s in pairs])
+    projected = []
+    for p, s in pairs:
+        height, width = s.scene.image.shape[:2]
+        t = [torch.tensor(np.asarray(a, dtype=np.float64)) for a in (p.center, p.size, p.rotation)]
+        projected.append(bbox_2d_from_box(*t, torch.from_numpy(s.scene.K), width, height))
+    prompt = torch.tensor(
+        np.array([s.box_2d if s.box_2d is not None else s.object.bbox_2d for _, s in pairs])
+    )
+    iou_2d = box_iou_2d(torch.stack(projected), prompt).numpy()
+    yaw = yaw_error_deg(pred, gt)
+    return {
+        "DepthErrorMedian": float(np.median(np.abs(pred.center[:, 2] - gt.center[:, 2]))),
+        "YawErrorMedian": float(np.median(yaw)),
+        "YawError": float(yaw.mean()),
+        "box2d_iou_median": float(np.median(iou_2d)),
+        "box2d_iou_mean": float(iou_2d.mean()),
+    }
+
+
 def normalize_answer(text: str) -> str:
     """Lower-case, drop punctuation, articles and extra spaces: "The chair." -> "chair"."""
     words = re.sub(r"[^a-z0-9 ]+", " ", text.lower()).split()
@@ -225,6 +270,12 @@ def grounding_input(
         task="vqa" if kind == "vqa" else "ground",
         ground_plane=None if plane is None else tuple(float(x) for x in plane),
     )
+
+
+def _as_prompted(sample: GroundingSample, kind: PromptKind | None) -> GroundingSample:
+    """`sample` with the box prompt `grounding_input` would give it (for the 2D IoU)."""
+    inp = grounding_input(sample, kind)
+    return dataclasses.replace(sample, box_2d=inp.box_2d)
 
 
 def ground_batched(
@@ -283,6 +334,7 @@ def evaluate(
         predictions[i] = box
         answers_right.append(answer_matches(text, samples[i].answer or ""))
     metrics = compute_metrics(predictions, [s.object for s in samples], iou)
+    metrics.update(image_metrics(predictions, [_as_prompted(s, kind) for s in samples]))
     metrics["latency_ms_per_box"] = 1000.0 * model_seconds / len(samples)
     metrics["prompt"] = kind or "mixed"
     metrics["ground_plane"] = (

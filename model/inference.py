@@ -20,6 +20,7 @@ parsed (model/text3d.py); `ground` then runs the generation loop.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Sequence
@@ -33,6 +34,7 @@ import torch
 from torch import Tensor
 
 from model import geometry
+from model.box_fit import BoxFit, allocentric_yaw, fit_box
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
@@ -40,6 +42,7 @@ from model.ground import normalise_plane, rest_on_plane
 from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
+from model.region import RegionModel, box_numbers, category_prior, crop_region, load_region
 from model.text3d import format_box_text, parse_box_text
 from model.tokenizer import StreamDecoderLike, Tokenizer, tokenizer_from_dict
 from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
@@ -49,6 +52,10 @@ logger = logging.getLogger(__name__)
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 # Config fields that change no weight and may differ from the card at inference time.
 INFERENCE_SETTINGS = ("dense_window",)
+# A box fit and the heads' depth are weighed together only when they agree within e^this
+# (a factor 2.7); otherwise the heads saw something else (a photograph unlike their training
+# scenes) and the prompt box alone sets the depth.
+DEPTH_GATE = 1.0
 Task = Literal["ground", "vqa"]
 
 
@@ -74,6 +81,9 @@ class Box3DPrediction:
     center: tuple[float, float, float]  # (X, Y, Z) camera frame, metres
     size: tuple[float, float, float]  # (length, height, width) metres
     rotation: tuple[tuple[float, float, float], ...]  # (3, 3) R: object axes -> camera axes
+    # What set the depth: "model" (the heads' geometry projection), "box_fit" (the translation
+    # that fits the prompt box, model/box_fit.py), "ground_plane" (model/ground.py).
+    depth_sources: tuple[str, ...] = ("model",)
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,6 +115,14 @@ class PreparedInput:
     label: str  # the caption (ground) or the question (vqa)
     targets: TrainingTargets | None = None
     ground_plane: np.ndarray | None = None  # (4,) float64, as `GroundingInput.ground_plane`
+    # The prompt's geometry as numbers (image pixels) and, for a box prompt, the region crop of
+    # the original image (model/region.py) with its box numbers; `size_prior` is the size table's
+    # (L, H, W) for the category the caption names, None when it names none.
+    box_2d: tuple[float, float, float, float] | None = None
+    point_2d: tuple[float, float] | None = None
+    region_crop: np.ndarray | None = None  # (CROP, CROP, 3) uint8
+    region_numbers: np.ndarray | None = None  # (N_BOX_NUMBERS,) float32
+    size_prior: tuple[float, float, float] | None = None
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""
@@ -291,7 +309,28 @@ def prepare_input(
         task=item.task,
         label=item.text,
         ground_plane=plane,
+        **_prompt_geometry(item.image, item.K, item.box_2d, item.point_2d, item.text),
     )
+
+
+def _prompt_geometry(
+    image: np.ndarray,
+    K: np.ndarray,
+    box_2d: Sequence[float] | None,
+    point_2d: Sequence[float] | None,
+    text: str,
+) -> dict[str, Any]:
+    """The `PreparedInput` fields that carry the prompt's geometry (already checked)."""
+    prior = category_prior(text)
+    out: dict[str, Any] = {"size_prior": prior}
+    if point_2d is not None:
+        out["point_2d"] = (float(point_2d[0]), float(point_2d[1]))
+    if box_2d is not None:
+        box = tuple(float(v) for v in box_2d)
+        out["box_2d"] = box
+        out["region_crop"] = crop_region(image, box)
+        out["region_numbers"] = box_numbers(box, np.asarray(K, dtype=np.float64), prior)
+    return out
 
 
 def _object_depth_canvas(
@@ -488,6 +527,9 @@ class Grounder:
             torch.set_num_threads(num_threads)
         self.device = torch.device(device)
         self.model = model.to(self.device)
+        # The prompted region's pretrained reader (model/region.py): yaw and size for box
+        # prompts, whose translation then fits the prompt box (model/box_fit.py).
+        self.region: RegionModel | None = None
         self.config: LLMI3DConfig = model.config
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
@@ -504,10 +546,11 @@ class Grounder:
         path = Path(name_or_path)
         name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
+        region = None
         if name_or_path.endswith(".safetensors") or path.is_file():
-            model, name = _load_checkpoint(path)
+            model, name, region = _load_checkpoint(path)
         elif shipped.is_file():
-            model, name = _load_checkpoint(shipped)
+            model, name, region = _load_checkpoint(shipped)
         elif name_or_path in ("tiny", "small"):
             config = LLMI3DConfig.from_name(name_or_path)
             with torch.random.fork_rng(devices=[]):
@@ -527,7 +570,10 @@ class Grounder:
         merge_lora(model)
         for p in model.parameters():
             p.requires_grad_(False)
-        return cls(model, name=name, device=device, num_threads=num_threads)
+        grounder = cls(model, name=name, device=device, num_threads=num_threads)
+        if region is not None:
+            grounder.region = load_region(region).to(grounder.device)
+        return grounder
 
     # ------------------------------------------------------------------------- preparation
 
@@ -566,7 +612,99 @@ class Grounder:
             b = self.model.collate(batch)
             heads = self.model(b)["heads"]
             boxes = self._decode(heads, b.K)
-        return [self._prediction(item, boxes, i, item.label) for i, item in enumerate(batch)]
+        predictions = [self._prediction(item, boxes, i, item.label) for i, item in enumerate(batch)]
+        return self.use_prompt_geometry(batch, predictions)
+
+    def use_prompt_geometry(
+        self, batch: list[PreparedInput], predictions: list[Box3DPrediction]
+    ) -> list[Box3DPrediction]:
+        """Apply what the prompt's geometry and the size table know to the heads' boxes.
+
+        - a box prompt: yaw and size from the region reader (or the heads' yaw and the size
+          table's prior without one), then the translation that fits the prompt box, weighed
+          against the heads' depth where the two agree within a factor e^`DEPTH_GATE`;
+        - a point prompt: the centre is moved along the depth onto the point's ray;
+        - a caption naming a category the model was not trained on: the size table's prior.
+        """
+        out = list(predictions)
+        boxed = [i for i, item in enumerate(batch) if item.box_2d is not None]
+        if boxed:
+            for i, pred in zip(
+                boxed,
+                self._fit_boxes([batch[i] for i in boxed], [out[i] for i in boxed]),
+                strict=True,
+            ):
+                out[i] = pred
+        for i, item in enumerate(batch):
+            if item.box_2d is None and item.point_2d is not None:
+                out[i] = _onto_ray(out[i], item)
+            if item.box_2d is None and item.size_prior is not None and not self._knows(item):
+                out[i] = dataclasses.replace(out[i], size=_lhw(item.size_prior))
+        return out
+
+    def _knows(self, item: PreparedInput) -> bool:
+        """Whether the caption's category is one the model was trained on."""
+        from model.data.synthetic import CATEGORY_SIZES
+        from model.size_priors import canonical_category
+
+        return canonical_category(item.label) in CATEGORY_SIZES
+
+    def _fit_boxes(
+        self, items: list[PreparedInput], predictions: list[Box3DPrediction]
+    ) -> list[Box3DPrediction]:
+        K = torch.from_numpy(np.stack([it.K_image for it in items]))  # (B, 3, 3)
+        box = torch.tensor([it.box_2d for it in items], dtype=torch.float64)  # (B, 4)
+        wh = torch.tensor([it.image_size for it in items], dtype=torch.float64)  # (B, 2)
+        model_center = torch.tensor([p.center for p in predictions], dtype=torch.float64)
+        model_rotation = torch.tensor([p.rotation for p in predictions], dtype=torch.float64)
+        sources = ("box_fit", "region") if self.region is not None else ("box_fit",)
+        if self.region is not None:
+            est = self.region.estimate(
+                [it.region_crop for it in items],  # type: ignore[misc]
+                [it.region_numbers for it in items],  # type: ignore[misc]
+                [it.size_prior for it in items],
+            )
+            alpha = torch.from_numpy(est.alpha)
+            size = torch.from_numpy(est.size)
+        else:
+            alpha = allocentric_yaw(model_rotation, model_center)
+            size = torch.tensor(
+                [it.size_prior or p.size for it, p in zip(items, predictions, strict=True)],
+                dtype=torch.float64,
+            )
+        alone = fit_box(size, box, K, alpha, image_size=wh)
+        model_z = model_center[:, 2].clamp(min=1e-3)
+        agree = (alone.center[:, 2].log() - model_z.log()).abs() <= DEPTH_GATE
+        fits = alone
+        if agree.any():
+            weighed = fit_box(size, box, K, alpha, depth=model_z, image_size=wh)
+            pick = agree[:, None]
+            fits = BoxFit(
+                center=torch.where(pick, weighed.center, alone.center),
+                yaw=torch.where(agree, weighed.yaw, alone.yaw),
+                alpha=torch.where(agree, weighed.alpha, alone.alpha),
+                rotation=torch.where(pick[..., None], weighed.rotation, alone.rotation),
+                box_iou=torch.where(agree, weighed.box_iou, alone.box_iou),
+            )
+        out = []
+        for i, pred in enumerate(predictions):
+            center = fits.center[i].numpy()
+            uv = geometry.project_points(fits.center[i][None], K[i]).numpy()[0]
+            used = (*sources, "model") if bool(agree[i]) else sources
+            out.append(
+                dataclasses.replace(
+                    pred,
+                    center_2d=(float(uv[0]), float(uv[1])),
+                    depth=float(center[2]),
+                    center=(float(center[0]), float(center[1]), float(center[2])),
+                    size=tuple(float(v) for v in size[i]),  # type: ignore[arg-type]
+                    rotation=tuple(
+                        tuple(float(r) for r in row) for row in fits.rotation[i].numpy()
+                    ),  # type: ignore[arg-type]
+                    depth_sources=used,
+                )
+            )
+        return out
 
     def _decode(self, heads: dict[str, Tensor], K: Tensor) -> dict[str, np.ndarray]:
         side = float(self.config.hr_size)
@@ -766,7 +904,25 @@ class Grounder:
         return g.answer or "", g.detection
 
 
-def _load_checkpoint(path: Path) -> tuple[LLMI3D, str]:
+def _lhw(size: Sequence[float]) -> tuple[float, float, float]:
+    return (float(size[0]), float(size[1]), float(size[2]))
+
+
+def _onto_ray(pred: Box3DPrediction, item: PreparedInput) -> Box3DPrediction:
+    """The box moved, at its depth, onto the ray through the prompt point."""
+    assert item.point_2d is not None
+    K = torch.from_numpy(item.K_image)
+    uv = torch.tensor(item.point_2d, dtype=torch.float64)
+    center = geometry.back_project(uv, torch.tensor(pred.depth, dtype=torch.float64), K).numpy()
+    return dataclasses.replace(
+        pred,
+        center_2d=item.point_2d,
+        center=(float(center[0]), float(center[1]), float(center[2])),
+    )
+
+
+def _load_checkpoint(path: Path) -> tuple[LLMI3D, str, Path | None]:
+    """(model, its name, the region checkpoint its card names beside it, if any)."""
     from model.checkpoint import load_checkpoint, load_state_dict_strict
 
     if not path.is_file():
@@ -780,4 +936,7 @@ def _load_checkpoint(path: Path) -> tuple[LLMI3D, str]:
     model = LLMI3D(config, tokenizer=tokenizer)
     load_state_dict_strict(model, state)
     name = card.get("name") or f"llmi3d-{config.name}"
-    return model, str(name)
+    region = card.get("region_checkpoint")
+    if region is not None and not isinstance(region, str):
+        raise ValueError(f"model card of {path}: 'region_checkpoint' must be a file name")
+    return model, str(name), None if region is None else path.parent / region

@@ -776,8 +776,10 @@ def training_samples(
         return load_dataset(spec, config=synthetic_config(synthetic or {}), prompt_kinds=kinds)
     if synthetic:
         raise ValueError(f"synthetic data settings given for non-synthetic data {spec!r}")
-    if not Path(spec).is_file():
-        raise ValueError(f"bad data spec {spec!r}: expected synthetic:SEED:N or a JSON file")
+    if not Path(spec.removeprefix("real:")).is_file():
+        raise ValueError(
+            f"bad data spec {spec!r}: expected synthetic:SEED:N, real:JSON or a JSON file"
+        )
     if "vqa" in kinds and len(kinds) == 1:
         raise ValueError(f"{spec} has no VQA questions/answers; use caption, box or point")
     samples = []

@@ -4,6 +4,8 @@ and the prompts built on them (LLMI3D, "IG3D dataset" and "Experiments").
 ``load_dataset(spec)`` is the one entry point the ``llmi3d train`` / ``llmi3d eval`` commands use:
 
 - ``synthetic:SEED:N`` -> a ``SyntheticDataset`` of N on-the-fly samples;
+- ``real:path/to/annotations.json`` -> real photographs in the real_dev format
+  (``model/data/real.py``), one caption sample per object ("the <category>"), for measuring only;
 - ``path/to/file.json`` -> Omni3D or mono3d COCO annotations (detected from their keys), one
   caption sample per object (its dataset caption, else its category name).
 """
@@ -16,6 +18,7 @@ from pathlib import Path
 from model.data.mono3d import is_mono3d, load_mono3d
 from model.data.omni3d import is_omni3d, load_omni3d, read_json, write_omni3d
 from model.data.prompts import dataset_samples, describe, make_sample, sample_grounding
+from model.data.real import load_real
 from model.data.synthetic import SyntheticConfig, SyntheticDataset, export_omni3d, generate_scene
 from model.data.types import GroundingSample, ObjectAnnotation, PromptKind, Scene
 
@@ -33,6 +36,7 @@ __all__ = [
     "load_dataset",
     "load_mono3d",
     "load_omni3d",
+    "load_real",
     "make_sample",
     "sample_grounding",
     "write_omni3d",
@@ -69,6 +73,8 @@ def load_dataset(
         if seed < 0 or n < 1:
             raise ValueError(f"dataset spec {spec!r}: need SEED >= 0 and N >= 1")
         return SyntheticDataset(seed, n, config, prompt_kinds)
+    if spec.startswith("real:"):
+        return dataset_samples(load_real(spec.removeprefix("real:")))
     path = Path(spec)
     if path.suffix.lower() != ".json":
         raise ValueError(f"dataset spec {spec!r} is neither synthetic:SEED:N nor a .json file")

@@ -1,0 +1,261 @@
+"""3D grounding on real photographs, with a no-learning baseline on the same objects (issue 14).
+
+Every object of a real_dev-format file (`model/data/real.py`) is grounded with a box prompt (its
+dataset 2D box), a point prompt (its projected 3D centre) and a caption ("the car"); each row
+reports Acc@0.25 / Acc@0.5, mean and median |dZ|, L/W/H errors, the yaw error and the 2D IoU of
+the predicted box's projection with the object's 2D box, overall and per source.
+
+Reference rows, computed here on the same objects with the box prompt:
+
+- `prior@<yaw>`: the no-learning baseline: the category's size prior (`model/size_priors.py`),
+  Z = H · fy / h_box, the centre back-projected from the box centre, a fixed allocentric yaw;
+- `prior+fit@<yaw>`: the same size and yaw, the translation solved so that the projected box
+  fits the prompt box (`model/box_fit.py`).
+
+Evaluating on real photos is measurement, not tuning: every run appends a line to
+bench/results/real_photos_runs.jsonl, so the number of looks is on record.
+
+    python bench/real_photos.py --model default --data ../shared/data/real_dev/annotations.json
+
+Writes bench/results/real_photos-MODEL.json and, with --picture, a figure of frames with the
+predicted (red) and true (green) boxes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from model import geometry
+from model.box_fit import fit_box
+from model.data import load_dataset
+from model.data.real import scene_source
+from model.data.types import GroundingSample, PromptKind
+from model.evaluate import compute_metrics, ground_batched, image_metrics
+from model.inference import Box3DPrediction
+from model.region import FALLBACK_SIZE, category_prior
+
+RESULTS = Path(__file__).resolve().parent / "results"
+KINDS: tuple[PromptKind, ...] = ("box", "point", "caption")
+HEADLINE = (
+    "Acc@0.25",
+    "Acc@0.5",
+    "DepthError",
+    "DepthErrorMedian",
+    "LengthError",
+    "WidthError",
+    "HeightError",
+    "YawError",
+    "YawErrorMedian",
+    "box2d_iou_median",
+    "box2d_iou_mean",
+    "n",
+)
+
+
+def _prediction(label: str, center: np.ndarray, size: np.ndarray, R: np.ndarray, K: np.ndarray):
+    uv = geometry.project_points(torch.from_numpy(center)[None], torch.from_numpy(K)).numpy()[0]
+    return Box3DPrediction(
+        label=label,
+        center_2d=(float(uv[0]), float(uv[1])),
+        depth=float(center[2]),
+        center=tuple(float(c) for c in center),  # type: ignore[arg-type]
+        size=tuple(float(s) for s in size),  # type: ignore[arg-type]
+        rotation=tuple(tuple(float(r) for r in row) for row in R),  # type: ignore[arg-type]
+    )
+
+
+def prior_baseline(
+    samples: Sequence[GroundingSample], alpha_deg: float, fit: bool
+) -> list[Box3DPrediction]:
+    """The no-learning boxes of the module docstring for each sample's 2D box."""
+    out = []
+    alpha = math.radians(alpha_deg)
+    for s in samples:
+        box = np.asarray(s.object.bbox_2d, dtype=np.float64)
+        K = np.asarray(s.scene.K, dtype=np.float64)
+        size = np.asarray(category_prior(s.text) or FALLBACK_SIZE, dtype=np.float64)
+        if fit:
+            f = fit_box(
+                torch.from_numpy(size)[None],
+                torch.from_numpy(box)[None],
+                torch.from_numpy(K)[None],
+                torch.tensor([alpha], dtype=torch.float64),
+                image_size=torch.tensor([s.scene.image.shape[1::-1]], dtype=torch.float64),
+                fit_yaw=False,
+            )
+            center, R = f.center[0].numpy(), f.rotation[0].numpy()
+        else:
+            z = K[1, 1] * size[1] / (box[3] - box[1])
+            uv = torch.tensor([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2], dtype=torch.float64)
+            center = geometry.back_project(uv, torch.tensor(z), torch.from_numpy(K)).numpy()
+            R = geometry.yaw_to_matrix(torch.tensor(alpha + math.atan2(center[0], center[2])))
+            R = R.numpy()
+        out.append(_prediction(s.text, center, size, R, K))
+    return out
+
+
+def score(
+    predictions: Sequence[Box3DPrediction | None], samples: Sequence[GroundingSample]
+) -> dict[str, Any]:
+    """Headline metrics, overall and per source (and per category overall)."""
+
+    def one(idx: list[int]) -> dict[str, Any]:
+        p = [predictions[i] for i in idx]
+        s = [samples[i] for i in idx]
+        m = compute_metrics(p, [x.object for x in s])
+        m.update(image_metrics(p, s))
+        return {k: m[k] for k in HEADLINE if k in m}
+
+    everything = list(range(len(samples)))
+    by_source: dict[str, list[int]] = {}
+    for i, s in enumerate(samples):
+        by_source.setdefault(scene_source(s.scene), []).append(i)
+    full = compute_metrics(list(predictions), [s.object for s in samples])
+    return {
+        **one(everything),
+        "per_source": {src: one(idx) for src, idx in sorted(by_source.items())},
+        "per_category": full["per_category"],
+    }
+
+
+def unique_category(samples: Sequence[GroundingSample]) -> list[int]:
+    """Indices of objects whose category is the only one of its kind in the image."""
+    return [
+        i
+        for i, s in enumerate(samples)
+        if sum(o.category == s.object.category for o in s.scene.objects) == 1
+    ]
+
+
+def draw(
+    samples: Sequence[GroundingSample],
+    predictions: Sequence[Box3DPrediction],
+    path: Path,
+    n_frames: int = 6,
+) -> None:
+    """A column of frames with the true (green) and predicted (red) boxes."""
+    from model.evaluate import BoxArrays
+
+    frames: dict[str, list[int]] = {}
+    for i, s in enumerate(samples):
+        frames.setdefault(s.scene.image_id, []).append(i)
+    chosen = list(frames)[:: max(1, len(frames) // n_frames)][:n_frames]
+    rows = []
+    for image_id in chosen:
+        idx = frames[image_id]
+        image = cv2.cvtColor(samples[idx[0]].scene.image, cv2.COLOR_RGB2BGR).copy()
+        K = torch.from_numpy(samples[idx[0]].scene.K)
+        for i in idx:
+            for boxes, colour in (
+                (BoxArrays.from_annotations([samples[i].object]), (60, 200, 60)),
+                (BoxArrays.from_predictions([predictions[i]]), (40, 40, 230)),
+            ):
+                corners = boxes.corners()[0]
+                if corners[:, 2].min() <= 0.1:
+                    continue
+                uv = geometry.project_points(corners, K).numpy()
+                for a, b in geometry._EDGES:
+                    cv2.line(image, tuple(uv[a].astype(int)), tuple(uv[b].astype(int)), colour, 2)
+        scale = 1000 / image.shape[1]
+        rows.append(cv2.resize(image, (1000, round(image.shape[0] * scale))))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.concatenate(rows, axis=0))
+
+
+def main(argv: list[str] | None = None) -> int:
+    from model.train import json_safe, load_grounder
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", default="default")
+    p.add_argument("--data", required=True, help="a real_dev-format annotations.json")
+    p.add_argument("--out", help="results JSON (default bench/results/real_photos-MODEL.json)")
+    p.add_argument("--picture", help="also draw frames with the boxes to this PNG")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--note", default="", help="why this run (kept in the run log)")
+    args = p.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    samples = list(load_dataset(f"real:{args.data}"))
+    grounder = load_grounder(args.model)
+    rows: dict[str, Any] = {}
+    boxes: dict[str, list[Box3DPrediction]] = {}
+    for kind in KINDS:
+        boxes[kind], _ = ground_batched(grounder, samples, kind)
+        prompted = samples if kind != "box" else [_with_box(s) for s in samples]
+        rows[kind] = score(boxes[kind], prompted)
+        rows[kind]["depth_sources"] = _count_sources(boxes[kind])
+    unique = unique_category(samples)
+    rows["caption_unique_category"] = score(
+        [boxes["caption"][i] for i in unique], [samples[i] for i in unique]
+    )
+    baselines: dict[str, Any] = {}
+    for fit in (False, True):
+        for alpha in (0.0, 45.0, 90.0, 135.0):
+            name = f"prior{'+fit' if fit else ''}@{alpha:g}"
+            baselines[name] = score(prior_baseline(samples, alpha, fit), samples)
+    best = max((k for k in baselines if "+fit" not in k), key=lambda k: baselines[k]["Acc@0.25"])
+    baselines["best_prior"] = best
+    baselines["prior_unique_category"] = score(
+        [prior_baseline([samples[i]], float(best.split("@")[1]), False)[0] for i in unique],
+        [samples[i] for i in unique],
+    )
+    result = {
+        "model": grounder.name,
+        "data": args.data,
+        "n_objects": len(samples),
+        "n_unique_category": len(unique),
+        "model_rows": rows,
+        "baselines": baselines,
+    }
+    name = Path(args.model).stem if args.model.endswith(".safetensors") else args.model
+    out = Path(args.out) if args.out else RESULTS / f"real_photos-{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(json_safe(result), indent=2) + "\n")
+    log = {
+        "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "model": grounder.name,
+        "data": args.data,
+        "note": args.note,
+        "box_acc25": rows["box"]["Acc@0.25"],
+    }
+    with (RESULTS / "real_photos_runs.jsonl").open("a") as f:
+        f.write(json.dumps(log) + "\n")
+    if args.picture:
+        draw(samples, boxes["box"], Path(args.picture))
+    for label, row in [*rows.items(), *((k, v) for k, v in baselines.items() if k[0] == "p")]:
+        if isinstance(row, dict):
+            sys.stdout.write(
+                f"{label:26s} Acc@0.25 {row['Acc@0.25']:.3f}  Acc@0.5 {row['Acc@0.5']:.3f}  "
+                f"|dZ| {row['DepthError']:.2f} (med {row['DepthErrorMedian']:.2f})  "
+                f"yaw {row['YawErrorMedian']:.1f}°  IoU2D med {row['box2d_iou_median']:.2f}\n"
+            )
+    return 0
+
+
+def _with_box(sample: GroundingSample) -> GroundingSample:
+    import dataclasses
+
+    return dataclasses.replace(sample, box_2d=tuple(float(v) for v in sample.object.bbox_2d))
+
+
+def _count_sources(predictions: Sequence[Box3DPrediction]) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for p in predictions:
+        key = "+".join(getattr(p, "depth_sources", ()) or ("model",))
+        counts[key] = counts.get(key, 0) + 1
+    return counts
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,184 @@
+"""White-box 2D–3D consistency: the 3D box whose projection fits the prompt box (issue 14).
+
+The paper's geometry projection (DESIGN section 2.3) turns head outputs into a box; a box prompt
+carries more geometry than the drawn pixels: the object's tight 2D extent. Given a size and an
+allocentric yaw, the translation whose projected box's tight extent equals the prompt box is
+determined (Deep3DBox, Mousavian et al. 2017: each side of the 2D box is touched by one corner of
+the 3D box). We solve it as a small least-squares problem instead of enumerating corner
+assignments, so it also weighs the measurements against the model's own estimates, the way
+`model/ground.py` weighs the ground plane:
+
+    p = (u, v, log Z, α)        box centre pixel, log depth, allocentric yaw (about camera y)
+    r = [ (x1'(p) − x1, y1'(p) − y1, x2'(p) − x2, y2'(p) − y2) / s,      the box, s = (w + h) / 2
+          (log Z − log Z_model) / σ_depth,                               the model's depth
+          sin(2 (α − α_model)) / (2 σ_yaw) ]                             the model's yaw (mod π)
+
+with (x1', y1', x2', y2') the extent of the 8 projected corners. Levenberg–Marquardt on
+finite-difference Jacobians, batched, float64; a handful of milliseconds for a batch.
+
+The rotation is a yaw about the camera's y axis: the egocentric yaw θ = α + atan2(X, Z)
+(KITTI's `rotation_y = alpha + atan2(x, z)`): objects stand upright in a level camera.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from model import geometry
+
+SIGMA_DEPTH = 0.5  # log-depth: the model's depth as a weak prior beside the box
+SIGMA_YAW = 0.35  # radians: the model's yaw as a prior beside the box aspect
+NEAR = 0.05  # metres: corners are kept in front of the camera while the solver moves
+
+
+@dataclass(frozen=True)
+class BoxFit:
+    center: Tensor  # (B, 3) camera frame, metres
+    yaw: Tensor  # (B,) egocentric yaw θ about camera y: R = R_y(θ)
+    alpha: Tensor  # (B,) allocentric yaw α
+    rotation: Tensor  # (B, 3, 3)
+    box_iou: Tensor  # (B,) 2D IoU of the fitted box's projected extent with the prompt box
+
+
+def azimuth(center: Tensor) -> Tensor:
+    """atan2(X, Z) of (..., 3) points: the ray's angle about camera y."""
+    return torch.atan2(center[..., 0], center[..., 2])
+
+
+def allocentric_yaw(rotation: Tensor, center: Tensor) -> Tensor:
+    """α = θ − atan2(X, Z), θ the egocentric yaw of R's length axis about camera y, in (−π, π]."""
+    theta = torch.atan2(-rotation[..., 2, 0], rotation[..., 0, 0])  # R_y(θ)[:, 0] = (c, 0, −s)
+    return _wrap(theta - azimuth(center))
+
+
+def _wrap(a: Tensor) -> Tensor:
+    return torch.atan2(torch.sin(a), torch.cos(a))
+
+
+def _pose(p: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, 4) parameters → centre (B, 3), rotation (B, 3, 3)."""
+    center = geometry.back_project(p[:, :2], p[:, 2].exp(), K)  # (B, 3)
+    rotation = geometry.yaw_to_matrix(p[:, 3] + azimuth(center))  # (B, 3, 3)
+    return center, rotation
+
+
+def projected_extent(center: Tensor, size: Tensor, rotation: Tensor, K: Tensor) -> Tensor:
+    """(B, 4) x1, y1, x2, y2 of the 8 projected corners (unclipped; corners kept in front)."""
+    corners = geometry.box_corners(center, size, rotation)  # (B, 8, 3)
+    z = corners[..., 2:].clamp(min=NEAR)
+    uv = geometry.project_points(torch.cat([corners[..., :2], z], dim=-1), K)  # (B, 8, 2)
+    return torch.cat([uv.amin(dim=-2), uv.amax(dim=-2)], dim=-1)
+
+
+def box_iou_2d(a: Tensor, b: Tensor) -> Tensor:
+    """IoU of (..., 4) x1, y1, x2, y2 boxes."""
+    lo = torch.maximum(a[..., :2], b[..., :2])
+    hi = torch.minimum(a[..., 2:], b[..., 2:])
+    inter = (hi - lo).clamp(min=0).prod(-1)
+    area = lambda x: (x[..., 2:] - x[..., :2]).clamp(min=0).prod(-1)  # noqa: E731
+    return inter / (area(a) + area(b) - inter).clamp(min=1e-12)
+
+
+def _residuals(
+    p: Tensor,
+    size: Tensor,
+    box: Tensor,
+    K: Tensor,
+    log_z: Tensor,
+    alpha: Tensor,
+    w_depth: Tensor,
+    w_yaw: Tensor,
+    bounds: Tensor,
+) -> Tensor:
+    center, rotation = _pose(p, K)
+    scale = ((box[:, 2] - box[:, 0]) + (box[:, 3] - box[:, 1])).clamp(min=1.0)[:, None] / 2
+    # The prompt box of a truncated object is clipped at the image border: so is the extent.
+    extent = torch.minimum(projected_extent(center, size, rotation, K), bounds[:, 2:].repeat(1, 2))
+    extent = torch.maximum(extent, bounds[:, :2].repeat(1, 2))
+    r_box = (extent - box) / scale  # (B, 4)
+    r_depth = w_depth * (p[:, 2] - log_z)  # (B,)
+    r_yaw = w_yaw * torch.sin(2 * (p[:, 3] - alpha)) / 2  # (B,)
+    return torch.cat([r_box, r_depth[:, None], r_yaw[:, None]], dim=1)  # (B, 6)
+
+
+def fit_box(
+    size: Tensor,
+    box: Tensor,
+    K: Tensor,
+    alpha: Tensor,
+    depth: Tensor | None = None,
+    image_size: Tensor | None = None,
+    fit_yaw: bool = True,
+    sigma_depth: float = SIGMA_DEPTH,
+    sigma_yaw: float = SIGMA_YAW,
+    iterations: int = 40,
+) -> BoxFit:
+    """Centre (and yaw) of boxes of `size` (B, 3) = (L, H, W) whose projections fit `box` (B, 4).
+
+    alpha (B,): the allocentric yaw to start from and weigh against (`sigma_yaw`), or to keep
+    when `fit_yaw` is False; depth (B,) or None: the model's depth, weighed with `sigma_depth`
+    (None: the box alone decides). K (B, 3, 3) intrinsics of the pixels of `box`.
+    """
+    if box.ndim != 2 or box.shape[-1] != 4:
+        raise ValueError(f"box must be (B, 4), got {tuple(box.shape)}")
+    B = box.shape[0]
+    for name, t, shape in (("size", size, (B, 3)), ("K", K, (B, 3, 3)), ("alpha", alpha, (B,))):
+        if tuple(t.shape) != shape:
+            raise ValueError(f"{name} must be {shape}, got {tuple(t.shape)}")
+    if torch.any(box[:, 2] <= box[:, 0]) or torch.any(box[:, 3] <= box[:, 1]):
+        raise ValueError("box must have x2 > x1 and y2 > y1")
+    dtype = torch.float64
+    size, box, K, alpha = (t.to(dtype) for t in (size, box, K, alpha))
+    h_box = box[:, 3] - box[:, 1]
+    z0 = K[:, 1, 1] * size[:, 1] / h_box  # Z = H · fy / h: the height depth (DESIGN 2.3)
+    log_z = z0.log() if depth is None else depth.to(dtype).clamp(min=NEAR).log()
+    w_depth = torch.full((B,), 0.0 if depth is None else 1.0 / sigma_depth, dtype=dtype)
+    w_yaw = torch.full((B,), 1.0 / sigma_yaw, dtype=dtype)
+    p = torch.stack([(box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2, z0.log(), alpha], 1)
+    free = torch.tensor([1.0, 1.0, 1.0, 1.0 if fit_yaw else 0.0], dtype=dtype)
+    big = torch.full((B, 2), 1e9, dtype=dtype)
+    far = big if image_size is None else image_size.to(dtype)
+    bounds = torch.cat([-big if image_size is None else torch.zeros_like(big), far], dim=1)
+    args = (size, box, K, log_z, alpha, w_depth, w_yaw, bounds)
+    r = _residuals(p, *args)
+    cost = (r**2).sum(1)
+    lam = torch.full((B,), 1e-2, dtype=dtype)
+    steps = torch.tensor([1.0, 1.0, 1e-3, 1e-4], dtype=dtype)  # finite-difference steps
+    eye = torch.eye(4, dtype=dtype)
+    for _ in range(iterations):
+        J = (
+            torch.stack(
+                [(_residuals(p + steps[j] * eye[j], *args) - r) / steps[j] for j in range(4)], -1
+            )
+            * free
+        )  # (B, 6, 4)
+        JtJ = J.transpose(1, 2) @ J  # (B, 4, 4)
+        g = (J.transpose(1, 2) @ r[..., None])[..., 0]  # (B, 4)
+        damp = lam[:, None, None] * (torch.diag_embed(JtJ.diagonal(dim1=1, dim2=2)) + 1e-9 * eye)
+        delta = -torch.linalg.solve(JtJ + damp + (1 - free).diag(), g) * free  # (B, 4)
+        p_new = p + delta
+        r_new = _residuals(p_new, *args)
+        cost_new = (r_new**2).sum(1)
+        better = cost_new < cost
+        p = torch.where(better[:, None], p_new, p)
+        r = torch.where(better[:, None], r_new, r)
+        cost = torch.where(better, cost_new, cost)
+        lam = torch.where(better, lam / 3, lam * 4).clamp(1e-7, 1e7)
+    center, rotation = _pose(p, K)
+    extent = projected_extent(center, size, rotation, K)
+    return BoxFit(
+        center=center,
+        yaw=_wrap(p[:, 3] + azimuth(center)),
+        alpha=_wrap(p[:, 3]),
+        rotation=rotation,
+        box_iou=box_iou_2d(extent, box),
+    )
+
+
+def alpha_candidates(n: int) -> Tensor:
+    """n allocentric yaws evenly over [0, π) (a box is the same box turned by π)."""
+    return torch.arange(n, dtype=torch.float64) * (math.pi / n)

@@ -1,0 +1,158 @@
+"""Real-world size priors: per-category mean (length, height, width) in metres (issue 14).
+
+Sizes follow DESIGN section 3: length along the object's local x, height along local y (up/down),
+width along local z; tuples are ordered (length, height, width) as everywhere in the project.
+
+Sources (published dataset statistics; the numbers are facts, not code):
+
+- KITTI 3D object, training split: the class-mean dimensions used as the dimension reference of
+  SMOKE (Liu et al. 2020) and MonoFlex (Zhang et al. 2021): car l 3.88 h 1.53 w 1.63, pedestrian
+  0.88 / 1.73 / 0.67, cyclist 1.78 / 1.70 / 0.58; van, truck, tram and person sitting from the
+  same label statistics (Geiger et al. 2012; as tabulated by Deep3DBox, Mousavian et al. 2017).
+- nuScenes: the per-class mean sizes of the nuScenes training boxes that mmdetection3d ships as
+  its anchor sizes (`configs/_base_/models/*nus*`, w, l, h reordered here).
+- SUN RGB-D: VoteNet's `type_mean_size` (Qi et al. 2019, computed over the SUN RGB-D v2 training
+  boxes: length along the heading, width across it, height up), for the 10 benchmark classes.
+- Objectron (Ahmadyan et al. 2021) and Omni3D (Brazil et al. 2023) categories that none of the
+  above measures: typical real-world dimensions (manufacturer and furniture-standard sizes),
+  marked `TYPICAL`; they are priors to start from, not dataset means.
+
+`size_prior(caption_or_category)` finds the category named in a caption ("the white car on the
+left" → car) through `SYNONYMS`, longest name first, and returns None when none is named.
+"""
+
+from __future__ import annotations
+
+import re
+
+# (length, height, width) metres.
+SIZE_PRIORS: dict[str, tuple[float, float, float]] = {
+    # KITTI
+    "car": (3.88, 1.53, 1.63),
+    "van": (5.08, 2.21, 1.90),
+    "truck": (10.11, 3.25, 2.59),
+    "tram": (16.09, 3.53, 2.54),
+    "pedestrian": (0.88, 1.73, 0.67),
+    "person sitting": (0.80, 1.27, 0.59),
+    "cyclist": (1.78, 1.70, 0.58),
+    # nuScenes (mmdetection3d mean sizes)
+    "bus": (11.19, 3.47, 2.94),
+    "trailer": (12.01, 3.82, 2.87),
+    "construction vehicle": (6.38, 3.13, 2.73),
+    "motorcycle": (2.10, 1.44, 0.76),
+    "bicycle": (1.68, 1.27, 0.60),
+    "traffic cone": (0.40, 1.06, 0.40),
+    "barrier": (0.49, 0.98, 2.49),
+    # SUN RGB-D (VoteNet type_mean_size: l, w, h)
+    "bathtub": (0.77, 0.47, 1.40),
+    "bed": (2.11, 0.93, 1.62),
+    "bookshelf": (0.40, 1.69, 1.07),
+    "chair": (0.59, 0.83, 0.55),
+    "desk": (0.70, 0.74, 1.35),
+    "dresser": (0.53, 1.17, 1.00),
+    "night stand": (0.50, 0.68, 0.63),
+    "sofa": (0.92, 0.85, 1.87),
+    "table": (0.79, 0.72, 1.28),
+    "toilet": (0.70, 0.76, 0.45),
+}
+# Omni3D / Objectron / SUN RGB-D long-tail categories without a published mean here: TYPICAL.
+TYPICAL: dict[str, tuple[float, float, float]] = {
+    "bottle": (0.08, 0.26, 0.08),
+    "cup": (0.09, 0.10, 0.09),
+    "book": (0.16, 0.03, 0.23),
+    "books": (0.22, 0.25, 0.30),
+    "laptop": (0.33, 0.02, 0.23),
+    "shoe": (0.28, 0.11, 0.10),
+    "camera": (0.12, 0.08, 0.07),
+    "cereal box": (0.19, 0.28, 0.07),
+    "lamp": (0.35, 0.60, 0.35),
+    "ottoman": (0.55, 0.42, 0.55),
+    "mirror": (0.05, 0.90, 0.70),
+    "projector": (0.30, 0.12, 0.25),
+    "switch": (0.02, 0.12, 0.08),
+    "cabinet": (0.50, 1.00, 0.90),
+    "shelves": (0.40, 1.60, 1.00),
+    "monitor": (0.20, 0.45, 0.55),
+    "television": (0.15, 0.65, 1.10),
+    "window": (0.10, 1.20, 1.00),
+    "door": (0.05, 2.03, 0.86),
+    "picture": (0.03, 0.50, 0.60),
+    "pillow": (0.45, 0.15, 0.65),
+    "box": (0.40, 0.35, 0.40),
+    "bin": (0.40, 0.60, 0.40),
+    "sink": (0.50, 0.25, 0.60),
+    "refrigerator": (0.70, 1.75, 0.75),
+    "oven": (0.60, 0.90, 0.60),
+    "microwave": (0.40, 0.30, 0.50),
+    "counter": (0.60, 0.90, 2.00),
+    "stationery": (0.15, 0.02, 0.05),
+    "pillar": (0.40, 1.80, 0.40),
+}
+ALL_PRIORS: dict[str, tuple[float, float, float]] = {**TYPICAL, **SIZE_PRIORS}
+
+# Other names users and datasets give the same category.
+SYNONYMS: dict[str, str] = {
+    "person": "pedestrian",
+    "people": "pedestrian",
+    "man": "pedestrian",
+    "woman": "pedestrian",
+    "child": "pedestrian",
+    "walker": "pedestrian",
+    "sitting person": "person sitting",
+    "bicyclist": "cyclist",
+    "rider": "cyclist",
+    "bike": "bicycle",
+    "motorbike": "motorcycle",
+    "scooter": "motorcycle",
+    "automobile": "car",
+    "sedan": "car",
+    "suv": "car",
+    "taxi": "car",
+    "minivan": "van",
+    "lorry": "truck",
+    "pickup": "truck",
+    "coach": "bus",
+    "cone": "traffic cone",
+    "nightstand": "night stand",
+    "bedside table": "night stand",
+    "night table": "night stand",
+    "couch": "sofa",
+    "bookcase": "bookshelf",
+    "book shelf": "bookshelf",
+    "armchair": "chair",
+    "stool": "chair",
+    "dresser mirror": "mirror",
+    "tv": "television",
+    "screen": "monitor",
+    "fridge": "refrigerator",
+    "trash can": "bin",
+    "dustbin": "bin",
+    "light switch": "switch",
+    "bath": "bathtub",
+    "tub": "bathtub",
+    "mug": "cup",
+    "notebook": "laptop",
+    "sneaker": "shoe",
+    "desk lamp": "lamp",
+    "floor lamp": "lamp",
+}
+_NAMES = sorted({*ALL_PRIORS, *SYNONYMS}, key=len, reverse=True)
+_PATTERN = re.compile(r"\b(" + "|".join(re.escape(n) for n in _NAMES) + r")(?:e?s)?\b")
+
+
+def canonical_category(text: str) -> str | None:
+    """The table's category named in `text` (a caption or a label), or None.
+
+    Underscores count as spaces ("night_stand"); the longest name wins ("traffic cone" over
+    "cone"), a plural "s"/"es" is allowed."""
+    found = _PATTERN.search(text.lower().replace("_", " "))
+    if found is None:
+        return None
+    name = found.group(1)
+    return SYNONYMS.get(name, name)
+
+
+def size_prior(text: str) -> tuple[float, float, float] | None:
+    """Mean (length, height, width) of the category named in `text`, or None."""
+    category = canonical_category(text)
+    return None if category is None else ALL_PRIORS[category]

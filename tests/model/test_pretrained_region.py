@@ -1,0 +1,148 @@
+"""The pretrained region reader (model/efficientnet.py, model/region.py), the size table
+(model/size_priors.py) and the real-photo loader (model/data/real.py)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from model.data.real import load_real, scene_source
+from model.efficientnet import SameConv2d, load_pretrained, weights_path
+from model.region import (
+    BINS,
+    CROP,
+    RegionHead,
+    RegionModel,
+    box_numbers,
+    crop_region,
+    decode_yaw,
+    yaw_targets,
+)
+from model.size_priors import ALL_PRIORS, canonical_category, size_prior
+from tests.shared_data import shared_data_dir
+
+# ImageNet classes of road vehicles and their parts (beach wagon, cab, convertible, grille,
+# jeep, limousine, minivan, moving van, pickup, police van, racer, sports car, car wheel, ...).
+VEHICLES = {407, 436, 468, 479, 511, 555, 569, 581, 609, 627, 654, 656, 661, 675, 705, 717}
+VEHICLES |= {734, 751, 757, 817, 864, 867}
+
+
+@pytest.fixture(scope="module")
+def lite0():
+    return load_pretrained()
+
+
+def test_same_padding_gives_ceil_of_input_over_stride() -> None:
+    conv = SameConv2d(1, 1, 5, stride=2, bias=False)
+    for side in (7, 8, 33):
+        assert conv(torch.zeros(1, 1, side, side)).shape[-1] == math.ceil(side / 2)
+
+
+def real_dev_path() -> Path:
+    path = shared_data_dir() / "real_dev" / "annotations.json"
+    if not path.is_file():
+        pytest.skip(f"real_dev data not found at {path}")
+    return path
+
+
+def test_pretrained_lite0_recognises_a_real_car(lite0) -> None:
+    """The wiring check: ImageNet's classifier on the packaged weights calls a real car (the
+    113 px car of real_dev's kitti_000003) a vehicle; a wrong padding, norm or order gives noise."""
+    scene = load_real(real_dev_path())[0]
+    crop = crop_region(scene.image, scene.objects[0].bbox_2d, side=224)
+    with torch.inference_mode():
+        logits = lite0.classify(torch.from_numpy(crop).permute(2, 0, 1)[None].float() / 255)
+    top5 = set(logits[0].topk(5).indices.tolist())
+    assert top5 & VEHICLES, top5
+
+
+def test_lite0_features_have_the_documented_strides(lite0) -> None:
+    mid, head = lite0.forward_features(torch.rand(2, 3, CROP, CROP))
+    assert mid.shape == (2, 112, CROP // 16, CROP // 16)
+    assert head.shape == (2, 1280, CROP // 32, CROP // 32)
+    assert not any(p.requires_grad for p in lite0.parameters())
+
+
+def test_weights_with_another_sha256_are_refused(tmp_path: Path) -> None:
+    forged = tmp_path / "lite0.pth"
+    data = bytearray(weights_path().read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one byte of one tensor changed
+    forged.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="SHA-256"):
+        load_pretrained(forged)
+
+
+def test_size_table_names_categories_and_synonyms() -> None:
+    assert canonical_category("the white car on the left") == "car"
+    assert canonical_category("a person crossing") == "pedestrian"
+    assert canonical_category("the traffic cones") == "traffic cone"  # longest name, plural
+    assert canonical_category("night_stand") == "night stand"
+    assert canonical_category("the cupboard") is None  # whole words only ("cup" is not in it)
+    assert size_prior("the thing over there") is None
+    length, height, width = size_prior("the car")  # type: ignore[misc]
+    assert length > width and 1.3 < height < 1.8
+    assert all(min(s) > 0 for s in ALL_PRIORS.values())
+
+
+def test_crop_puts_the_box_in_the_middle() -> None:
+    image = np.zeros((200, 300, 3), dtype=np.uint8)
+    image[50:100, 100:200] = 255  # the box x 100..200, y 50..100
+    crop = crop_region(image, (100, 50, 200, 100), side=120)
+    # side = 1.2 × 100 px: the box spans 100 of 120 crop px across, 50 down, centred
+    rows, cols = np.nonzero(crop[..., 0] > 127)
+    assert cols.min() == pytest.approx(10, abs=1) and cols.max() == pytest.approx(109, abs=1)
+    assert rows.min() == pytest.approx(35, abs=1) and rows.max() == pytest.approx(84, abs=1)
+
+
+def test_box_numbers_do_not_move_with_the_image_scale() -> None:
+    K = np.array([[700.0, 0, 600], [0, 700, 180], [0, 0, 1]])
+    box = (500.0, 150.0, 640.0, 260.0)
+    half = np.diag([0.5, 0.5, 1.0]) @ K
+    a = box_numbers(box, K, (3.9, 1.5, 1.6))
+    b = box_numbers(tuple(v / 2 for v in box), half, (3.9, 1.5, 1.6))
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    assert box_numbers(box, K, None)[-1] == 0.0 and a[-1] == 1.0
+
+
+def test_yaw_bins_round_trip_modulo_pi() -> None:
+    alpha = torch.tensor([0.01, 0.7, 1.6, 3.1])
+    logits = yaw_targets(alpha).log().clamp(min=-50)
+    decoded = decode_yaw(logits)
+    d = torch.remainder(decoded - alpha.double(), math.pi)
+    assert torch.minimum(d, math.pi - d).max() < 0.02
+    assert yaw_targets(alpha).shape == (4, BINS)
+
+
+def test_region_model_estimates_every_item(lite0) -> None:
+    model = RegionModel(lite0)
+    crops = [np.full((CROP, CROP, 3), v, np.uint8) for v in (0, 128)]
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    numbers = [box_numbers((10, 10, 60, 40), K, p) for p in ((3.9, 1.5, 1.6), None)]
+    est = model.estimate(crops, numbers, [(3.9, 1.5, 1.6), None])
+    assert est.alpha.shape == (2,) and np.all((est.alpha >= 0) & (est.alpha < math.pi))
+    # an untrained head leaves the prior: the table's size, and 1 m for no category
+    np.testing.assert_allclose(est.size[0], (3.9, 1.5, 1.6))
+    np.testing.assert_allclose(est.size[1], (1.0, 1.0, 1.0))
+    assert est.prior_known.tolist() == [True, False]
+    assert isinstance(model.head, RegionHead)
+
+
+def test_real_dev_loads_in_the_project_conventions() -> None:
+    scenes = load_real(real_dev_path())
+    assert {scene_source(s) for s in scenes} >= {"kitti", "sunrgbd"}
+    assert sum(len(s.objects) for s in scenes) == 74
+    obj = scenes[0].objects[0]
+    assert obj.category == "car" and obj.size[0] > obj.size[2]  # (L, H, W): length first
+    x1, y1, x2, y2 = obj.bbox_2d  # the projected centre lies in the dataset's 2D box
+    assert x1 <= obj.center_2d[0] <= x2 and y1 <= obj.center_2d[1] <= y2
+
+
+def test_real_loader_refuses_other_formats(tmp_path: Path) -> None:
+    bad = tmp_path / "a.json"
+    bad.write_text('{"images": [{"file": "x.png"}]}')
+    with pytest.raises(ValueError, match="real_dev format"):
+        load_real(bad)
