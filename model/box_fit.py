@@ -9,15 +9,16 @@ assignments, so it also weighs the measurements against the model's own estimate
 `model/ground.py` weighs the ground plane:
 
     p = (u, v, log Z, α)        box centre pixel, log depth, allocentric yaw (about camera y)
-    r = [ (x1'(p) − x1, y1'(p) − y1, x2'(p) − x2, y2'(p) − y2) / s,      the box, s = (w + h) / 2
+    r = [ (x1'(p) − x1, y1'(p) − y1, x2'(p) − x2, y2'(p) − y2) / (s σ_box),  s = (w + h) / 2
           (log Z − log Z_model) / σ_depth,                               the model's depth
           sin(2 (α − α_model)) / (2 σ_yaw) ]                             the model's yaw (mod π)
 
 with (x1', y1', x2', y2') the extent of the 8 projected corners. Levenberg–Marquardt on
 finite-difference Jacobians, batched, float64; a handful of milliseconds for a batch.
 
-The rotation is a yaw about the camera's y axis: the egocentric yaw θ = α + atan2(X, Z)
-(KITTI's `rotation_y = alpha + atan2(x, z)`): objects stand upright in a level camera.
+The rotation is a yaw about the object's up axis: R = A(up) · R_y(θ), A the smallest rotation
+taking camera y to `up` (identity for upright objects in a level camera), with the egocentric
+yaw θ = α + atan2(X, Z) (KITTI's `rotation_y = alpha + atan2(x, z)`).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from torch import Tensor
 
 from model import geometry
 
+SIGMA_BOX = 0.03  # a prompt box's side error, as a fraction of the box size (user-drawn boxes)
 SIGMA_DEPTH = 0.5  # log-depth: the model's depth as a weak prior beside the box
 SIGMA_YAW = 0.35  # radians: the model's yaw as a prior beside the box aspect
 NEAR = 0.05  # metres: corners are kept in front of the camera while the solver moves
@@ -49,9 +51,29 @@ def azimuth(center: Tensor) -> Tensor:
     return torch.atan2(center[..., 0], center[..., 2])
 
 
+def align_y(up: Tensor) -> Tensor:
+    """(..., 3) unit vectors → (..., 3, 3) the smallest rotation taking camera +y to `up`
+    (Rodrigues with w = e_y × up, c = e_y · up: R = I + [w]x + [w]x² / (1 + c))."""
+    up = up / up.norm(dim=-1, keepdim=True)
+    zero = torch.zeros_like(up[..., 0])
+    w = torch.stack((up[..., 2], zero, -up[..., 0]), dim=-1)  # e_y × up
+    W = torch.stack(
+        (
+            torch.stack((zero, -w[..., 2], w[..., 1]), -1),
+            torch.stack((w[..., 2], zero, -w[..., 0]), -1),
+            torch.stack((-w[..., 1], w[..., 0], zero), -1),
+        ),
+        dim=-2,
+    )  # [w]x
+    eye = torch.eye(3, dtype=up.dtype, device=up.device)
+    return eye + W + (W @ W) / (1 + up[..., 1]).clamp(min=1e-6)[..., None, None]
+
+
 def allocentric_yaw(rotation: Tensor, center: Tensor) -> Tensor:
-    """α = θ − atan2(X, Z), θ the egocentric yaw of R's length axis about camera y, in (−π, π]."""
-    theta = torch.atan2(-rotation[..., 2, 0], rotation[..., 0, 0])  # R_y(θ)[:, 0] = (c, 0, −s)
+    """α = θ − atan2(X, Z), θ the yaw of R's length axis about the object's up axis (R's y
+    column, camera y for an upright object), in (−π, π]."""
+    level = align_y(rotation[..., :, 1]).transpose(-1, -2) @ rotation  # R_y(θ)
+    theta = torch.atan2(-level[..., 2, 0], level[..., 0, 0])  # R_y(θ)[:, 0] = (c, 0, −s)
     return _wrap(theta - azimuth(center))
 
 
@@ -59,10 +81,10 @@ def _wrap(a: Tensor) -> Tensor:
     return torch.atan2(torch.sin(a), torch.cos(a))
 
 
-def _pose(p: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
-    """(B, 4) parameters → centre (B, 3), rotation (B, 3, 3)."""
+def _pose(p: Tensor, K: Tensor, tilt: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, 4) parameters → centre (B, 3), rotation (B, 3, 3) = tilt · R_y(α + azimuth)."""
     center = geometry.back_project(p[:, :2], p[:, 2].exp(), K)  # (B, 3)
-    rotation = geometry.yaw_to_matrix(p[:, 3] + azimuth(center))  # (B, 3, 3)
+    rotation = tilt @ geometry.yaw_to_matrix(p[:, 3] + azimuth(center))  # (B, 3, 3)
     return center, rotation
 
 
@@ -93,13 +115,30 @@ def _residuals(
     w_depth: Tensor,
     w_yaw: Tensor,
     bounds: Tensor,
+    tilt: Tensor,
+    sigma_width: float,
 ) -> Tensor:
-    center, rotation = _pose(p, K)
+    center, rotation = _pose(p, K, tilt)
     scale = ((box[:, 2] - box[:, 0]) + (box[:, 3] - box[:, 1])).clamp(min=1.0)[:, None] / 2
     # The prompt box of a truncated object is clipped at the image border: so is the extent.
     extent = torch.minimum(projected_extent(center, size, rotation, K), bounds[:, 2:].repeat(1, 2))
     extent = torch.maximum(extent, bounds[:, :2].repeat(1, 2))
-    r_box = (extent - box) / scale  # (B, 4)
+    # Centre x, top, bottom at the box's precision; the width loosely: it depends on the yaw,
+    # which is the least certain input, and would otherwise drag the depth with it.
+    centre = (extent[:, 0] + extent[:, 2] - box[:, 0] - box[:, 2]) / 2
+    width = (extent[:, 2] - extent[:, 0]) - (box[:, 2] - box[:, 0])
+    r_box = (
+        torch.stack(
+            [
+                centre / SIGMA_BOX,
+                (extent[:, 1] - box[:, 1]) / SIGMA_BOX,
+                (extent[:, 3] - box[:, 3]) / SIGMA_BOX,
+                width / sigma_width,
+            ],
+            dim=1,
+        )
+        / scale
+    )  # (B, 4)
     r_depth = w_depth * (p[:, 2] - log_z)  # (B,)
     r_yaw = w_yaw * torch.sin(2 * (p[:, 3] - alpha)) / 2  # (B,)
     return torch.cat([r_box, r_depth[:, None], r_yaw[:, None]], dim=1)  # (B, 6)
@@ -112,9 +151,11 @@ def fit_box(
     alpha: Tensor,
     depth: Tensor | None = None,
     image_size: Tensor | None = None,
+    up: Tensor | None = None,
     fit_yaw: bool = True,
-    sigma_depth: float = SIGMA_DEPTH,
+    sigma_depth: float | Tensor = SIGMA_DEPTH,
     sigma_yaw: float = SIGMA_YAW,
+    sigma_width: float = SIGMA_BOX,
     iterations: int = 40,
 ) -> BoxFit:
     """Centre (and yaw) of boxes of `size` (B, 3) = (L, H, W) whose projections fit `box` (B, 4).
@@ -136,14 +177,17 @@ def fit_box(
     h_box = box[:, 3] - box[:, 1]
     z0 = K[:, 1, 1] * size[:, 1] / h_box  # Z = H · fy / h: the height depth (DESIGN 2.3)
     log_z = z0.log() if depth is None else depth.to(dtype).clamp(min=NEAR).log()
-    w_depth = torch.full((B,), 0.0 if depth is None else 1.0 / sigma_depth, dtype=dtype)
-    w_yaw = torch.full((B,), 1.0 / sigma_yaw, dtype=dtype)
+    w_depth = torch.zeros(B, dtype=dtype)
+    if depth is not None:
+        w_depth = 1.0 / torch.as_tensor(sigma_depth, dtype=dtype).expand(B)
+    w_yaw = torch.full((B,), 1.0 / sigma_yaw, dtype=dtype)  # sigma_yaw inf: the box alone
     p = torch.stack([(box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2, z0.log(), alpha], 1)
     free = torch.tensor([1.0, 1.0, 1.0, 1.0 if fit_yaw else 0.0], dtype=dtype)
     big = torch.full((B, 2), 1e9, dtype=dtype)
     far = big if image_size is None else image_size.to(dtype)
     bounds = torch.cat([-big if image_size is None else torch.zeros_like(big), far], dim=1)
-    args = (size, box, K, log_z, alpha, w_depth, w_yaw, bounds)
+    tilt = align_y(up.to(dtype)) if up is not None else torch.eye(3, dtype=dtype).expand(B, 3, 3)
+    args = (size, box, K, log_z, alpha, w_depth, w_yaw, bounds, tilt, sigma_width)
     r = _residuals(p, *args)
     cost = (r**2).sum(1)
     lam = torch.full((B,), 1e-2, dtype=dtype)
@@ -168,7 +212,7 @@ def fit_box(
         r = torch.where(better[:, None], r_new, r)
         cost = torch.where(better, cost_new, cost)
         lam = torch.where(better, lam / 3, lam * 4).clamp(1e-7, 1e7)
-    center, rotation = _pose(p, K)
+    center, rotation = _pose(p, K, tilt)
     extent = projected_extent(center, size, rotation, K)
     return BoxFit(
         center=center,

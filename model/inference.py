@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from model import geometry
-from model.box_fit import BoxFit, allocentric_yaw, fit_box
+from model.box_fit import SIGMA_BOX, BoxFit, allocentric_yaw, box_iou_2d, fit_box, projected_extent
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
@@ -52,10 +52,14 @@ logger = logging.getLogger(__name__)
 CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 # Config fields that change no weight and may differ from the card at inference time.
 INFERENCE_SETTINGS = ("dense_window",)
-# A box fit and the heads' depth are weighed together only when they agree within e^this
-# (a factor 2.7); otherwise the heads saw something else (a photograph unlike their training
-# scenes) and the prompt box alone sets the depth.
-DEPTH_GATE = 1.0
+# The heads' own box is trusted for a box prompt when its projection overlaps the prompt box
+# at least this much (model/box_fit.py; `Grounder._fit_boxes`); their depth then weighs with
+# this log-depth sigma against the box.
+TRUST_IOU = 0.3
+SIGMA_DEPTH_TRUSTED = 0.15
+FIT_YAW = True
+MIN_PROMPT_IOU = 0.5
+SIGMA_WIDTH = 0.3  # the box width is fitted loosely: it depends on the yaw (model/box_fit.py)
 Task = Literal["ground", "vqa"]
 
 
@@ -652,51 +656,84 @@ class Grounder:
     def _fit_boxes(
         self, items: list[PreparedInput], predictions: list[Box3DPrediction]
     ) -> list[Box3DPrediction]:
+        """The box-prompt step of `use_prompt_geometry` (model/box_fit.py).
+
+        The heads' box is *trusted* when its projection already overlaps the prompt box
+        (2D IoU >= TRUST_IOU): the scene looks like the ones they learnt, and their size, yaw,
+        tilt and depth (as a prior, SIGMA_DEPTH_TRUSTED) go into the fit, which only moves the
+        translation to fit the box. Otherwise (a photograph unlike their training scenes) the
+        size and yaw come from the region reader (or the size table and the heads' yaw without
+        one), the object stands upright, and the prompt box alone sets the translation."""
         K = torch.from_numpy(np.stack([it.K_image for it in items]))  # (B, 3, 3)
         box = torch.tensor([it.box_2d for it in items], dtype=torch.float64)  # (B, 4)
         wh = torch.tensor([it.image_size for it in items], dtype=torch.float64)  # (B, 2)
-        model_center = torch.tensor([p.center for p in predictions], dtype=torch.float64)
-        model_rotation = torch.tensor([p.rotation for p in predictions], dtype=torch.float64)
-        sources = ("box_fit", "region") if self.region is not None else ("box_fit",)
-        if self.region is not None:
+        center = torch.tensor([p.center for p in predictions], dtype=torch.float64)
+        rotation = torch.tensor([p.rotation for p in predictions], dtype=torch.float64)
+        size = torch.tensor([p.size for p in predictions], dtype=torch.float64)
+        alpha = allocentric_yaw(rotation, center)
+        own = projected_extent(center, size, rotation, K)
+        own = torch.minimum(torch.maximum(own, torch.zeros_like(own)), wh.repeat(1, 2))
+        trusted = box_iou_2d(own, box) >= TRUST_IOU  # (B,)
+        up = rotation[:, :, 1]
+        level = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(up)
+        up = torch.where(trusted[:, None], up, level)
+        region_size, region_alpha = size.clone(), alpha.clone()
+        if self.region is not None and not bool(trusted.all()):
             est = self.region.estimate(
                 [it.region_crop for it in items],  # type: ignore[misc]
                 [it.region_numbers for it in items],  # type: ignore[misc]
                 [it.size_prior for it in items],
             )
-            alpha = torch.from_numpy(est.alpha)
-            size = torch.from_numpy(est.size)
-        else:
-            alpha = allocentric_yaw(model_rotation, model_center)
-            size = torch.tensor(
-                [it.size_prior or p.size for it, p in zip(items, predictions, strict=True)],
-                dtype=torch.float64,
+            region_size, region_alpha = torch.from_numpy(est.size), torch.from_numpy(est.alpha)
+        elif self.region is None:
+            table = [it.size_prior or p.size for it, p in zip(items, predictions, strict=True)]
+            region_size = torch.tensor(table, dtype=torch.float64)
+        size = torch.where(trusted[:, None], size, region_size)
+        alpha = torch.where(trusted, alpha, region_alpha)
+        sigma = torch.where(trusted, SIGMA_DEPTH_TRUSTED, math.inf)
+        fits = fit_box(
+            size,
+            box,
+            K,
+            alpha,
+            depth=center[:, 2],
+            sigma_depth=sigma,
+            image_size=wh,
+            up=up,
+            fit_yaw=FIT_YAW,
+            sigma_width=SIGMA_WIDTH,
+        )
+        # A box prompt never comes back off its box: where the loose-width fit overlaps the
+        # prompt less than MIN_PROMPT_IOU (a size or yaw the box's shape contradicts), the
+        # width is fitted as tightly as the rest, the yaw free of the model.
+        off = fits.box_iou < MIN_PROMPT_IOU
+        if bool(off.any()):
+            tight = fit_box(
+                size, box, K, alpha, image_size=wh, up=up, sigma_yaw=math.inf, sigma_width=SIGMA_BOX
             )
-        alone = fit_box(size, box, K, alpha, image_size=wh)
-        model_z = model_center[:, 2].clamp(min=1e-3)
-        agree = (alone.center[:, 2].log() - model_z.log()).abs() <= DEPTH_GATE
-        fits = alone
-        if agree.any():
-            weighed = fit_box(size, box, K, alpha, depth=model_z, image_size=wh)
-            pick = agree[:, None]
+            better = off & (tight.box_iou > fits.box_iou)
             fits = BoxFit(
-                center=torch.where(pick, weighed.center, alone.center),
-                yaw=torch.where(agree, weighed.yaw, alone.yaw),
-                alpha=torch.where(agree, weighed.alpha, alone.alpha),
-                rotation=torch.where(pick[..., None], weighed.rotation, alone.rotation),
-                box_iou=torch.where(agree, weighed.box_iou, alone.box_iou),
+                *(
+                    torch.where(better.view(-1, *[1] * (a.ndim - 1)), b, a)
+                    for a, b in zip(
+                        dataclasses.astuple(fits), dataclasses.astuple(tight), strict=True
+                    )
+                )
             )
         out = []
         for i, pred in enumerate(predictions):
-            center = fits.center[i].numpy()
+            c = fits.center[i].numpy()
             uv = geometry.project_points(fits.center[i][None], K[i]).numpy()[0]
-            used = (*sources, "model") if bool(agree[i]) else sources
+            if bool(trusted[i]):
+                used: tuple[str, ...] = ("model", "box_fit")
+            else:
+                used = ("box_fit", "region") if self.region is not None else ("box_fit",)
             out.append(
                 dataclasses.replace(
                     pred,
                     center_2d=(float(uv[0]), float(uv[1])),
-                    depth=float(center[2]),
-                    center=(float(center[0]), float(center[1]), float(center[2])),
+                    depth=float(c[2]),
+                    center=(float(c[0]), float(c[1]), float(c[2])),
                     size=tuple(float(v) for v in size[i]),  # type: ignore[arg-type]
                     rotation=tuple(
                         tuple(float(r) for r in row) for row in fits.rotation[i].numpy()
@@ -730,6 +767,7 @@ class Grounder:
             center=(float(center[0]), float(center[1]), float(center[2])),
             size=tuple(float(s) for s in size),  # type: ignore[arg-type]
             rotation=tuple(tuple(float(r) for r in row) for row in boxes["rotation"][i]),
+            depth_sources=("model",) if item.ground_plane is None else ("model", "ground_plane"),
         )
 
     def _ground_text(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:

@@ -33,6 +33,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -43,6 +44,9 @@ from torch import Tensor, nn
 from model.box_fit import allocentric_yaw
 from model.efficientnet import PRETRAINED_NAME, WEIGHTS_SHA256, EfficientNetLite, load_pretrained
 from model.size_priors import ALL_PRIORS, canonical_category
+
+if TYPE_CHECKING:
+    from model.data.synthetic import SyntheticConfig
 
 logger = logging.getLogger(__name__)
 
@@ -102,8 +106,9 @@ def crop_tensor(crops: Sequence[np.ndarray]) -> Tensor:
 class RegionHead(nn.Module):
     """The trained part: Lite0 head map + box numbers → yaw-bin logits and log-size residual."""
 
-    def __init__(self, channels: int = 1280, grid: int = CROP // 32, width: int = 512) -> None:
+    def __init__(self, channels: int = 1280, grid: int = CROP // 32, width: int = 256) -> None:
         super().__init__()
+        self.drop = nn.Dropout(0.2)  # a few 10k synthetic crops: keep the head from memorising
         self.reduce = nn.Conv2d(channels, 64, 1)
         self.fc1 = nn.Linear(64 * grid * grid + N_BOX_NUMBERS, width)
         self.fc2 = nn.Linear(width, width)
@@ -114,9 +119,9 @@ class RegionHead(nn.Module):
     def forward(self, features: Tensor, numbers: Tensor) -> tuple[Tensor, Tensor]:
         """features (B, 1280, g, g), numbers (B, N_BOX_NUMBERS) →
         (yaw logits (B, BINS), log-size residual (B, 3))."""
-        g = F.gelu(self.reduce(features)).flatten(1)  # (B, 64·g·g)
+        g = self.drop(F.gelu(self.reduce(features)).flatten(1))  # (B, 64·g·g)
         x = torch.cat([g, numbers], dim=1)  # (B, 64·g·g + N)
-        x = F.gelu(self.fc2(F.gelu(self.fc1(x))))  # (B, width)
+        x = self.drop(F.gelu(self.fc2(F.gelu(self.fc1(x)))))  # (B, width)
         y = self.out(x)  # (B, BINS + 3)
         return y[:, :BINS], y[:, BINS:]
 
@@ -231,19 +236,32 @@ def _randomise(crop: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return np.clip(x, 0, 255).astype(np.uint8)
 
 
+def region_scene_config(index: int) -> SyntheticConfig:
+    """Scenes for the region reader: every other one composite (cars with glass and wheels,
+    people, tables with legs) over all the generator's categories, at photo-like resolutions."""
+    from model.data.synthetic import ALL_CATEGORY_SIZES, SyntheticConfig
+
+    return SyntheticConfig(
+        width_range=(240, 640),
+        max_side=640,
+        categories=tuple(ALL_CATEGORY_SIZES),
+        shapes="composite" if index % 2 == 0 else "cuboid",
+    )
+
+
 def synthetic_region_samples(
-    seeds: range, rng: np.random.Generator, min_visible: float = 0.6, min_height_px: float = 12.0
+    seeds: range, rng: np.random.Generator, min_visible: float = 0.5, min_height_px: float = 12.0
 ) -> list[tuple[np.ndarray, np.ndarray, float, np.ndarray]]:
     """(crop, numbers, α, log-size residual) for the well-visible objects of synthetic scenes.
 
-    The residual is over the *generator's* category size (`CATEGORY_SIZES`, what the scenes are
-    drawn around): the head learns how an object departs from its category's typical size, and
-    inference applies that to the real-world table."""
-    from model.data.synthetic import CATEGORY_SIZES, generate_scene
+    The residual is over the *generator's* category size (`ALL_CATEGORY_SIZES`, what the scenes
+    are drawn around): the head learns how an object departs from its category's typical size,
+    and inference applies that to the real-world table."""
+    from model.data.synthetic import ALL_CATEGORY_SIZES, generate_scene
 
     out = []
     for seed in seeds:
-        scene = generate_scene(seed)
+        scene = generate_scene(seed, region_scene_config(seed))
         for obj in scene.objects:
             x1, y1, x2, y2 = (float(v) for v in obj.bbox_2d)
             if obj.visible_fraction < min_visible or y2 - y1 < min_height_px:
@@ -252,7 +270,7 @@ def synthetic_region_samples(
             box = np.array([x1, y1, x2, y2]) + rng.normal(0, 0.03, 4) * [w, h, w, h]
             if box[2] - box[0] < 4 or box[3] - box[1] < 4:
                 continue
-            prior = CATEGORY_SIZES[obj.category]
+            prior = ALL_CATEGORY_SIZES[obj.category]
             alpha = float(
                 allocentric_yaw(torch.from_numpy(obj.rotation), torch.from_numpy(obj.center))
             )

@@ -211,6 +211,10 @@ class Detection(BaseModel):
     corners_3d: list[tuple[float, float, float]] | None = None  # 8, order v0..v7
     corners_2d: list[tuple[float, float] | None] | None = None  # None where not projectable
     corners_in_front: list[bool] | None = None
+    # What set the depth: "model" (the heads' geometry projection), "box_fit" (the translation
+    # fitted to the prompt box), "region" (yaw and size read from the prompted region),
+    # "ground_plane" (the request's plane).
+    depth_sources: list[str] = Field(default_factory=lambda: ["model"])
 
     @model_serializer(mode="wrap")
     def _drop_unrequested(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
@@ -394,5 +398,6 @@ def detection_from_prediction(
             rotation=Rotation(matrix=R.tolist(), quaternion_wxyz=quaternion.tolist()),
         ),
         bbox_2d=bbox,
+        depth_sources=list(pred.depth_sources),
         **extra,
     )

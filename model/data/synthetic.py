@@ -35,11 +35,15 @@ import torch
 from model import geometry
 from model.data.prompts import describe, sample_grounding
 from model.data.types import GroundingSample, ObjectAnnotation, PromptKind, Scene
+from model.size_priors import SIZE_PRIORS
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "ALL_CATEGORY_SIZES",
     "CATEGORY_SIZES",
+    "COMPOSITES",
+    "EXTRA_CATEGORIES",
     "PALETTE",
     "SyntheticConfig",
     "SyntheticDataset",
@@ -63,6 +67,89 @@ CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
     "pillar": (0.4, 1.8, 0.4),
     "bin": (0.45, 0.65, 0.45),
     "bookshelf": (1.0, 2.0, 0.35),
+}
+
+# Categories the generator can also draw, with the real-world size table's means
+# (model/size_priors.py): outdoor and indoor classes of KITTI, nuScenes and SUN RGB-D. They are
+# not in `SyntheticConfig.categories` by default, so the default scenes (and the seeds the shipped
+# model was measured on) stay as they were; `--synthetic 'categories=[...]'` asks for them.
+EXTRA_CATEGORIES = (
+    "pedestrian",
+    "cyclist",
+    "van",
+    "truck",
+    "bus",
+    "motorcycle",
+    "traffic cone",
+    "night stand",
+    "desk",
+    "dresser",
+    "toilet",
+    "bathtub",
+)
+ALL_CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
+    **CATEGORY_SIZES,
+    **{c: SIZE_PRIORS[c] for c in EXTRA_CATEGORIES},
+}
+
+# Composite shapes (`SyntheticConfig.shapes="composite"`): a category drawn as several boxes, each
+# (x0, x1, y0, y1, z0, z1) as fractions of the object's (L, H, W) around its centre (y down), and
+# a colour: None = the object's colour, else a fixed material (glass, tyre, skin). Categories not
+# listed stay one cuboid. A car is a body, a glass cabin and four wheels; a person has legs, a
+# torso and a head; a table a top and legs. The annotation is the whole object's box.
+_GLASS, _TYRE, _SKIN = (45.0, 55.0, 65.0), (22.0, 22.0, 24.0), (205.0, 165.0, 135.0)
+_WHEELS = tuple(
+    (x0, x0 + 0.24, 0.15, 0.5, z0, z0 + 0.14, _TYRE) for x0 in (-0.44, 0.2) for z0 in (-0.51, 0.37)
+)
+_LEGS = tuple(
+    (x0, x0 + 0.08, -0.42, 0.5, z0, z0 + 0.08, None) for x0 in (-0.48, 0.4) for z0 in (-0.48, 0.4)
+)
+COMPOSITES: dict[str, tuple[tuple[float, float, float, float, float, float, object], ...]] = {
+    "car": (
+        (-0.5, 0.5, -0.12, 0.36, -0.5, 0.5, None),
+        (-0.32, 0.2, -0.5, -0.12, -0.44, 0.44, _GLASS),
+        *_WHEELS,
+    ),
+    "van": (
+        (-0.5, 0.5, -0.5, 0.36, -0.5, 0.5, None),
+        (0.36, 0.505, -0.42, -0.08, -0.44, 0.44, _GLASS),
+        (-0.3, 0.3, -0.42, -0.12, -0.505, 0.505, _GLASS),
+        *_WHEELS,
+    ),
+    "bus": (
+        (-0.5, 0.5, -0.5, 0.36, -0.5, 0.5, None),
+        (-0.47, 0.47, -0.4, -0.08, -0.505, 0.505, _GLASS),
+        *_WHEELS,
+    ),
+    "truck": (
+        (-0.5, 0.22, -0.5, 0.36, -0.5, 0.5, None),
+        (0.24, 0.5, -0.2, 0.36, -0.48, 0.48, None),
+        (0.3, 0.505, -0.2, 0.0, -0.42, 0.42, _GLASS),
+        *_WHEELS,
+    ),
+    "pedestrian": (
+        (-0.2, 0.2, 0.05, 0.5, -0.4, -0.06, _TYRE),
+        (-0.2, 0.2, 0.05, 0.5, 0.06, 0.4, _TYRE),
+        (-0.3, 0.3, -0.36, 0.05, -0.5, 0.5, None),
+        (-0.22, 0.22, -0.5, -0.36, -0.22, 0.22, _SKIN),
+    ),
+    "cyclist": (
+        (-0.5, -0.12, 0.1, 0.5, -0.08, 0.08, _TYRE),
+        (0.12, 0.5, 0.1, 0.5, -0.08, 0.08, _TYRE),
+        (-0.2, 0.2, -0.35, 0.15, -0.5, 0.5, None),
+        (-0.12, 0.12, -0.5, -0.35, -0.25, 0.25, _SKIN),
+    ),
+    "table": ((-0.5, 0.5, -0.5, -0.42, -0.5, 0.5, None), *_LEGS),
+    "desk": ((-0.5, 0.5, -0.5, -0.42, -0.5, 0.5, None), *_LEGS),
+    "chair": (
+        (-0.5, 0.5, -0.02, 0.08, -0.5, 0.5, None),
+        (-0.5, -0.38, -0.5, -0.02, -0.5, 0.5, None),
+        *(
+            (x0, x0 + 0.1, 0.08, 0.5, z0, z0 + 0.1, None)
+            for x0 in (-0.5, 0.4)
+            for z0 in (-0.5, 0.4)
+        ),
+    ),
 }
 
 # Named colours, RGB. Distinct enough that a caption's colour word is unambiguous.
@@ -130,6 +217,9 @@ class SyntheticConfig:
     # Chance that a new object copies an earlier one's category (and, half the time, colour):
     # look-alikes are what make captions need colours and spatial relations.
     lookalike_prob: float = 0.4
+    # "cuboid": every object one shaded box (the scenes the shipped model trained on);
+    # "composite": the categories in COMPOSITES drawn as their parts (body, glass, wheels, ...).
+    shapes: str = "cuboid"
 
     def __post_init__(self) -> None:
         _check_range("width_range", self.width_range, 16, 8192)
@@ -145,9 +235,11 @@ class SyntheticConfig:
             raise ValueError(f"camera_roll_deg must be in [0, 45], got {self.camera_roll_deg}")
         _check_range("depth_range", self.depth_range, 0.1, 1e4)
         _check_range("objects_range", self.objects_range, 1, 254)  # uint8 ID buffer
-        unknown = [c for c in self.categories if c not in CATEGORY_SIZES]
+        unknown = [c for c in self.categories if c not in ALL_CATEGORY_SIZES]
         if not self.categories or unknown:
-            raise ValueError(f"categories must be a non-empty subset of {list(CATEGORY_SIZES)}")
+            raise ValueError(f"categories must be a non-empty subset of {list(ALL_CATEGORY_SIZES)}")
+        if self.shapes not in ("cuboid", "composite"):
+            raise ValueError(f"shapes must be 'cuboid' or 'composite', got {self.shapes!r}")
         unknown = [c for c in self.colours if c not in PALETTE]
         if not self.colours or unknown:
             raise ValueError(f"colours must be a non-empty subset of {list(PALETTE)}")
@@ -248,7 +340,7 @@ def _try_place(
         original = None
     category = original.category if original else str(rng.choice(cfg.categories))
     same_colour = original is not None and rng.uniform() < 0.5
-    base = np.asarray(CATEGORY_SIZES[category])
+    base = np.asarray(ALL_CATEGORY_SIZES[category])
     jitter = cfg.size_jitter
     size = base * rng.uniform(1 - jitter, 1 + jitter) * rng.uniform(1 - jitter, 1 + jitter, 3)
     fx, cx = cam.K[0, 0], cam.K[0, 2]
@@ -424,6 +516,9 @@ def _render_objects(
     for i in order:
         obj = objects[i]
         base = np.asarray(PALETTE[obj.colour], dtype=np.float64) * rng.uniform(0.9, 1.1, 3)
+        if cfg.shapes == "composite" and obj.category in COMPOSITES:
+            polygons += _composite_polygons(rng, cfg, i, obj, base, light, ambient)
+            continue
         for corner_ids, normal_local in _FACES:
             normal = obj.rotation @ np.asarray(normal_local)  # camera frame
             face_center = obj.corners[list(corner_ids)].mean(axis=0)
@@ -446,6 +541,38 @@ def _render_objects(
         cv2.polylines(image, [pts], True, (colour * 0.6).tolist(), 1, cv2.LINE_AA, _SHIFT)
         cv2.fillPoly(ids, [pts], i + 1, cv2.LINE_8, _SHIFT)
     return ids
+
+
+def _composite_polygons(
+    rng: np.random.Generator,
+    cfg: SyntheticConfig,
+    index: int,
+    obj: _Placed,
+    base: np.ndarray,
+    light: np.ndarray,
+    ambient: float,
+) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """The visible faces of a composite object's parts, far to near (painter's order)."""
+    faces: list[tuple[float, np.ndarray, np.ndarray]] = []  # (distance, points, colour)
+    signs = np.asarray(geometry.CORNER_SIGNS, dtype=np.float64)  # (8, 3) in ±1
+    for x0, x1, y0, y1, z0, z1, material in COMPOSITES[obj.category]:
+        lo, hi = np.array([x0, y0, z0]) * obj.size, np.array([x1, y1, z1]) * obj.size
+        local = (lo + hi) / 2 + signs * (hi - lo) / 2  # (8, 3)
+        corners = local @ obj.rotation.T + obj.center  # (8, 3) camera frame
+        colour = base if material is None else np.asarray(material) * rng.uniform(0.85, 1.15)
+        for corner_ids, normal_local in _FACES:
+            normal = obj.rotation @ np.asarray(normal_local)
+            face_center = corners[list(corner_ids)].mean(axis=0)
+            if normal @ face_center >= 0:
+                continue
+            lambert = max(0.0, float(obj.rotation_world @ np.asarray(normal_local) @ light))
+            shade = (ambient + (1 - ambient) * lambert) * rng.uniform(0.94, 1.06)
+            poly = _clip_near(corners[list(corner_ids)], cfg.near)
+            if len(poly) >= 3:
+                dist = float(np.linalg.norm(face_center))
+                faces.append((dist, poly, np.clip(colour * shade, 0, 255)))
+    faces.sort(key=lambda f: -f[0])
+    return [(index, poly, colour) for _, poly, colour in faces]
 
 
 def _contact_shadow_mask(cam: _Camera, objects: list[_Placed]) -> np.ndarray:

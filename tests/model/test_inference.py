@@ -450,3 +450,55 @@ def test_a_card_from_before_the_readout_loads_the_paper_heads(tmp_path) -> None:
         as_array(Grounder(model.eval()).ground([item])[0]),
         atol=1e-6,
     )
+
+
+# ------------------------------------------------------------------ the prompt's geometry
+
+
+def projected_box_iou(p: Box3DPrediction, K: np.ndarray, box: tuple, wh: tuple) -> float:
+    from model.box_fit import box_iou_2d
+
+    t = [torch.tensor(np.asarray(a, dtype=np.float64)) for a in (p.center, p.size, p.rotation)]
+    extent = geometry.bbox_2d_from_box(*t, torch.from_numpy(K), *wh)
+    return float(box_iou_2d(extent, torch.tensor(box, dtype=torch.float64)))
+
+
+@pytest.mark.parametrize(
+    "box", [(100.0, 120.0, 300.0, 400.0), (0.0, 30.0, 90.0, 200.0), (600.0, 5.0, 640.0, 25.0)]
+)
+def test_a_box_prompt_comes_back_on_the_prompt_box(grounder: Grounder, box: tuple) -> None:
+    """Whatever the heads say (tiny: random weights), the box fit puts the projection on the
+    prompt box, at image borders and for slivers too."""
+    K = intrinsics(640, 480, 500.0)
+    item = GroundingInput(image(480, 640, 1), K, "the red chair", box_2d=box)
+    (pred,) = grounder.ground([grounder.prepare(item)])
+    assert projected_box_iou(pred, K, box, (640, 480)) > 0.6
+    assert "box_fit" in pred.depth_sources
+    assert pred.depth > 0
+
+
+def test_an_untrusted_box_uses_the_size_table(grounder: Grounder) -> None:
+    K = intrinsics(1242, 375, 721.5)
+    box = (600.0, 170.0, 700.0, 250.0)
+    item = GroundingInput(image(375, 1242, 4), K, "the van", box_2d=box)
+    (pred,) = grounder.ground([grounder.prepare(item)])
+    if "model" not in pred.depth_sources:  # the random heads missed the box: the table's van
+        np.testing.assert_allclose(pred.size, (5.08, 2.21, 1.90))
+
+
+def test_a_point_prompt_puts_the_centre_on_the_point(grounder: Grounder) -> None:
+    K = intrinsics(200, 300, 180.0)
+    item = GroundingInput(image(300, 200, 2), K, "that", point_2d=(50.0, 60.0))
+    (pred,) = grounder.ground([grounder.prepare(item)])
+    uv = geometry.project_points(torch.tensor([pred.center]), torch.from_numpy(K))[0]
+    np.testing.assert_allclose(uv.numpy(), (50.0, 60.0), atol=1e-6)
+    assert pred.center_2d == (50.0, 60.0)
+
+
+def test_a_caption_of_an_unseen_category_gets_the_table_size(grounder: Grounder) -> None:
+    item = GroundingInput(image(375, 1242, 0), intrinsics(1242, 375, 721.5), "the pedestrian")
+    (pred,) = grounder.ground([grounder.prepare(item)])
+    np.testing.assert_allclose(pred.size, (0.88, 1.73, 0.67))
+    seen = GroundingInput(image(375, 1242, 0), intrinsics(1242, 375, 721.5), "the chair")
+    (pred,) = grounder.ground([grounder.prepare(seen)])
+    assert not np.allclose(pred.size, (0.59, 0.83, 0.55))  # a trained category: the heads'
