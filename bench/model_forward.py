@@ -3,7 +3,9 @@
 For `tiny`, `default` and `small` (random init; `default` has the shipped model's numbers,
 dense heads included): parameters in total and
 trainable under the paper's LoRA recipe (LoRA + encoder fusion + projector + heads + 3D Query),
-median `Grounder.ground` time at batch 1 and 16, and greedy VQA decoding tokens/s at batch 1
+median `Grounder.ground` time at batch 1 and 16 (for `default` also with box prompts through
+the pretrained region reader and the box fit, the issue-14 budget: <= 40 ms per item at batch 16
+on one core), and greedy VQA decoding tokens/s at batch 1
 and 8 (`Grounder.step`, one batched step per token). Prints JSON and writes
 bench/results/model_forward.json.
 
@@ -25,11 +27,12 @@ import torch
 from model.config import LLMI3DConfig
 from model.inference import Grounder, GroundingInput
 from model.llmi3d import LLMI3D
+from model.region import RegionModel
 
 PAPER_TRAINABLE = ("lora", "encoder_fusion", "projector", "heads", "query")
 
 
-def inputs(n: int, task: str = "ground") -> list[GroundingInput]:
+def inputs(n: int, task: str = "ground", box: bool = False) -> list[GroundingInput]:
     rng = np.random.default_rng(0)
     K = np.array([[721.5, 0.0, 609.6], [0.0, 721.5, 172.9], [0.0, 0.0, 1.0]])
     texts = ["the white car on the left", "the pedestrian near the tree", "the cyclist"]
@@ -39,6 +42,7 @@ def inputs(n: int, task: str = "ground") -> list[GroundingInput]:
             K,
             texts[i % len(texts)] + ("?" if task == "vqa" else ""),
             task=task,  # type: ignore[arg-type]
+            box_2d=(400.0 + 20 * i, 150.0, 560.0 + 20 * i, 260.0) if box else None,
         )
         for i in range(n)
     ]
@@ -109,6 +113,22 @@ def main() -> None:
             per_wall, per_cpu = decode_tokens_per_s(grounder, batch, args.decode_steps)
             row[f"vqa_tokens_per_s_batch{batch}"] = per_wall
             row[f"vqa_tokens_per_cpu_s_batch{batch}"] = per_cpu
+        if name == "default":
+            # Box prompts through the pretrained region reader (model/region.py) and the box fit:
+            # what the shipped default runs for every box prompt its heads do not explain.
+            grounder.region = RegionModel().eval()
+            for batch in (1, 16):
+                prepared = [grounder.prepare(x) for x in inputs(batch, box=True)]
+                wall, cpu = median_time(lambda g=grounder, p=prepared: g.ground(p), args.repeats)
+                row[f"ground_box_region_ms_batch{batch}"] = 1e3 * wall
+                row[f"ground_box_region_cpu_ms_batch{batch}"] = 1e3 * cpu
+                row[f"ground_box_region_cpu_ms_per_item_batch{batch}"] = 1e3 * cpu / batch
+            row["region_parameters_trained"] = sum(
+                p.numel() for p in grounder.region.head.parameters()
+            )
+            row["region_parameters_pretrained_frozen"] = sum(
+                p.numel() for p in grounder.region.backbone.parameters()
+            )
         results["models"][name] = row
     text = json.dumps(results, indent=2)
     print(text)

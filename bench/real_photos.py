@@ -183,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--picture", help="also draw frames with the boxes to this PNG")
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--note", default="", help="why this run (kept in the run log)")
+    p.add_argument("--log", default=str(RESULTS / "real_photos_runs.jsonl"), help="run log")
     args = p.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -229,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         "note": args.note,
         "box_acc25": rows["box"]["Acc@0.25"],
     }
-    with (RESULTS / "real_photos_runs.jsonl").open("a") as f:
+    with Path(args.log).open("a") as f:
         f.write(json.dumps(log) + "\n")
     if args.picture:
         draw(samples, boxes["box"], Path(args.picture))

@@ -177,7 +177,11 @@ def add_eval_command(subparsers: Any) -> None:
         description="Ground every sample of --data and report the paper's metrics.",
     )
     p.add_argument("--model", default="default", help="config/checkpoint name or path")
-    p.add_argument("--data", required=True, help="synthetic:SEED:N or an Omni3D / mono3d JSON path")
+    p.add_argument(
+        "--data",
+        required=True,
+        help="synthetic:SEED:N, real:PATH (real_dev-format photos) or an Omni3D / mono3d JSON path",
+    )
     p.add_argument("--prompt", choices=_PROMPTS, default="caption", help="prompt kind")
     p.add_argument("--iou", choices=("exact", "axis-aligned"), default="exact")
     p.add_argument("--batch-size", type=int, default=16)

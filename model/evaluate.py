@@ -358,6 +358,13 @@ def format_table(metrics: dict[str, Any]) -> str:
         f"{metrics['RotationError']:>6.1f} "
         f"{metrics.get('latency_ms_per_box', float('nan')):>8.1f}",
     ]
+    if "box2d_iou_median" in metrics:
+        lines.append(
+            f"median |dZ| {metrics['DepthErrorMedian']:.2f} m  yaw error median "
+            f"{metrics['YawErrorMedian']:.1f}° (mean {metrics['YawError']:.1f}°)  projected-box "
+            f"2D IoU with the prompt box median {metrics['box2d_iou_median']:.3f} "
+            f"(mean {metrics['box2d_iou_mean']:.3f})"
+        )
     if "answer_accuracy" in metrics:
         lines.append(f"VQA answer accuracy: {metrics['answer_accuracy']:.3f}")
     lines.append(f"{'category':<14} {'n':>5} {'Acc@0.25':>9} {'Acc@0.5':>8} {'mIoU':>6}")

@@ -1,0 +1,101 @@
+"""bench/real_photos.py: real-photo rows and the no-learning baseline on the same objects."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from bench.real_photos import main, prior_baseline, unique_category
+from model.data import load_dataset
+from model.data.synthetic import generate_scene
+
+
+def write_real_file(folder: Path, seeds: tuple[int, ...] = (3, 4)) -> Path:
+    """Synthetic scenes written in the real_dev JSON format (images as PNG beside it)."""
+    images = []
+    for seed in seeds:
+        scene = generate_scene(seed)
+        name = f"scene_{seed}.png"
+        cv2.imwrite(str(folder / name), cv2.cvtColor(scene.image, cv2.COLOR_RGB2BGR))
+        objects = [
+            {
+                "category": o.category,
+                "center": o.center.tolist(),
+                "size": {"length": o.size[0], "height": o.size[1], "width": o.size[2]},
+                "rotation": o.rotation.tolist(),
+                "bbox_2d": o.bbox_2d.tolist(),
+            }
+            for o in scene.objects
+        ]
+        h, w = scene.image.shape[:2]
+        images.append(
+            {
+                "file": name,
+                "width": w,
+                "height": h,
+                "K": scene.K.tolist(),
+                "source_key": f"synthetic{seed % 2}",
+                "objects": objects,
+            }
+        )
+    path = folder / "annotations.json"
+    path.write_text(json.dumps({"description": "test", "images": images}))
+    return path
+
+
+def test_prior_baseline_is_the_height_depth_of_the_box(tmp_path: Path) -> None:
+    samples = list(load_dataset(f"real:{write_real_file(tmp_path)}"))
+    (box,) = prior_baseline(samples[:1], 90.0, fit=False)
+    s = samples[0]
+    x1, y1, x2, y2 = s.object.bbox_2d
+    fy = s.scene.K[1, 1]
+    assert box.depth == pytest.approx(fy * box.size[1] / (y2 - y1))  # Z = H · fy / h
+    assert box.center_2d == pytest.approx(((x1 + x2) / 2, (y1 + y2) / 2))
+    fitted = prior_baseline(samples, 90.0, fit=True)
+    assert len(fitted) == len(samples) and all(b.depth > 0 for b in fitted)
+
+
+def test_unique_category_counts_within_each_image(tmp_path: Path) -> None:
+    samples = list(load_dataset(f"real:{write_real_file(tmp_path)}"))
+    unique = unique_category(samples)
+    for i, s in enumerate(samples):
+        same = sum(o.category == s.object.category for o in s.scene.objects)
+        assert (i in unique) == (same == 1)
+
+
+def test_main_writes_rows_per_prompt_source_and_baseline(tmp_path: Path) -> None:
+    data = write_real_file(tmp_path)
+    out = tmp_path / "result.json"
+    log = tmp_path / "runs.jsonl"
+    assert (
+        main(
+            [
+                "--model",
+                "tiny",
+                "--data",
+                str(data),
+                "--out",
+                str(out),
+                "--log",
+                str(log),
+                "--picture",
+                str(tmp_path / "p.png"),
+            ]
+        )
+        == 0
+    )
+    result = json.loads(out.read_text())
+    for kind in ("box", "point", "caption"):
+        row = result["model_rows"][kind]
+        assert row["n"] == result["n_objects"]
+        assert set(row["per_source"]) == {"synthetic0", "synthetic1"}
+        assert 0 <= row["box2d_iou_median"] <= 1
+    assert result["model_rows"]["box"]["depth_sources"]
+    assert result["baselines"]["best_prior"].startswith("prior@")
+    assert len(log.read_text().splitlines()) == 1  # every look is on record
+    assert cv2.imread(str(tmp_path / "p.png")) is not None
+    assert np.isfinite(result["baselines"]["prior@90"]["DepthError"])
