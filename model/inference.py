@@ -721,20 +721,27 @@ class Grounder:
                 )
             )
         out = []
-        for i, pred in enumerate(predictions):
-            c = fits.center[i].numpy()
-            uv = geometry.project_points(fits.center[i][None], K[i]).numpy()[0]
+        for i, (item, pred) in enumerate(zip(items, predictions, strict=True)):
             if bool(trusted[i]):
                 used: tuple[str, ...] = ("model", "box_fit")
             else:
                 used = ("box_fit", "region") if self.region is not None else ("box_fit",)
+            center_i, size_i = fits.center[i], size[i]
+            if item.ground_plane is not None:
+                # Scaling about the camera centre keeps the projection on the prompt box.
+                center_i, size_i = rest_on_plane(
+                    center_i, size_i, fits.rotation[i], torch.from_numpy(item.ground_plane)
+                )
+                used = (*used, "ground_plane")
+            c = center_i.numpy()
+            uv = geometry.project_points(center_i[None], K[i]).numpy()[0]
             out.append(
                 dataclasses.replace(
                     pred,
                     center_2d=(float(uv[0]), float(uv[1])),
                     depth=float(c[2]),
                     center=(float(c[0]), float(c[1]), float(c[2])),
-                    size=tuple(float(v) for v in size[i]),  # type: ignore[arg-type]
+                    size=tuple(float(v) for v in size_i),  # type: ignore[arg-type]
                     rotation=tuple(
                         tuple(float(r) for r in row) for row in fits.rotation[i].numpy()
                     ),  # type: ignore[arg-type]

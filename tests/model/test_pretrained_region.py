@@ -146,3 +146,28 @@ def test_real_loader_refuses_other_formats(tmp_path: Path) -> None:
     bad.write_text('{"images": [{"file": "x.png"}]}')
     with pytest.raises(ValueError, match="real_dev format"):
         load_real(bad)
+
+
+def test_a_region_checkpoint_stores_only_the_head_and_names_its_backbone(tmp_path, lite0) -> None:
+    from model.checkpoint import read_model_card, save_checkpoint
+    from model.region import load_region, region_card
+
+    head = RegionHead()
+    card = {
+        "config": {"name": "region"},
+        "config_name": "region",
+        "tokenizer": {},
+        "training": {},
+        "metrics": {},
+        "region": region_card(),
+    }
+    save_checkpoint(tmp_path / "region", head, card)
+    stored = read_model_card(tmp_path / "region")
+    assert stored["num_parameters"] == sum(p.numel() for p in head.parameters())  # no backbone
+    assert stored["region"]["pretrained"]["sha256"] == card["region"]["pretrained"]["sha256"]
+    model = load_region(tmp_path / "region.safetensors")
+    assert not model.training and not any(p.requires_grad for p in model.parameters())
+    card["region"] = {**region_card(), "pretrained": {"name": "other", "sha256": "0" * 64}}
+    save_checkpoint(tmp_path / "other", head, card)
+    with pytest.raises(ValueError, match="built on"):
+        load_region(tmp_path / "other.safetensors")
