@@ -1,28 +1,62 @@
 # LLMI3D grounding service: CPU image with the shipped default model.
 #   docker build -t llmi3d .   &&   docker run -p 8000:8000 llmi3d
 # Settings are LLMI3D_* environment variables (see compose.yaml and service/settings.py).
-FROM python:3.11-slim
+#
+# Build arguments (defaults = the public registries; docs/DEPLOY.md has the air-gapped recipe):
+#   BASE_IMAGE       a Python 3.11 image with `python3 -m venv` (build and runtime stages)
+#   TORCH_INDEX_URL  where torch==2.13.0 comes from (the PyTorch CPU index: no CUDA build)
+#   TORCH_WHEEL_DIR  a folder in the build context holding the torch wheel; when set it is used
+#                    instead of TORCH_INDEX_URL (torch's own dependencies still come from the index)
+#   PIP_INDEX_URL    the package index (or a mirror) for everything else
+ARG BASE_IMAGE=python:3.11-slim
 
+# ---- build: a virtual environment with torch, the dependencies and the package ----
+FROM ${BASE_IMAGE} AS build
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG TORCH_WHEEL_DIR=
+ARG PIP_INDEX_URL=https://pypi.org/simple
 ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PATH=/opt/llmi3d/bin:$PATH
+RUN python3 -m venv /opt/llmi3d
+WORKDIR /src
 
-WORKDIR /app
+# CPU-only torch first, so the dependencies below find it satisfied and never pull the CUDA
+# build from PyPI. Same pin as the Makefile. Without TORCH_WHEEL_DIR the COPY brings a stand-in.
+COPY ${TORCH_WHEEL_DIR:-pyproject.toml} /tmp/torch-wheels/
+RUN if [ -n "$TORCH_WHEEL_DIR" ]; then \
+      pip install --no-cache-dir --no-deps --no-index --find-links /tmp/torch-wheels torch==2.13.0 \
+      && pip install --no-cache-dir torch==2.13.0; \
+    else \
+      pip install --no-cache-dir --index-url "$TORCH_INDEX_URL" torch==2.13.0; \
+    fi
 
-# CPU-only torch first, from the PyTorch CPU index, so `pip install .` finds it satisfied and
-# never pulls the CUDA build from PyPI. Same pin as the Makefile.
-RUN pip install --no-cache-dir --index-url https://download.pytorch.org/whl/cpu torch==2.13.0
-
+# The dependencies in their own layer: a source change reinstalls only the package.
 COPY pyproject.toml README.md ./
+RUN python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'], sep='\n')" > /tmp/requirements.txt \
+    && pip install --no-cache-dir -r /tmp/requirements.txt
+
 COPY model ./model
 COPY service ./service
 COPY clients ./clients
-# The package itself (model/checkpoints/* and service/static/* ship as package data).
-RUN pip install --no-cache-dir . \
-    && groupadd --gid 10001 llmi3d \
-    && useradd --create-home --uid 10001 --gid 10001 --shell /usr/sbin/nologin llmi3d
+# The package itself (model/checkpoints/* and service/static/* ship as package data), then what
+# only building needs: pip, torch's C++ headers and its test binaries.
+RUN pip install --no-cache-dir --no-deps . \
+    && site=$(python -c "import sysconfig; print(sysconfig.get_paths()['purelib'])") \
+    && find "$site/torch/bin" -type f ! -name torch_shm_manager -delete \
+    && rm -rf "$site/torch/include" "$site/torch/share/cmake" \
+    && python -m pip uninstall --yes pip
 
+# ---- runtime: the base image, the environment and an unprivileged user ----
+FROM ${BASE_IMAGE} AS runtime
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PATH=/opt/llmi3d/bin:$PATH
+RUN groupadd --gid 10001 llmi3d \
+    && useradd --create-home --uid 10001 --gid 10001 --shell /usr/sbin/nologin llmi3d
+COPY --from=build /opt/llmi3d /opt/llmi3d
+WORKDIR /home/llmi3d
 USER 10001:10001
 EXPOSE 8000
 

@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: setup serve test lint format bench browser-deps clean
+.PHONY: setup serve test lint format bench browser-deps docker-deps docker-test clean
 
 $(BIN)/llmi3d: pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -18,9 +18,10 @@ setup: $(BIN)/llmi3d
 serve: setup
 	$(BIN)/llmi3d serve
 
+# The docker tests build and run the image (minutes): `make docker-test`, and .ci/run.
 test: setup
 	$(BIN)/ruff check .
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not docker"
 
 lint: setup
 	$(BIN)/ruff check .
@@ -39,6 +40,16 @@ bench: setup
 browser-deps:
 	command -v chromium >/dev/null && command -v chromedriver >/dev/null || \
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium chromium-driver)
+
+# Docker engine + debootstrap for the local base image (Debian packages; dockerd needs root).
+docker-deps:
+	command -v dockerd >/dev/null && command -v docker-compose >/dev/null && command -v debootstrap >/dev/null || \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends docker.io docker-compose debootstrap)
+
+# Builds the image on a local Debian base, runs it, stops it under load (tests/service/test_docker.py).
+docker-test: setup
+	$(MAKE) docker-deps || echo "docker.io unavailable: the docker tests will report as skipped"
+	$(BIN)/python -m pytest -q -rs -m docker tests/service/test_docker.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,10 +1,18 @@
 # docker compose up --build   ->   http://127.0.0.1:8000/ (demo), /docs (API), /metrics
+# Air-gapped / no Docker Hub: BASE_IMAGE, TORCH_INDEX_URL, TORCH_WHEEL_DIR, PIP_INDEX_URL from the
+# environment become the Dockerfile's build args (docs/DEPLOY.md).
 services:
   llmi3d:
-    build: .
-    image: llmi3d:latest
+    build:
+      context: .
+      args:
+        BASE_IMAGE: ${BASE_IMAGE:-python:3.11-slim}
+        TORCH_INDEX_URL: ${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
+        TORCH_WHEEL_DIR: ${TORCH_WHEEL_DIR:-}
+        PIP_INDEX_URL: ${PIP_INDEX_URL:-https://pypi.org/simple}
+    image: ${LLMI3D_IMAGE:-llmi3d:latest}
     ports:
-      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:${LLMI3D_HOST_PORT:-8000}:8000"
     environment:
       LLMI3D_MODEL: default
       LLMI3D_MAX_BATCH_SIZE: "8"
