@@ -56,7 +56,25 @@ def add_serve_command(subparsers: argparse._SubParsersAction) -> None:
                 metavar=name.upper(),
                 help=help_text,
             )
+    add_ray_arguments(parser)
     parser.set_defaults(func=run)
+
+
+def add_ray_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--ray``: serve on Ray Serve instead (service/ray_serve.py, extra ``llmi3d[ray]``)."""
+    group = parser.add_argument_group("Ray Serve (pip install 'llmi3d[ray]')")
+    group.add_argument("--ray", action="store_true", help="serve replicas on Ray Serve")
+    group.add_argument("--ray-address", help="join this Ray cluster (default: start a local one)")
+    group.add_argument("--replicas", type=int, default=1, help="model replicas (autoscale: min)")
+    group.add_argument("--max-replicas", type=int, default=0, help="> --replicas: autoscale")
+    group.add_argument(
+        "--target-ongoing-requests",
+        type=float,
+        default=0.0,
+        help="autoscaling target queue depth per replica (default: max batch size)",
+    )
+    group.add_argument("--num-cpus", type=float, default=1.0, help="CPUs per replica")
+    group.add_argument("--num-gpus", type=float, default=0.0, help="GPUs per replica")
 
 
 def export_settings(args: argparse.Namespace) -> Settings:
@@ -92,6 +110,8 @@ def run(args: argparse.Namespace) -> int:
             field = ".".join(map(str, error["loc"]))
             logger.error("invalid setting %s: %s", field, error["msg"])
         return 2
+    if getattr(args, "ray", False):
+        return run_on_ray(args, settings)
     logger.info("serving %r on http://%s:%d", settings.model, settings.host, settings.port)
     run_uvicorn(
         "service.main:create_app",
@@ -104,6 +124,27 @@ def run(args: argparse.Namespace) -> int:
         ws_max_size=settings.ws_max_message_bytes,
     )
     return 0
+
+
+def run_on_ray(args: argparse.Namespace, settings: Settings) -> int:
+    try:
+        from service.ray_serve import RayOptions, serve_on_ray
+    except ModuleNotFoundError as exc:
+        logger.error("--ray needs Ray Serve: pip install 'llmi3d[ray]' (%s)", exc)
+        return 2
+    try:
+        options = RayOptions(
+            replicas=args.replicas,
+            max_replicas=args.max_replicas,
+            target_ongoing_requests=args.target_ongoing_requests,
+            num_cpus=args.num_cpus,
+            num_gpus=args.num_gpus,
+            address=args.ray_address,
+        )
+    except ValueError as exc:
+        logger.error("invalid Ray option: %s", exc)
+        return 2
+    return serve_on_ray(settings, options)
 
 
 def run_uvicorn(app: Any, **options: Any) -> None:
