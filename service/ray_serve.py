@@ -249,7 +249,9 @@ class ChatInbox:
         return await self._queue(session).get()
 
     async def close(self, session: str) -> None:
-        self.queues.pop(session, None)
+        queue = self.queues.pop(session, None)
+        if queue is not None:  # a get() still waiting (the app stopped first) returns now
+            queue.put_nowait({"type": "websocket.disconnect", "code": 1000})
 
 
 async def first_message(start_call: Any, retries: int) -> tuple[dict[str, Any] | None, Any, int]:
@@ -373,6 +375,7 @@ def start(settings: Settings, options: RayOptions) -> DeploymentHandle:
     """Connect to (or start) Ray, start Serve's proxy on ``host:port`` and deploy."""
     if not ray.is_initialized():
         ray.init(address=options.address, include_dashboard=False)
+    logger.info("Ray cluster at %s", ray.get_runtime_context().gcs_address)
     serve.start(http_options={"host": settings.host, "port": settings.port})
     return serve.run(build_app(settings, options), name=APP_NAME, route_prefix="/")
 

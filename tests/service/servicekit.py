@@ -81,6 +81,12 @@ def _free_socket() -> socket.socket:
     return sock
 
 
+def free_port() -> int:
+    """A loopback port free now, for a server started in another process."""
+    with _free_socket() as sock:
+        return sock.getsockname()[1]
+
+
 @contextlib.contextmanager
 def serve(settings: Settings | None = None, grounder: Any = None) -> Iterator[LiveServer]:
     """uvicorn on a free loopback port in a thread; yields once /health/ready is 200."""

@@ -15,7 +15,6 @@ import json
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -28,7 +27,7 @@ import httpx
 import pytest
 import websockets
 import yaml
-from servicekit import REPO, data_url, metric_samples
+from servicekit import KITTI_K, REPO, data_url, free_port, metric_samples
 
 from service.settings import Settings
 
@@ -138,13 +137,6 @@ def test_dockerignore_keeps_the_context_small():
 # ---- the image, built and run (marked docker: `make docker-test`) ---------------------------
 
 
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-KITTI_K = {"fx": 721.5377, "fy": 721.5377, "cx": 609.5593, "cy": 172.854}  # P2 of frame 000007
 IN_FLIGHT = 8
 
 

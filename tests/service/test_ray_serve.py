@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -30,7 +31,7 @@ import websockets
 from ray import serve
 from ray.exceptions import ActorDiedError
 from ray.serve.exceptions import BackPressureError
-from servicekit import KITTI_K, REPO, data_url
+from servicekit import KITTI_K, REPO, data_url, free_port
 
 from service import ray_serve
 from service.ray_serve import REPLICA_HEADER, RayOptions, first_message
@@ -38,14 +39,6 @@ from service.settings import Settings
 
 pytestmark = pytest.mark.slow
 CLIENTS = 8
-
-
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @dataclass
@@ -76,7 +69,8 @@ def ray_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RayServer]:
                     names.add(r.headers[REPLICA_HEADER])
             except httpx.TransportError:
                 time.sleep(1)
-        ray.init(address="auto", log_to_driver=False)  # join its cluster (to kill a replica)
+        address = re.search(r"Ray cluster at (\S+)", log.read_text()).group(1)
+        ray.init(address=address, log_to_driver=False)  # join its cluster (to kill a replica)
         yield server
     finally:
         if ray.is_initialized():
