@@ -251,3 +251,17 @@ def test_ray_options_map_to_serve_deployment_options() -> None:
         RayOptions(replicas=2, max_replicas=1)
     with pytest.raises(ValueError, match="replicas must be >= 1"):
         RayOptions(replicas=0)
+
+
+def test_serve_ray_with_bad_options_exits_2_before_starting_ray() -> None:
+    llmi3d = Path(sys.executable).with_name("llmi3d")
+    for bad in (["--replicas", "0"], ["--replicas", "3", "--max-replicas", "2"]):
+        result = subprocess.run(
+            [str(llmi3d), "serve", "--ray", "--model", "tiny", *bad],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert result.returncode == 2, result.stdout + result.stderr
+        assert "invalid Ray option" in result.stderr + result.stdout
+        assert "Ray cluster at" not in result.stderr + result.stdout
