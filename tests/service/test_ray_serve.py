@@ -8,6 +8,7 @@ end it with SIGTERM. The gateway's retry rule is also checked without Ray (fake 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import re
@@ -48,12 +49,12 @@ class RayServer:
     log: Path
 
 
-@pytest.fixture(scope="module")
-def ray_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RayServer]:
+@contextlib.contextmanager
+def ray_serve_process(log: Path, *flags: str, replicas: int) -> Iterator[RayServer]:
+    """``llmi3d serve --ray FLAGS --model tiny`` until ``replicas`` replicas answer."""
     port = free_port()
-    log = tmp_path_factory.mktemp("ray") / "serve.log"
     env = {k: v for k, v in os.environ.items() if not k.startswith(("LLMI3D_", "RAY_"))}
-    cmd = [str(Path(sys.executable).with_name("llmi3d")), "serve", "--ray", "--replicas", "2"]
+    cmd = [str(Path(sys.executable).with_name("llmi3d")), "serve", "--ray", *flags]
     cmd += ["--model", "tiny", "--port", str(port), "--threads", "1", "--num-cpus", "0.5"]
     with log.open("w") as out:
         proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
@@ -61,7 +62,7 @@ def ray_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RayServer]:
     try:
         names = set()
         end = time.monotonic() + 240
-        while len(names) < 2:  # both replicas loaded and answering
+        while len(names) < replicas:  # loaded and answering
             assert proc.poll() is None and time.monotonic() < end, log.read_text()[-4000:]
             try:
                 r = httpx.get(f"{server.url}/health/ready", timeout=10)
@@ -69,12 +70,8 @@ def ray_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RayServer]:
                     names.add(r.headers[REPLICA_HEADER])
             except httpx.TransportError:
                 time.sleep(1)
-        address = re.search(r"Ray cluster at (\S+)", log.read_text()).group(1)
-        ray.init(address=address, log_to_driver=False)  # join its cluster (to kill a replica)
         yield server
     finally:
-        if ray.is_initialized():
-            ray.shutdown()  # disconnects; the cluster belongs to the server process
         if proc.poll() is None:
             proc.send_signal(signal.SIGTERM)
             try:
@@ -82,6 +79,18 @@ def ray_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RayServer]:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait(30)
+
+
+@pytest.fixture(scope="module")
+def ray_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RayServer]:
+    log = tmp_path_factory.mktemp("ray") / "serve.log"
+    with ray_serve_process(log, "--replicas", "2", replicas=2) as server:
+        address = re.search(r"Ray cluster at (\S+)", log.read_text()).group(1)
+        ray.init(address=address, log_to_driver=False)  # join its cluster (to kill a replica)
+        try:
+            yield server
+        finally:
+            ray.shutdown()  # disconnects; the cluster belongs to the server process
 
 
 def ground_body(kitti_png: bytes, text: str = "the car") -> dict[str, Any]:
@@ -204,6 +213,36 @@ def test_sigterm_drains_and_exits_0(ray_server: RayServer) -> None:
     assert "draining the replicas" in log and "drain complete" in log, log[-3000:]
     with pytest.raises(httpx.TransportError):
         httpx.get(f"{ray_server.url}/health/live", timeout=5)
+
+
+def test_autoscaling_adds_a_replica_when_the_queue_is_deep(
+    tmp_path: Path, kitti_png: bytes
+) -> None:
+    """1..2 replicas, target 1 ongoing request each: 8 closed-loop clients keep ~8 ongoing, so
+    Ray's autoscaler (upscale delay 30 s) adds the second replica while the load lasts."""
+    body = ground_body(kitti_png)
+    flags = ["--replicas", "1", "--max-replicas", "2", "--target-ongoing-requests", "1"]
+    with ray_serve_process(tmp_path / "serve.log", *flags, replicas=1) as server:
+        names: set[str] = set()
+        stop = threading.Event()
+
+        def client() -> None:
+            with httpx.Client(timeout=60) as http:
+                while not stop.is_set():
+                    r = http.post(f"{server.url}/ground", json=body)
+                    assert r.status_code == 200, r.text
+                    names.add(r.headers[REPLICA_HEADER])
+
+        threads = [threading.Thread(target=client, daemon=True) for _ in range(CLIENTS)]
+        for t in threads:
+            t.start()
+        end = time.monotonic() + 180
+        while len(names) < 2 and time.monotonic() < end and all(t.is_alive() for t in threads):
+            time.sleep(0.5)
+        stop.set()
+        for t in threads:
+            t.join(60)
+    assert len(names) == 2, server.log.read_text()[-3000:]
 
 
 # ---- without a cluster -----------------------------------------------------------------------
