@@ -126,6 +126,7 @@ def build_image(log_dir: Path) -> str:
     wheel_dir = local_torch_wheel_dir()
     if wheel_dir is not None:
         args += ["--build-arg", f"TORCH_WHEEL_DIR={wheel_dir}"]
+    previous = docker("image", "inspect", "--format", "{{.Id}}", IMAGE_TAG, check=False)
     started = time.monotonic()
     result = subprocess.run(
         ["docker", "build", "--tag", IMAGE_TAG, *args, str(REPO)],
@@ -137,6 +138,10 @@ def build_image(log_dir: Path) -> str:
     )
     (log_dir / "build.log").write_text(result.stdout + result.stderr)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    if previous and previous != docker("image", "inspect", "--format", "{{.Id}}", IMAGE_TAG):
+        # The image this test built last time, now untagged: its environment layer (~1.2 GB)
+        # is not a cache of anything. By id; the cached build-stage layers stay.
+        docker("rmi", previous, check=False)
     print(f"built {IMAGE_TAG} in {time.monotonic() - started:.0f} s ({' '.join(args)})")
     return IMAGE_TAG
 
