@@ -147,6 +147,15 @@ class LLMI3DConfig:
 
     seed: int = 0
 
+    # --- pretrained parts (model/loaders): local folders, read when the model is built ---
+    # A Hugging Face LLaVA-1.5 folder: its CLIP tower becomes the LR branch, its projector and
+    # LLaMA the projector and LLM, its tokenizer the tokenizer; its shapes replace the numbers
+    # above. None: every part starts from the seeded random init.
+    base: str | None = None
+    # ConvNeXt weights for the HR branch (an HF ConvNextModel folder or a .safetensors file in
+    # timm / OpenCLIP / original naming); None: a random ConvNeXt of convnext_dims/depths.
+    hr_base: str | None = None
+
     # --- derived in __post_init__ ---
     n_img_tokens: int = field(init=False)  # (lr_size / vit_patch)²: SECBA tokens = image slots
     hr_stride: int = field(init=False)  # HR feature stride: 4 (stem) · 2^(stages-1)
@@ -299,6 +308,10 @@ class LLMI3DConfig:
                 f"{fixed} positions go to <bos>, {self.n_img_tokens} image slots, the chat frame, "
                 f"<pos>/<query> and {self.max_new_tokens} new tokens, leaving {self.prompt_budget}"
             )
+        for key in ("base", "hr_base"):
+            value = getattr(self, key)
+            if value is not None and (not isinstance(value, str) or not value):
+                raise ValueError(f"{key} must be a folder/file path or None, got {value!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
 

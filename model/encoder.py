@@ -197,12 +197,18 @@ class PooledFusion(nn.Module):
 class SpatialEnhancedEncoder(nn.Module):
     """HR ConvNeXt + spatial/rgb/depth branches + LR ViT + SECBA (see the module docstring)."""
 
-    def __init__(self, config: LLMI3DConfig) -> None:
+    def __init__(self, config: LLMI3DConfig, vit: nn.Module | None = None) -> None:
+        """`vit`: a prebuilt LR branch (e.g. `model.clip_vit.CLIPVisionTower` from a checkpoint,
+        model/loaders) in place of the random `ViT`; it maps lr to (B, N, vit_dim), has `grid`."""
         super().__init__()
         self.config = config
         c = config.convnext_dims[-1]
-        self.vit = ViT(
-            config.lr_size, config.vit_patch, config.vit_dim, config.vit_depth, config.vit_heads
+        self.vit = (
+            vit
+            if vit is not None
+            else ViT(
+                config.lr_size, config.vit_patch, config.vit_dim, config.vit_depth, config.vit_heads
+            )
         )
         self.convnext: nn.Module | None = None
         self.conv_spatial: nn.Module | None = None

@@ -87,7 +87,16 @@ class Batch:
 class LLMI3D(nn.Module):
     """The whole network; `forward(batch)` → raw outputs, `loss(batch)` → losses."""
 
-    def __init__(self, config: LLMI3DConfig, tokenizer: Tokenizer | None = None) -> None:
+    def __init__(
+        self,
+        config: LLMI3DConfig,
+        tokenizer: Tokenizer | None = None,
+        *,
+        vit: nn.Module | None = None,
+        decoder: Decoder | None = None,
+    ) -> None:
+        """`vit` / `decoder`: pretrained LR branch and LLM built by model/loaders (else the
+        config's random ones); `model.loaders.build_model` is the one place that passes them."""
         super().__init__()
         self.config = config
         self.tokenizer: Tokenizer = tokenizer if tokenizer is not None else ByteTokenizer()
@@ -96,24 +105,28 @@ class LLMI3D(nn.Module):
                 f"tokenizer vocab_size {self.tokenizer.vocab_size} != config.vocab_size "
                 f"{config.vocab_size}"
             )
-        self.encoder = SpatialEnhancedEncoder(config)
+        self.encoder = SpatialEnhancedEncoder(config, vit=vit)
         # LLaVA-1.5-style 2-layer MLP projector: SECBA tokens → LLM width.
         self.projector = nn.Sequential(
             nn.Linear(config.vit_dim, config.n_embd),
             nn.GELU(),
             nn.Linear(config.n_embd, config.n_embd),
         )
-        self.decoder = Decoder(
-            vocab_size=config.vocab_size,
-            n_layer=config.n_layer,
-            n_head=config.n_head,
-            n_embd=config.n_embd,
-            max_seq_len=config.max_seq_len,
-            mlp=config.mlp,
-            lora_rank=config.lora_rank,
-            lora_alpha=config.lora_alpha,
-            lora_dropout=config.lora_dropout,
-            lora_targets=config.lora_targets,
+        self.decoder = (
+            decoder
+            if decoder is not None
+            else Decoder(
+                vocab_size=config.vocab_size,
+                n_layer=config.n_layer,
+                n_head=config.n_head,
+                n_embd=config.n_embd,
+                max_seq_len=config.max_seq_len,
+                mlp=config.mlp,
+                lora_rank=config.lora_rank,
+                lora_alpha=config.lora_alpha,
+                lora_dropout=config.lora_dropout,
+                lora_targets=config.lora_targets,
+            )
         )
         self.query_embedding = nn.Parameter(torch.randn(config.n_embd) * 0.02)  # the 3D Query
         self.heads = BoxHeads(config, self.encoder.map_dim)

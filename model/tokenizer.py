@@ -200,7 +200,7 @@ def tokenizer_from_dict(data: dict[str, Any]) -> Tokenizer:
     if kind == "hf":
         from model.hf_adapter import HFTokenizerAdapter  # lazy: transformers is optional
 
-        return HFTokenizerAdapter(data["path"])
+        return HFTokenizerAdapter(data["path"], min_vocab_size=data.get("min_vocab_size"))
     raise ValueError(f"unknown tokenizer type {kind!r} in {data!r}; expected 'byte' or 'hf'")
 
 

@@ -1,0 +1,127 @@
+"""`build_model`: the one constructor of an `LLMI3D` whose parts come from standard checkpoints.
+
+With neither `config.base` nor `config.hr_base` it is `LLMI3D(config)`. With `base` (a LLaVA-1.5
+folder) the CLIP tower, projector, LLM and tokenizer are read from it and the config's LR/LLM
+numbers are replaced by the folder's; with `hr_base` the HR ConvNeXt is read and its dims/depths
+replace the config's. The 3D parts (fusion, heads, 3D Query) start from the seeded init. The LLM
+is built on the meta device and adopts its tensors, so nothing is held twice.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from model.config import LLMI3DConfig
+from model.llmi3d import LLMI3D
+from model.loaders import clip, convnext, llama, llava
+from model.loaders.weights import LoaderError, WeightSource
+from model.tokenizer import Tokenizer
+
+logger = logging.getLogger(__name__)
+
+PAPER_CONFIG = "llmi3d-7b"  # the registry variant a bare LLaVA folder is served as
+
+
+def resolved_config(config: LLMI3DConfig) -> LLMI3DConfig:
+    """`config` with the numbers its `base` / `hr_base` checkpoints fix (read, not loaded)."""
+    changes: dict[str, Any] = {}
+    if config.hr_base is not None:
+        source = WeightSource(_existing(config.hr_base, "hr_base"))
+        dims, depths = convnext.convnext_shape(convnext.convnext_key_map(source.keys()), source)
+        changes |= {"convnext_dims": dims, "convnext_depths": depths}
+    if config.base is not None:
+        spec = llava.read_llava_config(_existing(config.base, "base"))
+        vocab = _tokenizer(config.base, spec).vocab_size
+        changes |= llava.llmi3d_fields(spec, vocab)
+    changed = {k: v for k, v in changes.items() if getattr(config, k) != v}
+    if changed:
+        logger.info("%s: the checkpoints fix %s", config.name, changed)
+    return config.replace(**changes) if changes else config
+
+
+def build_model(
+    config: LLMI3DConfig, tokenizer: Tokenizer | None = None, dtype: torch.dtype = torch.float32
+) -> LLMI3D:
+    """An LLMI3D for `config`, its pretrained parts read from `config.base` / `config.hr_base`.
+
+    `dtype` is the storage dtype of the pretrained backbones and LLM (bfloat16 halves a 7B
+    model's memory); the parts that train from scratch stay float32.
+    """
+    if config.base is None and config.hr_base is None:
+        return LLMI3D(config, tokenizer)
+    config = resolved_config(config)
+    vit = decoder = None
+    base_source = None
+    if config.base is not None:
+        spec = llava.read_llava_config(config.base)
+        base_source = WeightSource(config.base)
+        llava.check_keys(base_source.keys(), config.base)
+        tokenizer = _tokenizer(config.base, spec)
+        vit = clip.tower_from_config(
+            spec["vision_config"], int(spec.get("vision_feature_layer", -2)), config.base
+        )
+        clip.load_clip_tower(vit, base_source, llava.vision_key, dtype)
+        decoder = llama.build_llama_decoder(
+            spec["text_config"],
+            base_source,
+            llava.llm_key,
+            dtype=dtype,
+            vocab_size=config.vocab_size,
+            max_seq_len=config.max_seq_len,
+            lora_rank=config.lora_rank,
+            lora_alpha=config.lora_alpha,
+            lora_dropout=config.lora_dropout,
+            lora_targets=config.lora_targets,
+        )
+    model = LLMI3D(config, tokenizer, vit=vit, decoder=decoder)
+    if base_source is not None:
+        keys = [k for k in base_source if llava.projector_key(k) is not None]
+        state = {llava.projector_key(k): t for k, t in base_source.read(keys)}
+        from model.checkpoint import load_state_dict_strict
+
+        load_state_dict_strict(model.projector, state)  # type: ignore[arg-type]
+    if config.hr_base is not None:
+        assert model.encoder.convnext is not None, "hr_base needs use_hr_branch"
+        convnext.load_convnext(model.encoder.convnext, WeightSource(config.hr_base), dtype)
+    model.set_trainable(config.trainable)
+    return model
+
+
+def config_for_folder(path: str | Path, **overrides: Any) -> LLMI3DConfig:
+    """The config a bare checkpoint folder is served as: llmi3d-7b with `base` = the folder."""
+    if not llava.is_llava_folder(path):
+        raise LoaderError(f"{path} is not a LLaVA-1.5 folder (config.json model_type 'llava')")
+    return LLMI3DConfig.from_name(PAPER_CONFIG, base=str(path), **overrides)
+
+
+def base_parts(config: LLMI3DConfig) -> tuple[str, ...]:
+    """State-dict prefixes that come from the checkpoints, unchanged unless trained: a saved
+    checkpoint of such a model may leave them out, and loading takes them from `base`."""
+    parts: list[str] = []
+    if config.base is not None:
+        if "encoder_backbone" not in config.trainable:
+            parts.append("encoder.vit.")
+        if "llm" not in config.trainable:
+            parts.append("decoder.")
+    if config.hr_base is not None and "encoder_backbone" not in config.trainable:
+        parts.append("encoder.convnext.")
+    return tuple(parts)
+
+
+def _tokenizer(base: str, spec: dict[str, Any]) -> Tokenizer:
+    from model.hf_adapter import HFTokenizerAdapter
+
+    folder = Path(base)
+    if not any((folder / name).is_file() for name in ("tokenizer.json", "tokenizer.model")):
+        raise LoaderError(f"{folder} has no tokenizer (tokenizer.json or tokenizer.model)")
+    return HFTokenizerAdapter(folder, min_vocab_size=int(spec["text_config"]["vocab_size"]))
+
+
+def _existing(path: str, field: str) -> str:
+    if not Path(path).exists():
+        raise LoaderError(f"{field} {path!r} does not exist (a local folder or file; no downloads)")
+    return path
