@@ -119,9 +119,15 @@ def _validate_card(card: Any, where: str) -> dict[str, Any]:
 
 
 def save_checkpoint(
-    path: str | os.PathLike[str], model: nn.Module, card: Mapping[str, Any]
+    path: str | os.PathLike[str],
+    model: nn.Module,
+    card: Mapping[str, Any],
+    state: Mapping[str, Tensor] | None = None,
 ) -> tuple[Path, Path]:
     """Write `X.safetensors` and its card `X.json`; returns both paths.
+
+    `state`: the tensors to write (default `model.state_dict()`; a model built from pretrained
+    folders writes only what is not read from them, model/loaders/build.py).
 
     `card` must hold `config` (dict), `config_name` (str), `tokenizer` (dict), `training` (dict)
     and `metrics` (dict); any other JSON-serialisable fields are kept. `format`, `created` (if
@@ -134,7 +140,7 @@ def save_checkpoint(
             )
     weights_path, card_path = checkpoint_paths(path)
     weights_path.parent.mkdir(parents=True, exist_ok=True)
-    tensors, aliases = _dedupe_shared(model.state_dict())
+    tensors, aliases = _dedupe_shared(model.state_dict() if state is None else state)
     tmp_weights = weights_path.with_name(weights_path.name + ".tmp")
     safetensors.torch.save_file(tensors, str(tmp_weights), metadata={"format": "pt"})
     full_card = {

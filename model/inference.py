@@ -20,9 +20,10 @@ parsed (model/text3d.py); `ground` then runs the generation loop.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -41,7 +42,7 @@ from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
 from model.text3d import format_box_text, parse_box_text
-from model.tokenizer import StreamDecoderLike, Tokenizer, tokenizer_from_dict
+from model.tokenizer import StreamDecoderLike, Tokenizer
 from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
 logger = logging.getLogger(__name__)
@@ -481,7 +482,10 @@ class Grounder:
         name: str | None = None,
         device: str | torch.device = "cpu",
         num_threads: int | None = None,
+        dtype: str | torch.dtype | None = None,
     ) -> None:
+        """`dtype` bfloat16 / float16: the model runs under autocast in it (the paper-scale
+        model's backbones and LLM are also stored in it, model/loaders/build.py)."""
         if num_threads is not None:
             if isinstance(num_threads, bool) or not isinstance(num_threads, int) or num_threads < 1:
                 raise ValueError(f"num_threads must be a positive int, got {num_threads!r}")
@@ -491,23 +495,46 @@ class Grounder:
         self.config: LLMI3DConfig = model.config
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
+        self.dtype = parse_dtype(dtype)
+
+    @contextlib.contextmanager
+    def _inference(self) -> Iterator[None]:
+        """inference_mode, under autocast when the Grounder runs in a 16-bit dtype."""
+        half = self.dtype != torch.float32
+        with torch.inference_mode(), torch.autocast(self.device.type, self.dtype, enabled=half):
+            yield
 
     @classmethod
     def from_pretrained(
-        cls, name_or_path: str | Path, device: str = "cpu", num_threads: int | None = None
+        cls,
+        name_or_path: str | Path,
+        device: str = "cpu",
+        num_threads: int | None = None,
+        dtype: str | torch.dtype | None = None,
     ) -> Grounder:
         """A registry name (`tiny`, `small`: seeded random init; a name with a shipped checkpoint
-        `model/checkpoints/<name>.safetensors`: its weights) or a path to a .safetensors file.
+        `model/checkpoints/<name>.safetensors`: its weights), a path to a .safetensors file, or
+        a LLaVA-1.5 folder (served as `llmi3d-7b` built from it, model/loaders).
 
         The model is put in eval mode with LoRA merged, ready to serve.
         """
+        from model.loaders.build import build_model, config_for_folder
+        from model.loaders.llava import is_llava_folder
+
         path = Path(name_or_path)
         name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
+        storage = parse_dtype(dtype)
         if name_or_path.endswith(".safetensors") or path.is_file():
-            model, name = _load_checkpoint(path)
+            model, name = _load_checkpoint(path, storage)
         elif shipped.is_file():
-            model, name = _load_checkpoint(shipped)
+            model, name = _load_checkpoint(shipped, storage)
+        elif path.is_dir() and is_llava_folder(path):
+            config = config_for_folder(path)
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(config.seed)
+                model = build_model(config, dtype=storage)
+            name = f"llmi3d-{config.name}"
         elif name_or_path in ("tiny", "small"):
             config = LLMI3DConfig.from_name(name_or_path)
             with torch.random.fork_rng(devices=[]):
@@ -527,7 +554,7 @@ class Grounder:
         merge_lora(model)
         for p in model.parameters():
             p.requires_grad_(False)
-        return cls(model, name=name, device=device, num_threads=num_threads)
+        return cls(model, name=name, device=device, num_threads=num_threads, dtype=storage)
 
     # ------------------------------------------------------------------------- preparation
 
@@ -562,7 +589,7 @@ class Grounder:
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
         if self.config.box_decoding == "text":
             return self._ground_text(batch)
-        with torch.inference_mode():
+        with self._inference():
             b = self.model.collate(batch)
             heads = self.model(b)["heads"]
             boxes = self._decode(heads, b.K)
@@ -624,7 +651,7 @@ class Grounder:
         for item in batch:
             if item.task != "vqa" and self.config.box_decoding == "query":
                 raise ValueError(f"start() takes task 'vqa' inputs, got {item.task!r}")
-        with torch.inference_mode():
+        with self._inference():
             b = self.model.collate(batch)
             x, m_depth, spatial = self.model.embed_inputs(b)  # (B, T, C)
             hidden, cache = self.model.decoder(x, b.positions, b.key_mask, use_cache=True)
@@ -694,7 +721,7 @@ class Grounder:
         self, feed: list[tuple[int, Generation, bool]], events: dict[int, StepEvent]
     ) -> None:
         model, device = self.model, self.device
-        with torch.inference_mode():
+        with self._inference():
             ids = torch.tensor([[g.pending] for _, g, _ in feed], dtype=torch.long, device=device)
             x = model.decoder.embed(ids)  # (n, 1, C)
             is_query = torch.tensor([q for _, _, q in feed], device=device)[
@@ -766,18 +793,25 @@ class Grounder:
         return g.answer or "", g.detection
 
 
-def _load_checkpoint(path: Path) -> tuple[LLMI3D, str]:
-    from model.checkpoint import load_checkpoint, load_state_dict_strict
+def _load_checkpoint(path: Path, dtype: torch.dtype = torch.float32) -> tuple[LLMI3D, str]:
+    from model.loaders.build import load_model
 
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
-    state, card = load_checkpoint(path)
-    if not isinstance(card, dict) or not isinstance(card.get("config"), dict):
-        raise ValueError(f"model card of {path} has no 'config' dict")
-    # Cards written before the 3D Query readout existed describe the paper's plain heads.
-    config = LLMI3DConfig.from_dict({"query_readout": False, **card["config"]})
-    tokenizer = tokenizer_from_dict(card["tokenizer"]) if "tokenizer" in card else None
-    model = LLMI3D(config, tokenizer=tokenizer)
-    load_state_dict_strict(model, state)
-    name = card.get("name") or f"llmi3d-{config.name}"
+    model, card = load_model(path, dtype)
+    name = card.get("name") or f"llmi3d-{model.config.name}"
     return model, str(name)
+
+
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+def parse_dtype(dtype: str | torch.dtype | None) -> torch.dtype:
+    """torch dtype of "float32" / "bfloat16" / "float16" (None: float32)."""
+    if dtype is None:
+        return torch.float32
+    if isinstance(dtype, torch.dtype) and dtype in DTYPES.values():
+        return dtype
+    if isinstance(dtype, str) and dtype in DTYPES:
+        return DTYPES[dtype]
+    raise ValueError(f"dtype must be one of {sorted(DTYPES)}, got {dtype!r}")

@@ -125,3 +125,79 @@ def _existing(path: str, field: str) -> str:
     if not Path(path).exists():
         raise LoaderError(f"{field} {path!r} does not exist (a local folder or file; no downloads)")
     return path
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoints of models built from folders: X.safetensors + X.json hold what the folders do not
+# (fusion, heads, 3D Query, projector, anything else trained); the LoRA factors live in peft
+# format in X_adapter/ (adapter_config.json + adapter_model.safetensors) beside them.
+
+
+def adapter_dir(path: str | Path) -> Path:
+    """Where the peft adapter of checkpoint `X.safetensors` lives: `X_adapter/`."""
+    path = Path(path)
+    return path.with_name(path.name.removesuffix(".safetensors") + "_adapter")
+
+
+def save_model(path: str | Path, model: LLMI3D, card: dict[str, Any]) -> Path:
+    """`save_checkpoint`, leaving out what `model.config.base` / `hr_base` hold; LoRA in peft."""
+    from model.checkpoint import save_checkpoint
+    from model.loaders.peft_format import export_peft
+    from model.lora import lora_modules
+
+    skipped = base_parts(model.config)
+    if not skipped:
+        return save_checkpoint(path, model, card)[0]
+    state = {
+        k: v
+        for k, v in model.state_dict().items()
+        if not k.startswith(skipped) and not (k.startswith("decoder.") and "lora_" in k)
+    }
+    weights, _ = save_checkpoint(path, model, card, state=state)
+    if lora_modules(model.decoder):
+        layout = "llava" if model.config.base is not None else "llama"
+        export_peft(
+            model.decoder,
+            adapter_dir(weights),
+            model.config.base,
+            layout,
+            model.config.lora_dropout,
+        )
+    return weights
+
+
+def load_weights(model: LLMI3D, path: str | Path, state: dict[str, Any] | None = None) -> None:
+    """Load checkpoint `path` into `model` (built by `build_model` from the same card)."""
+    from model.checkpoint import load_checkpoint, load_state_dict_strict
+    from model.loaders.peft_format import import_peft
+
+    if state is None:
+        state, _ = load_checkpoint(path)
+    skipped = base_parts(model.config)
+    if not skipped:
+        load_state_dict_strict(model, state)
+        return
+    load_state_dict_strict(model, state, allow_missing=[*skipped, "lora_"])
+    adapter = adapter_dir(path)
+    if (adapter / "adapter_config.json").is_file():
+        import_peft(model.decoder, adapter)
+    elif any(k.startswith("decoder.") and "lora_" in k for k in model.state_dict()):
+        raise FileNotFoundError(f"{path}: its LoRA adapter {adapter} is missing")
+
+
+def load_model(path: str | Path, dtype: torch.dtype = torch.float32) -> tuple[LLMI3D, dict]:
+    """(model, card) of checkpoint `path`, built from its card's config (and folders)."""
+    from model.checkpoint import load_checkpoint
+    from model.tokenizer import tokenizer_from_dict
+
+    state, card = load_checkpoint(path)
+    if not isinstance(card, dict) or not isinstance(card.get("config"), dict):
+        raise ValueError(f"model card of {path} has no 'config' dict")
+    # Cards written before the 3D Query readout existed describe the paper's plain heads.
+    config = LLMI3DConfig.from_dict({"query_readout": False, **card["config"]})
+    tokenizer = None
+    if config.base is None and "tokenizer" in card:
+        tokenizer = tokenizer_from_dict(card["tokenizer"])
+    model = build_model(config, tokenizer, dtype)
+    load_weights(model, path, state)
+    return model, card
