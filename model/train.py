@@ -15,9 +15,15 @@ exactly, whatever `num_workers` is.
 
 Outputs in `out/`: `checkpoint.safetensors` + `checkpoint.json` (weights + model card),
 `optimizer.safetensors` + `trainer_state.json` (optimizer moments, the EMA if any, schedule,
-RNG, step; no pickles), `metrics.jsonl` (one line per optimizer step) and `loss_curve.png`. With
-`ema_decay > 0` also `ema.safetensors` + `ema.json`: the same model with an exponential moving
+RNG, step, samples seen; no pickles), `metrics.jsonl` (one line per optimizer step) and
+`loss_curve.png`. With `ema_decay > 0` also `ema.safetensors` + `ema.json`: the same model with an exponential moving
 average of the trainable weights (Polyak averaging), a checkpoint of its own to evaluate or ship.
+A model built from pretrained folders (`config.base` / `hr_base`, model/loaders) writes only
+its own tensors there and its LoRA in peft format in `checkpoint_adapter/`.
+
+Under torchrun (`--nproc N`) the run is data-parallel (DDP, or FSDP with `fsdp`), rank 0 writes
+every file; model/distributed.py says how the batches are split and why resume works on any
+world size.
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from model import distributed
 from model.data.types import GroundingSample
 
 logger = logging.getLogger(__name__)
@@ -77,6 +84,8 @@ class TrainSettings:
     ema_decay: float = 0.0  # > 0: keep an EMA of the trainable weights (e.g. 0.999); 0 = off
     device: str = "cpu"
     amp: bool = False  # bf16 autocast (CPU/CUDA), fp16 + GradScaler on CUDA without bf16
+    fsdp: bool = False  # under torchrun: shard the model with FSDP2 instead of DDP replicas
+    grad_checkpointing: bool = False  # recompute LLM/CLIP block activations in backward
     num_workers: int = 0
     threads: int | None = None  # torch intra-op threads; 1 is far faster on a crowded CPU
     seed: int = 0
@@ -113,6 +122,8 @@ class TrainSettings:
             )
         if not 0 <= self.ema_decay < 1:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+        if self.fsdp and self.ema_decay > 0:
+            raise ValueError("ema_decay is not supported with fsdp (the EMA would be sharded)")
         if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
             raise ValueError(f"threads must be a positive int, got {self.threads!r}")
         if self.num_workers < 0:
@@ -271,12 +282,18 @@ def make_loader(
     prepare: Any,
     settings: TrainSettings,
     start_sample: int,
+    ctx: distributed.DistContext | None = None,
 ) -> DataLoader:
+    """Batches of `settings.batch_size` from the global stream at `start_sample`; under
+    torchrun, this rank's slice of each global batch (`distributed.ShardedSampler`)."""
     g = torch.Generator().manual_seed(settings.seed)
+    sampler: Sampler[int] = ResumableSampler(len(samples), settings.seed, start_sample)
+    if ctx is not None and ctx.enabled:
+        sampler = distributed.ShardedSampler(sampler, settings.batch_size, ctx)
     return DataLoader(
         PreparedSamples(samples, prepare, settings.seed),
         batch_size=settings.batch_size,
-        sampler=ResumableSampler(len(samples), settings.seed, start_sample),
+        sampler=sampler,
         collate_fn=list,  # the model collates on its own device, in the main process
         num_workers=settings.num_workers,
         worker_init_fn=_seed_worker,
@@ -432,12 +449,21 @@ class Trainer:
         self.out = Path(settings.out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.device = _resolve_device(settings.device)
+        self.dist = distributed.init_from_env(self.device.type)
+        if self.dist.enabled and self.device.type == "cuda":
+            self.device = torch.device("cuda", self.dist.local_rank)
+            torch.cuda.set_device(self.device)
         if settings.threads is not None:
             torch.set_num_threads(settings.threads)
         torch.manual_seed(settings.seed)
         self.grounder = build_grounder(settings, self.device)
         self.model = self.grounder.model
+        if settings.grad_checkpointing:
+            distributed.enable_gradient_checkpointing(self.model)
         self.model.train()
+        # The losses through DDP / FSDP (or the model itself in one process); FSDP shards the
+        # parameters in place, so the optimizer is built after it.
+        self.loss_fn = distributed.wrap_for_training(self.model, self.dist, settings.fsdp)
         self.optimizer = build_optimizer(self.model, settings)
         self.ema = WeightEMA(self.model, settings.ema_decay) if settings.ema_decay > 0 else None
         self.schedule = WarmupCosine(settings.lr, settings.resolved_warmup, settings.min_lr_ratio)
@@ -445,6 +471,7 @@ class Trainer:
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=use_scaler)
         self.samples = training_samples(settings.data, settings.prompt_kinds, settings.synthetic)
         self.step = 0
+        self.samples_seen = 0  # position in the global sample stream (all ranks together)
         self.elapsed_s = 0.0
         self.history: list[dict[str, Any]] = []
         if resume is not None:
@@ -476,7 +503,9 @@ class Trainer:
                 "prompt_kinds": list(s.prompt_kinds),
                 "init_from": s.init_from,
                 "steps": self.step,
-                "samples": self.step * s.samples_per_step,
+                "samples": self.samples_seen,
+                "world_size": self.dist.world_size,
+                "fsdp": s.fsdp,
                 "time_s": round(self.elapsed_s, 1),
                 "batch_size": s.batch_size,
                 "grad_accum": s.grad_accum,
@@ -497,24 +526,34 @@ class Trainer:
     def save(
         self, metrics: dict[str, Any] | None = None, ema_metrics: dict[str, Any] | None = None
     ) -> Path:
-        """Write weights + card (and the EMA's), optimizer + trainer state (safetensors / JSON)."""
-        from model.checkpoint import save_checkpoint
+        """Write weights + card (and the EMA's), optimizer + trainer state (safetensors / JSON).
+        A collective under torchrun: every rank calls it, rank 0 writes."""
+        from model.loaders.build import save_model
 
         path = self.out / f"{CHECKPOINT_NAME}.safetensors"
-        save_checkpoint(path, self.model, self._card(metrics))
+        model_state = distributed.full_state_dict(self.model, self.dist, self.settings.fsdp)
+        opt_tensors, opt_meta = self._optimizer_state()
+        if not self.dist.is_main:
+            distributed.barrier(self.dist)
+            return path
+        save_model(path, self.model, self._card(metrics), state=model_state)
         ema_tensors: dict[str, torch.Tensor] = {}
         if self.ema is not None:
             with self.ema.applied():
-                save_checkpoint(
+                save_model(
                     self.out / f"{EMA_NAME}.safetensors", self.model, self._card(ema_metrics)
                 )
             ema_tensors = self.ema.state_tensors()
-        opt_tensors, opt_meta = optimizer_to_safetensors(self.optimizer)
         rng_tensors, rng_meta = _rng_state()
-        save_file({**opt_tensors, **rng_tensors, **ema_tensors}, str(self.out / OPTIMIZER_NAME))
+        tmp_opt = self.out / (OPTIMIZER_NAME + ".tmp")
+        save_file({**opt_tensors, **rng_tensors, **ema_tensors}, str(tmp_opt))
+        tmp_opt.replace(self.out / OPTIMIZER_NAME)
         state = {
             "settings": self.settings.to_dict(),
             "step": self.step,
+            "samples": self.samples_seen,
+            "world_size": self.dist.world_size,
+            "global_batch": self.settings.samples_per_step * self.dist.world_size,
             "elapsed_s": self.elapsed_s,
             "optimizer": opt_meta,
             "scaler": self.scaler.state_dict() if self.scaler.is_enabled() else None,
@@ -524,16 +563,41 @@ class Trainer:
         tmp = self.out / (STATE_NAME + ".tmp")
         tmp.write_text(json.dumps(state))
         tmp.replace(self.out / STATE_NAME)
+        distributed.barrier(self.dist)
         return path
 
+    def _optimizer_state(self) -> tuple[dict[str, torch.Tensor], dict]:
+        """The optimizer state as tensors + JSON (whole under DDP: every rank holds it all)."""
+        if self.settings.fsdp and self.dist.enabled:
+            from torch.distributed.checkpoint.state_dict import (
+                StateDictOptions,
+                get_optimizer_state_dict,
+            )
+
+            options = StateDictOptions(full_state_dict=True, cpu_offload=True)
+            full = get_optimizer_state_dict(self.model, self.optimizer, options=options)
+            tensors = {
+                f"fsdp.{name}.{key}": value
+                for name, entry in full["state"].items()
+                for key, value in entry.items()
+                if isinstance(value, torch.Tensor)
+            }
+            return tensors, {"fsdp": True, "param_groups": full["param_groups"]}
+        return optimizer_to_safetensors(self.optimizer)
+
     def _load_state(self, run_dir: Path) -> None:
-        from model.checkpoint import load_checkpoint
+        from model.loaders.build import load_weights
 
         state_path = run_dir / STATE_NAME
         if not state_path.is_file():
             raise ValueError(f"--resume: no {STATE_NAME} in {run_dir}")
         state = json.loads(state_path.read_text())
-        load_checkpoint(run_dir / f"{CHECKPOINT_NAME}.safetensors", self.model)
+        if state["optimizer"].get("fsdp"):
+            raise ValueError(
+                f"--resume: {run_dir} was trained with fsdp; resuming FSDP runs is not "
+                "implemented yet (its checkpoint.safetensors + adapter can start a new run)"
+            )
+        load_weights(self.model, run_dir / f"{CHECKPOINT_NAME}.safetensors")
         tensors = load_file(str(run_dir / OPTIMIZER_NAME))
         opt = {k: v for k, v in tensors.items() if k.startswith("state.")}
         optimizer_from_safetensors(self.optimizer, opt, state["optimizer"])
@@ -542,7 +606,21 @@ class Trainer:
         _set_rng_state({k: v for k, v in tensors.items() if k.startswith("rng.")}, state["rng"])
         if self.ema is not None:
             self.ema.load_state_tensors(tensors, int(state.get("ema_updates") or 0))
+        world = self.dist.world_size
+        saved_batch = int(state.get("global_batch", self.settings.samples_per_step))
+        if saved_batch != self.global_batch:
+            # Another world size: keep the global batch (so the run continues as it was).
+            per_rank, rest = divmod(saved_batch, world * self.settings.grad_accum)
+            if rest or per_rank < 1:
+                raise ValueError(
+                    f"--resume: the run's global batch {saved_batch} does not split over "
+                    f"{world} processes × grad_accum {self.settings.grad_accum}"
+                )
+            logger.info("resuming on %d processes: batch %d per process", world, per_rank)
+            self.settings.batch_size = per_rank
         self.step = int(state["step"])
+        # Runs saved before the sample count was recorded ran in one process.
+        self.samples_seen = int(state.get("samples", self.step * self.settings.samples_per_step))
         self.elapsed_s = float(state["elapsed_s"])
         self.history = [r for r in _read_metrics(self.out / METRICS_NAME) if r["step"] <= self.step]
         _write_metrics(self.out / METRICS_NAME, self.history)
@@ -562,6 +640,10 @@ class Trainer:
     def _done(self) -> bool:
         return self._progress() >= 1.0
 
+    @property
+    def global_batch(self) -> int:
+        return self.settings.samples_per_step * self.dist.world_size
+
     def _micro_step(self, items: list[Any]) -> dict[str, float]:
         batch = self.model.collate(items)  # on the model's device
         with torch.autocast(
@@ -569,7 +651,7 @@ class Trainer:
             dtype=self.autocast_dtype or torch.float32,
             enabled=self.autocast_dtype is not None,
         ):
-            losses = self.model.loss(batch)
+            losses = self.loss_fn(batch)
         total = losses["total"]
         if not torch.isfinite(total):
             raise FloatingPointError(f"non-finite loss at step {self.step}: {total.item()}")
@@ -584,7 +666,8 @@ class Trainer:
             self.samples,
             self.grounder.prepare_training,
             s,
-            start_sample=self.step * s.samples_per_step,
+            start_sample=self.samples_seen,
+            ctx=self.dist,
         )
         batches = iter(loader)
         bar = _progress_bar(s, self.step)
@@ -611,19 +694,23 @@ class Trainer:
                 self.optimizer.zero_grad(set_to_none=True)
                 if self.ema is not None:
                     self.ema.update()
-                dt = time.perf_counter() - t0
+                terms = distributed.mean_over_ranks(terms, self.dist)
+                # Every rank stops at the same step: the slowest rank's clock decides.
+                dt = distributed.max_over_ranks(time.perf_counter() - t0, self.dist)
                 self.step += 1
+                self.samples_seen += self.global_batch
                 self.elapsed_s += dt
                 record = {
                     "step": self.step,
                     **{k: round(v, 6) for k, v in terms.items()},
                     "lr": lr,
                     "grad_norm": round(grad_norm, 4),
-                    "samples_per_s": round(s.samples_per_step / dt, 2),
+                    "samples_per_s": round(self.global_batch / dt, 2),
                     "elapsed_s": round(self.elapsed_s, 2),
                 }
                 self.history.append(record)
-                _append_metrics(self.out / METRICS_NAME, record)
+                if self.dist.is_main:
+                    _append_metrics(self.out / METRICS_NAME, record)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(
@@ -647,12 +734,12 @@ class Trainer:
             with self.ema.applied():
                 ema_metrics = self.evaluate()
         self.save(metrics, ema_metrics)
-        if s.plot:
+        if s.plot and self.dist.is_main:
             plot_loss_curve(self.history, self.out / CURVE_NAME)
         return TrainResult(
             out=self.out,
             steps=self.step,
-            samples=self.step * s.samples_per_step,
+            samples=self.samples_seen,
             elapsed_s=self.elapsed_s,
             final_loss=self.history[-1]["total"] if self.history else float("nan"),
             metrics=metrics,
@@ -715,12 +802,19 @@ def build_grounder(settings: TrainSettings, device: torch.device) -> Any:
     from model.lora import merge_lora
 
     if settings.init_from is None:
+        from model.loaders.build import build_model
+
         config = LLMI3DConfig.from_name(settings.config, **settings.overrides)
-        return Grounder(LLMI3D(config), device=device)
+        return Grounder(build_model(config), device=device)
     path = Path(settings.init_from)
     if not path.suffix and not path.exists():
         path = CHECKPOINT_DIR / f"{settings.init_from}.safetensors"
     state, card = load_checkpoint(path)
+    if card["config"].get("base") or card["config"].get("hr_base"):
+        raise ValueError(
+            f"--from {path}: continuing a model built from pretrained folders is not supported; "
+            "--resume its run directory instead"
+        )
     base = LLMI3D(LLMI3DConfig.from_dict(card["config"]))
     load_state_dict_strict(base, state)
     merge_lora(base)

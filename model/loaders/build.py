@@ -139,29 +139,37 @@ def adapter_dir(path: str | Path) -> Path:
     return path.with_name(path.name.removesuffix(".safetensors") + "_adapter")
 
 
-def save_model(path: str | Path, model: LLMI3D, card: dict[str, Any]) -> Path:
-    """`save_checkpoint`, leaving out what `model.config.base` / `hr_base` hold; LoRA in peft."""
+def save_model(
+    path: str | Path,
+    model: LLMI3D,
+    card: dict[str, Any],
+    state: dict[str, torch.Tensor] | None = None,
+) -> Path:
+    """`save_checkpoint`, leaving out what `model.config.base` / `hr_base` hold; LoRA in peft.
+    `state`: the model's full state when it is not `model.state_dict()` (gathered FSDP shards)."""
     from model.checkpoint import save_checkpoint
-    from model.loaders.peft_format import export_peft
-    from model.lora import lora_modules
+    from model.loaders.peft_format import write_peft
 
+    state = model.state_dict() if state is None else state
     skipped = base_parts(model.config)
     if not skipped:
-        return save_checkpoint(path, model, card)[0]
-    state = {
+        return save_checkpoint(path, model, card, state=state)[0]
+
+    def is_lora(key: str) -> bool:
+        return key.startswith("decoder.") and key.endswith((".lora_A", ".lora_B"))
+
+    own = {
         k: v
-        for k, v in model.state_dict().items()
+        for k, v in state.items()
         if not k.startswith(skipped) and not (k.startswith("decoder.") and "lora_" in k)
     }
-    weights, _ = save_checkpoint(path, model, card, state=state)
-    if lora_modules(model.decoder):
-        layout = "llava" if model.config.base is not None else "llama"
-        export_peft(
-            model.decoder,
-            adapter_dir(weights),
-            model.config.base,
-            layout,
-            model.config.lora_dropout,
+    weights, _ = save_checkpoint(path, model, card, state=own)
+    factors = {k.removeprefix("decoder."): v for k, v in state.items() if is_lora(k)}
+    if factors:
+        c = model.config
+        layout = "llava" if c.base is not None else "llama"
+        write_peft(
+            factors, adapter_dir(weights), c.base, c.lora_rank, c.lora_alpha, layout, c.lora_dropout
         )
     return weights
 

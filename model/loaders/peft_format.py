@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -63,8 +64,6 @@ def export_peft(
     dropout: float = 0.0,
 ) -> Path:
     """Write the decoder's LoRA factors as a peft adapter in `out_dir`; returns the folder."""
-    if layout not in PREFIXES:
-        raise ValueError(f"layout must be one of {sorted(PREFIXES)}, got {layout!r}")
     adapters = _adapters(decoder)
     if not adapters:
         raise ValueError("the decoder has no LoRA adapters to export")
@@ -73,18 +72,34 @@ def export_peft(
     ranks = {m.rank for m in adapters.values()}
     alphas = {m.alpha for m in adapters.values()}
     assert len(ranks) == 1 and len(alphas) == 1, "one rank and alpha for every adapter"
+    factors = {
+        f"{name}.lora_{ab}": getattr(m, f"lora_{ab}") for name, m in adapters.items() for ab in "AB"
+    }
+    return write_peft(factors, out_dir, base, ranks.pop(), alphas.pop(), layout, dropout)
+
+
+def write_peft(
+    factors: Mapping[str, torch.Tensor],
+    out_dir: str | Path,
+    base: str | None,
+    rank: int,
+    alpha: float,
+    layout: str = "llama",
+    dropout: float = 0.0,
+) -> Path:
+    """`factors` {"blocks.i.attn.q.lora_A": (r, in), ...} (decoder names) as a peft adapter."""
+    if layout not in PREFIXES:
+        raise ValueError(f"layout must be one of {sorted(PREFIXES)}, got {layout!r}")
     prefix = PREFIXES[layout]
     tensors: dict[str, torch.Tensor] = {}
     targets: set[str] = set()
-    for name, m in adapters.items():
-        match = re.fullmatch(r"blocks\.(\d+)\.(attn|mlp)\.(\w+)", name)
-        assert match is not None, f"LoRA on {name}, outside the transformer blocks"
-        layer, target = match[1], match[3]
-        theirs = PEFT_NAMES[target]
+    for name, value in factors.items():
+        match = re.fullmatch(r"blocks\.(\d+)\.(attn|mlp)\.(\w+)\.lora_([AB])", name)
+        assert match is not None, f"LoRA factor {name}, outside the transformer blocks"
+        theirs = PEFT_NAMES[match[3]]
         targets.add(theirs.rpartition(".")[2])
-        key = f"{prefix}.layers.{layer}.{theirs}"
-        tensors[f"{key}.lora_A.weight"] = m.lora_A.detach().float().contiguous().cpu()
-        tensors[f"{key}.lora_B.weight"] = m.lora_B.detach().float().contiguous().cpu()
+        key = f"{prefix}.layers.{match[1]}.{theirs}.lora_{match[4]}.weight"
+        tensors[key] = value.detach().float().contiguous().cpu()
     names = sorted(targets)
     target_modules: Any = names
     if layout == "llava":  # only the language model's projections, not CLIP's q/k/v
@@ -93,8 +108,8 @@ def export_peft(
         "peft_type": "LORA",
         "task_type": "CAUSAL_LM" if layout == "llama" else None,
         "base_model_name_or_path": base,
-        "r": ranks.pop(),
-        "lora_alpha": alphas.pop(),
+        "r": int(rank),
+        "lora_alpha": float(alpha),
         "lora_dropout": dropout,
         "target_modules": target_modules,
         "bias": "none",
