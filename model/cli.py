@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -78,6 +79,18 @@ def add_train_command(subparsers: Any) -> None:
     p.add_argument("--lora-alpha", type=float, help="override the config's LoRA alpha")
     p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
     p.add_argument("--amp", action="store_true", help="mixed precision (bf16; fp16 on old GPUs)")
+    p.add_argument(
+        "--nproc",
+        type=int,
+        default=1,
+        help="data-parallel processes: relaunches under torchrun --nproc_per_node N",
+    )
+    p.add_argument("--fsdp", action="store_true", help="under torchrun: FSDP instead of DDP")
+    p.add_argument(
+        "--grad-checkpointing",
+        action="store_true",
+        help="recompute LLM/CLIP block activations in backward (less memory, ~30%% more time)",
+    )
     p.add_argument("--num-workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument("--threads", type=int, help="torch threads (1 is fastest on a busy CPU)")
     p.add_argument("--seed", type=int, default=0)
@@ -110,6 +123,7 @@ def _settings_from_args(args: argparse.Namespace) -> Any:
             settings.time_budget_min = args.time_budget_min
         settings.out = args.resume
         settings.progress = not args.no_progress
+        settings.grad_checkpointing = settings.grad_checkpointing or args.grad_checkpointing
         settings.__post_init__()
         return settings
     overrides = parse_overrides(args.overrides)
@@ -134,6 +148,8 @@ def _settings_from_args(args: argparse.Namespace) -> Any:
         ema_decay=args.ema_decay,
         device=args.device,
         amp=args.amp,
+        fsdp=args.fsdp,
+        grad_checkpointing=args.grad_checkpointing,
         num_workers=args.num_workers,
         threads=args.threads,
         seed=args.seed,
@@ -146,9 +162,36 @@ def _settings_from_args(args: argparse.Namespace) -> Any:
     )
 
 
+def _relaunch_under_torchrun(args: argparse.Namespace) -> int:
+    """`--nproc N`: run this same command under torchrun, without --nproc, and wait for it."""
+    import subprocess
+
+    from model.distributed import torchrun_command
+
+    argv = list(getattr(args, "argv", None) or sys.argv[1:])
+    if argv[:1] != ["train"]:
+        argv = argv[argv.index("train") :] if "train" in argv else ["train", *argv]
+    kept: list[str] = []
+    skip = False
+    for item in argv:
+        if skip:
+            skip = False
+        elif item == "--nproc":
+            skip = True
+        elif not item.startswith("--nproc="):
+            kept.append(item)
+    return subprocess.call(torchrun_command(args.nproc, kept))
+
+
 def run_train(args: argparse.Namespace) -> int:
     from model.train import train
 
+    if args.nproc < 1:
+        return _fail("train", ValueError(f"--nproc must be >= 1, got {args.nproc}"))
+    if args.nproc > 1 and "WORLD_SIZE" not in os.environ:
+        return _relaunch_under_torchrun(args)
+    if args.fsdp and "WORLD_SIZE" not in os.environ:
+        return _fail("train", ValueError("--fsdp shards over processes: give --nproc N (N > 1)"))
     try:
         settings = _settings_from_args(args)
         result = train(settings, resume=args.resume)
@@ -166,7 +209,8 @@ def run_train(args: argparse.Namespace) -> int:
         ),
         "metrics": result.metrics,
     }
-    sys.stdout.write(json.dumps(summary) + "\n")
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, one summary line
+        sys.stdout.write(json.dumps(summary) + "\n")
     return 0
 
 
@@ -277,6 +321,7 @@ def main(argv: list[str] | None = None) -> int:
     add_train_command(subparsers)
     add_eval_command(subparsers)
     args = parser.parse_args(argv)
+    args.argv = list(argv) if argv is not None else sys.argv[1:]
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )

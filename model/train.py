@@ -16,8 +16,9 @@ exactly, whatever `num_workers` is.
 Outputs in `out/`: `checkpoint.safetensors` + `checkpoint.json` (weights + model card),
 `optimizer.safetensors` + `trainer_state.json` (optimizer moments, the EMA if any, schedule,
 RNG, step, samples seen; no pickles), `metrics.jsonl` (one line per optimizer step) and
-`loss_curve.png`. With `ema_decay > 0` also `ema.safetensors` + `ema.json`: the same model with an exponential moving
-average of the trainable weights (Polyak averaging), a checkpoint of its own to evaluate or ship.
+`loss_curve.png`. With `ema_decay > 0` also `ema.safetensors` + `ema.json`: the same model with
+an exponential moving average of the trainable weights (Polyak averaging), a checkpoint of its
+own to evaluate or ship.
 A model built from pretrained folders (`config.base` / `hr_base`, model/loaders) writes only
 its own tensors there and its LoRA in peft format in `checkpoint_adapter/`.
 

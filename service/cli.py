@@ -24,7 +24,8 @@ logger = logging.getLogger(__name__)
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "model" / "checkpoints"
 _HELP = {
-    "model": "registry name (tiny, small, default) or a .safetensors checkpoint path",
+    "model": "registry name (tiny, small, default), a .safetensors checkpoint path, or a "
+    "LLaVA-1.5 folder (served as llmi3d-7b)",
     "host": "interface to bind (0.0.0.0 for all)",
     "port": "TCP port",
     "workers": "uvicorn processes, each with its own model and batcher",
@@ -47,7 +48,7 @@ def add_serve_command(subparsers: argparse._SubParsersAction) -> None:
                 flag, dest=name, action=argparse.BooleanOptionalAction, default=None, help=help_text
             )
         else:
-            choices = get_args(field.annotation) if name == "log_level" else None
+            choices = get_args(field.annotation) if name in ("log_level", "dtype") else None
             parser.add_argument(
                 flag,
                 dest=name,

@@ -132,7 +132,10 @@ async def _load(app: FastAPI) -> None:
 
             logger.info("loading model %r on %s", settings.model, settings.device)
             load = functools.partial(
-                Grounder.from_pretrained, settings.model, device=settings.device
+                Grounder.from_pretrained,
+                settings.model,
+                device=settings.device,
+                dtype=settings.dtype,
             )
             state.grounder = await anyio.to_thread.run_sync(load)
         grounder = state.grounder

@@ -28,6 +28,9 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=0, le=65535)  # 0 = any free port
     workers: int = Field(1, ge=1)  # uvicorn processes; each loads its own model
     device: str = "cpu"
+    # Compute dtype: bfloat16 / float16 store the pretrained backbones and LLM in it and run the
+    # model under autocast (the paper-scale model on a GPU: --device cuda --dtype bfloat16).
+    dtype: Literal["float32", "bfloat16", "float16"] = "float32"
     threads: int = Field(0, ge=0)  # torch intra-op threads of the worker; 0 = torch default
     # /ground decode + prepare in N spawned processes (0 = the event loop's thread pool): frees
     # the inference process's GIL at the cost of ~300 MB per process (service/preprocess.py).
