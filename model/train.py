@@ -577,13 +577,14 @@ class Trainer:
 
             options = StateDictOptions(full_state_dict=True, cpu_offload=True)
             full = get_optimizer_state_dict(self.model, self.optimizer, options=options)
+            # Gathered on rank 0 only (the other ranks get an empty dict).
             tensors = {
                 f"fsdp.{name}.{key}": value
-                for name, entry in full["state"].items()
+                for name, entry in full.get("state", {}).items()
                 for key, value in entry.items()
                 if isinstance(value, torch.Tensor)
             }
-            return tensors, {"fsdp": True, "param_groups": full["param_groups"]}
+            return tensors, {"fsdp": True, "param_groups": full.get("param_groups", [])}
         return optimizer_to_safetensors(self.optimizer)
 
     def _load_state(self, run_dir: Path) -> None:

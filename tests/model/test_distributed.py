@@ -126,6 +126,38 @@ def test_two_processes_equal_one_process_with_double_batch(tmp_path: Path) -> No
 
 
 @pytest.mark.slow
+def test_fsdp_two_processes_match_one_process_and_save_a_loadable_checkpoint(
+    tmp_path: Path,
+) -> None:
+    from model.inference import Grounder
+
+    run = tmp_path / "fsdp"
+    done = subprocess.run(
+        _cli(run, "--nproc", "2", "--fsdp", "--steps", "3"),
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    reference = _reference(run, tmp_path / "one", steps=3)
+    for (_, got), want in zip(_curve(run), [r["total"] for r in reference.history], strict=True):
+        assert got == pytest.approx(want, rel=1e-4, abs=1e-5)
+    _assert_same_weights(run, reference)  # the gathered full state, written by rank 0
+    assert Grounder.from_pretrained(run / "checkpoint.safetensors").config.name == "tiny"
+    resumed = subprocess.run(
+        [sys.executable, "-m", "model.cli", "train", "--resume", str(run), "--steps", "4"],
+        cwd=REPO,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert resumed.returncode == 2 and "resuming FSDP runs is not implemented" in resumed.stderr
+
+
+@pytest.mark.slow
 def test_killed_two_process_run_resumes_on_one_process(tmp_path: Path) -> None:
     run = tmp_path / "killed"
     proc = subprocess.Popen(
