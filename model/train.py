@@ -807,7 +807,10 @@ def build_grounder(settings: TrainSettings, device: torch.device) -> Any:
         from model.loaders.build import build_model
 
         config = LLMI3DConfig.from_name(settings.config, **settings.overrides)
-        return Grounder(build_model(config), device=device)
+        # Under --amp the frozen pretrained parts (from config.base / hr_base) are stored in
+        # bfloat16: a 7B LLM in 14 GB instead of 28; what trains stays float32.
+        frozen = torch.bfloat16 if settings.amp else torch.float32
+        return Grounder(build_model(config, dtype=frozen), device=device)
     path = Path(settings.init_from)
     if not path.suffix and not path.exists():
         path = CHECKPOINT_DIR / f"{settings.init_from}.safetensors"

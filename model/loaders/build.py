@@ -48,12 +48,16 @@ def build_model(
 ) -> LLMI3D:
     """An LLMI3D for `config`, its pretrained parts read from `config.base` / `config.hr_base`.
 
-    `dtype` is the storage dtype of the pretrained backbones and LLM (bfloat16 halves a 7B
-    model's memory); the parts that train from scratch stay float32.
+    `dtype` is the storage dtype of the pretrained backbones and LLM that stay frozen
+    (bfloat16 halves a 7B model's memory); parts that train are float32 (AdamW's master copy).
     """
     if config.base is None and config.hr_base is None:
         return LLMI3D(config, tokenizer)
     config = resolved_config(config)
+
+    def storage(part: str) -> torch.dtype:
+        return torch.float32 if part in config.trainable else dtype
+
     vit = decoder = None
     base_source = None
     if config.base is not None:
@@ -64,12 +68,12 @@ def build_model(
         vit = clip.tower_from_config(
             spec["vision_config"], int(spec.get("vision_feature_layer", -2)), config.base
         )
-        clip.load_clip_tower(vit, base_source, llava.vision_key, dtype)
+        clip.load_clip_tower(vit, base_source, llava.vision_key).to(storage("encoder_backbone"))
         decoder = llama.build_llama_decoder(
             spec["text_config"],
             base_source,
             llava.llm_key,
-            dtype=dtype,
+            dtype=storage("llm"),
             vocab_size=config.vocab_size,
             max_seq_len=config.max_seq_len,
             lora_rank=config.lora_rank,
@@ -86,7 +90,8 @@ def build_model(
         load_state_dict_strict(model.projector, state)  # type: ignore[arg-type]
     if config.hr_base is not None:
         assert model.encoder.convnext is not None, "hr_base needs use_hr_branch"
-        convnext.load_convnext(model.encoder.convnext, WeightSource(config.hr_base), dtype)
+        convnext.load_convnext(model.encoder.convnext, WeightSource(config.hr_base))
+        model.encoder.convnext.to(storage("encoder_backbone"))
     model.set_trainable(config.trainable)
     return model
 

@@ -95,6 +95,8 @@ def test_grounder_serves_the_checkpoint_in_bfloat16(trained) -> None:  # type: i
     _, ckpt, _ = trained
     grounder = Grounder.from_pretrained(ckpt, dtype="bfloat16")
     assert grounder.model.decoder.wte.weight.dtype == torch.bfloat16
+    assert grounder.model.encoder.vit.patch_embed.weight.dtype == torch.bfloat16
+    assert grounder.model.encoder.convnext.stem[0].weight.dtype == torch.bfloat16
     assert grounder.model.heads.parameters().__next__().dtype == torch.float32
     with pytest.raises(ValueError, match="dtype must be one of"):
         Grounder.from_pretrained(ckpt, dtype="int8")
