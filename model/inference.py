@@ -534,7 +534,7 @@ class Grounder:
             with torch.random.fork_rng(devices=[]):
                 torch.manual_seed(config.seed)
                 model = build_model(config, dtype=storage)
-            name = f"llmi3d-{config.name}"
+            name = config.name  # "llmi3d-7b"
         elif name_or_path in ("tiny", "small"):
             config = LLMI3DConfig.from_name(name_or_path)
             with torch.random.fork_rng(devices=[]):

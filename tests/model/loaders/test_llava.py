@@ -281,3 +281,16 @@ def test_missing_folder_tokenizer_and_foreign_weights_are_refused(
     (extra / "model.safetensors.index.json").unlink()
     with pytest.raises(LoaderError, match="image_newline"):
         build_model(_tiny(extra))
+
+
+def test_tokenizer_padded_to_the_embedding_rows(llava_dir: Path) -> None:
+    """llava-1.5-hf pads its embedding past the tokenizer (32064 rows, 32002 tokens)."""
+    from model.hf_adapter import HFTokenizerAdapter
+    from model.tokenizer import tokenizer_from_dict
+
+    tok = HFTokenizerAdapter(llava_dir, min_vocab_size=64)
+    assert tok.vocab_size == 64 and tok.n_tokens < 64
+    assert tok.decode([4, 6, 60]) == "the red"  # a padding row decodes to nothing
+    with pytest.raises(ValueError, match="token ids"):
+        tok.decode([64])
+    assert tokenizer_from_dict(tok.to_dict()).vocab_size == 64
