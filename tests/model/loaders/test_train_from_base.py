@@ -109,3 +109,26 @@ def test_continuing_a_base_built_checkpoint_with_from_is_refused(trained, tmp_pa
     )
     with pytest.raises(ValueError, match="--resume"):
         Trainer(settings)
+
+
+def test_amp_training_keeps_frozen_folder_weights_in_bfloat16(tmp_path: Path) -> None:
+    llava = tiny_llava_folder(tmp_path / "llava")
+    settings = TrainSettings(
+        config="tiny",
+        overrides={"base": str(llava), "trainable": ["lora", "encoder_fusion", "heads", "query"]},
+        data="synthetic:0:4",
+        steps=2,
+        batch_size=2,
+        amp=True,
+        out=str(tmp_path / "run"),
+        progress=False,
+        plot=False,
+        threads=1,
+    )
+    trainer = Trainer(settings)
+    result = trainer.train()
+    model = trainer.model
+    assert model.decoder.blocks[0].attn.q.weight.dtype == torch.bfloat16  # frozen: bf16
+    assert model.decoder.blocks[0].attn.q.lora_A.dtype == torch.float32  # trains: fp32
+    assert model.heads.parameters().__next__().dtype == torch.float32
+    assert torch.isfinite(torch.tensor(result.final_loss))
