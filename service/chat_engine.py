@@ -30,7 +30,7 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Hashable
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -88,7 +88,7 @@ class ChatMetrics:
 class _Job:
     """One request's life inside the engine (worker-thread state, guarded by the engine lock)."""
 
-    request_id: str
+    request_id: Hashable  # the caller's key: (session id, the client's request_id), ...
     prepared: Any
     stream: GenerationStream
     queued_at: float
@@ -107,7 +107,7 @@ class GenerationStream:
     is cancelled, and raises `GenerationError` when the model failed on this generation.
     """
 
-    def __init__(self, request_id: str, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, request_id: Hashable, loop: asyncio.AbstractEventLoop) -> None:
         self.request_id = request_id
         self.cancelled = False
         self.tokens = 0  # decoding steps delivered so far
@@ -192,15 +192,16 @@ class ChatEngine:
         self._lock = threading.Lock()
         self._pending: deque[_Job] = deque()  # submitted, not yet prefilled
         self._live: list[_Job] = []  # prefilled and decoding (worker thread only)
-        self._jobs: dict[str, _Job] = {}  # every job not yet finished, by request id
+        self._jobs: dict[Hashable, _Job] = {}  # every job not yet finished, by request id
 
     # --- event-loop side ---------------------------------------------------------------------
 
-    def submit(self, prepared: Any, request_id: str) -> GenerationStream:
+    def submit(self, prepared: Any, request_id: Hashable) -> GenerationStream:
         """Queue a prepared VQA input; iterate the result for its `StepEvent`s.
 
-        Must be called from the event loop that consumes the stream.
-        Raises ValueError when `request_id` is already running.
+        `request_id` is any hashable key unique among running generations: chat scopes the
+        client's id to its session with `(session id, request_id)`. Must be called from the
+        event loop that consumes the stream. Raises ValueError when the key is already running.
         """
         stream = GenerationStream(request_id, asyncio.get_running_loop())
         job = _Job(request_id, prepared, stream, queued_at=stream.queued_at)
@@ -213,7 +214,7 @@ class ChatEngine:
             self.notify()
         return stream
 
-    def cancel(self, request_id: str) -> bool:
+    def cancel(self, request_id: Hashable) -> bool:
         """Stop a generation before its next step; its stream ends with `cancelled` set.
 
         Returns False when no such generation is running (finished already, or unknown).
@@ -302,7 +303,7 @@ class ChatEngine:
             if len(events) != len(live):
                 raise RuntimeError(f"step returned {len(events)} events for {len(live)} inputs")
         except Exception:
-            ids = ", ".join(job.request_id for job in live)
+            ids = ", ".join(str(job.request_id) for job in live)
             logger.exception("decoding step of %d generations failed (%s)", len(live), ids)
             return None
         return events

@@ -14,6 +14,8 @@ import base64
 import binascii
 import re
 import struct
+import threading
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -187,6 +189,25 @@ def _check_jpeg_complete(data: bytes) -> None:
 def decode_image(data: bytes, settings: Settings) -> np.ndarray:
     """Checked, decoded image: (H, W, 3) uint8 RGB. Grayscale is expanded, alpha dropped."""
     _, width, height = check_image_limits(data, settings)
+    return _decode(data, width, height)
+
+
+def decode_leased(
+    data: bytes, settings: Settings, budget: PixelBudget | None
+) -> tuple[np.ndarray, PixelLease | None]:
+    """``decode_image`` whose pixels are leased from ``budget`` after the header check and
+    before the decode (503 when over); the lease is the caller's to release."""
+    _, width, height = check_image_limits(data, settings)
+    lease = budget.lease(width * height) if budget is not None else None
+    try:
+        return _decode(data, width, height), lease
+    except BaseException:
+        if lease is not None:
+            lease.release()
+        raise
+
+
+def _decode(data: bytes, width: int, height: int) -> np.ndarray:
     buffer = np.frombuffer(data, dtype=np.uint8)  # (N,)
     try:
         bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
@@ -200,3 +221,60 @@ def decode_image(data: bytes, settings: Settings) -> np.ndarray:
             f"({width}x{height})"
         )
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # (H, W, 3) RGB
+
+
+class PixelBudget:
+    """Decoded pixels held server-wide: /ground requests in flight and chat session images.
+
+    ``lease(n)`` reserves ``n`` pixels before a decode, or refuses with 503 + Retry-After when
+    the total would pass ``limit``: memory stays bounded by the budget, not by the number of
+    clients. Thread-safe (leases are taken in the thread pool and released on the event loop).
+    """
+
+    def __init__(self, limit: int, on_change: Callable[[int], None] | None = None) -> None:
+        self.limit = limit
+        self.used = 0
+        self._lock = threading.Lock()
+        self._on_change = on_change
+
+    def lease(self, pixels: int) -> PixelLease:
+        with self._lock:
+            if self.used + pixels > self.limit:
+                raise ProblemError(
+                    503,
+                    detail=f"the server holds too many decoded images ({self.used} of "
+                    f"{self.limit} pixels); retry shortly",
+                    headers={"Retry-After": "1"},
+                )
+            self.used += pixels
+            used = self.used
+        if self._on_change is not None:
+            self._on_change(used)
+        return PixelLease(self, pixels)
+
+    def _give_back(self, pixels: int) -> None:
+        with self._lock:
+            self.used -= pixels
+            used = self.used
+        if self._on_change is not None:
+            self._on_change(used)
+
+
+class PixelLease:
+    """Pixels held from a ``PixelBudget`` until ``release()`` (idempotent; also on exit)."""
+
+    def __init__(self, budget: PixelBudget, pixels: int) -> None:
+        self.budget = budget
+        self.pixels = pixels
+        self._held = True
+
+    def release(self) -> None:
+        if self._held:
+            self._held = False
+            self.budget._give_back(self.pixels)
+
+    def __enter__(self) -> PixelLease:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.release()

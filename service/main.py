@@ -23,7 +23,10 @@ import anyio
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from service.chat_engine import ChatMetrics
 from service.errors import install_error_handlers
+from service.grounding import GroundingService
+from service.logs import install_log_redaction
 from service.metrics import Metrics
 from service.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
 from service.routes import demo, ground, health
@@ -53,12 +56,14 @@ def create_app(settings: Settings | None = None, grounder: Grounder | None = Non
     app.state.metrics = Metrics()
     app.state.grounder = grounder
     app.state.worker = None
+    app.state.grounding = None  # service/grounding.py, once the model is loaded
     app.state.preprocess_pool = None  # service/preprocess.py, when preprocess_processes > 0
     app.state.status = "loading"  # loading -> ready -> draining, or loading -> failed
     app.state.ready = False
     app.state.max_prompt_chars = settings.max_prompt_chars
     app.state.startup_hooks: list[Hook] = []
     app.state.shutdown_hooks: list[Hook] = []
+    app.state.drain_hooks: list[Hook] = []  # SIGTERM, before uvicorn closes connections
 
     install_error_handlers(app)
     app.add_middleware(BodySizeLimitMiddleware)
@@ -102,16 +107,31 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
     return app.openapi_schema
 
 
+def stop_readiness(app: FastAPI) -> None:
+    """Readiness 503 from now on; new work is refused with 503 + Retry-After."""
+    state = app.state
+    state.ready = False
+    state.status = "draining"
+    state.metrics.ready.set(0)
+
+
+async def drain_before_close(app: FastAPI) -> None:
+    """SIGTERM, before uvicorn closes anything (service/server.py): readiness off, then every
+    chat's running answer ends with ``response.done`` and its socket closes 1001, within
+    ``drain_timeout_s``. The lifespan shutdown drains the worker afterwards."""
+    stop_readiness(app)
+    await _run_hooks(app, app.state.drain_hooks)
+
+
 @asynccontextmanager
 async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    install_log_redaction()
     loader = asyncio.create_task(_load(app), name="llmi3d-load-model")
     try:
         yield
     finally:
         state = app.state
-        state.ready = False
-        state.status = "draining"
-        state.metrics.ready.set(0)
+        stop_readiness(app)
         if not loader.done():
             loader.cancel()  # the loading thread itself finishes in the background
         await _run_hooks(app, state.shutdown_hooks)
@@ -147,10 +167,17 @@ async def _load(app: FastAPI) -> None:
                 grounder.tokenizer.to_dict(),
             )
             state.preprocess_pool = await anyio.to_thread.run_sync(start)
-        worker = InferenceWorker(grounder, settings, state.metrics)
-        worker.start()
-        state.worker = worker
-        await anyio.to_thread.run_sync(worker.wait_ready)
+        start_service = functools.partial(
+            GroundingService.start,
+            grounder,
+            settings,
+            state.metrics,
+            engine_metrics=ChatMetrics(state.metrics.registry),
+            pool=state.preprocess_pool,
+        )
+        service = await anyio.to_thread.run_sync(start_service)
+        state.grounding = service
+        state.worker = service.worker
         await _run_hooks(app, state.startup_hooks)
     except asyncio.CancelledError:
         raise

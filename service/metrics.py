@@ -86,6 +86,11 @@ class Metrics:
             "Batches that raised and were re-run one item at a time",
             registry=r,
         )
+        self.decoded_pixels = Gauge(
+            "llmi3d_decoded_pixels",
+            "Decoded image pixels held now (requests in flight + chat session images)",
+            registry=r,
+        )
         self.ready = Gauge(
             "llmi3d_ready", "1 when the model is loaded and not draining", registry=r
         )

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 
 from starlette.datastructures import Headers, MutableHeaders
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import (
@@ -21,6 +22,8 @@ from service.errors import (
 )
 
 logger = logging.getLogger(__name__)
+
+CLIENT_CLOSED = 499  # nginx's "client closed request": counted, never a 500
 
 
 def route_label(scope: Scope) -> str:
@@ -58,6 +61,15 @@ class RequestContextMiddleware:
 
         try:
             await self.app(scope, receive, send_with_id)
+        except ClientDisconnect:
+            # The client hung up mid-upload: nobody to answer, nothing wrong with the server.
+            logger.info(
+                "client disconnected during %s %s [request_id=%s]",
+                scope.get("method"),
+                scope.get("path"),
+                request_id,
+            )
+            status = status or CLIENT_CLOSED
         except Exception:
             logger.exception(
                 "unhandled error on %s %s [request_id=%s]",

@@ -3,8 +3,9 @@ tokenize), so that this per-request CPU work does not share the inference proces
 
 Off by default (``preprocess_processes = 0``: the event loop's thread pool does it). With
 ``N > 0`` each of N spawned processes holds the model's config and tokenizer (never its weights)
-and runs `service.routes.ground.prepare_request`. Only our own objects cross the process
-boundary: request parameters, image bytes, prepared arrays, and `ProblemError`s.
+and runs `service.grounding.prepare_request` (the caller takes its pixel lease). Only our own
+objects cross the process boundary: request parameters, image bytes, prepared arrays, and
+`ProblemError`s.
 """
 
 from __future__ import annotations
@@ -38,10 +39,11 @@ def prepare_in_pool(item: GroundingInput) -> PreparedInput:
 
 
 def run_prepare_request(*args: Any) -> Any:
-    """`prepare_request(*args, prepare=<this process's prepare>)` inside a pool process."""
-    from service.routes.ground import prepare_request
+    """`prepare_request(params, image, settings, None, prepare=<this process's>)` in a pool
+    process; the caller leased the pixels in the serving process, where the budget lives."""
+    from service.grounding import prepare_request
 
-    return prepare_request(*args, prepare=prepare_in_pool)
+    return prepare_request(*args, None, prepare=prepare_in_pool)
 
 
 def start_pool(

@@ -1,282 +1,73 @@
-"""Request and response models of ``POST /ground`` (DESIGN sections 3 and 4).
+"""Server-side checks and geometry of the wire models (DESIGN sections 3 and 4).
 
-Requests are strict about shape (unknown fields are a 422) and about numbers (finite, positive
-focal lengths, non-degenerate boxes). Checks that need the image size (principal point, prompt
-inside the image) run after the header is read: ``resolve_camera`` and ``check_prompt_geometry``.
+The models themselves live in ``service/protocol.py`` (no torch, no FastAPI; the SDK uses them)
+and are re-exported here. Checks that need the image size (principal point, prompt inside the
+image, a usable ground plane) run after the header is read: ``resolve_camera`` and
+``check_prompt_geometry``.
 ``detection_from_prediction`` turns a model ``Box3DPrediction`` into the response's detection
 with ``model/geometry.py`` (corners, projections, clipped 2D box, quaternion).
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+import math
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import torch
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    SerializerFunctionWrapHandler,
-    model_serializer,
-    model_validator,
-)
 
 from model import geometry
 from model.ground import normalise_plane
 from service.errors import ProblemError
+from service.protocol import (
+    DEFAULT_FOV_DEG,
+    Box3D,
+    Camera,
+    CameraOut,
+    Detection,
+    GroundParams,
+    GroundRequest,
+    GroundResponse,
+    ImageInfo,
+    IncludeField,
+    Problem,
+    ProblemItem,
+    Prompt,
+    Rotation,
+    Size3D,
+    Timing,
+)
 
 if TYPE_CHECKING:
     from model.inference import Box3DPrediction
 
-DEFAULT_FOV_DEG = 60.0
 # A principal point may sit off-centre (crops), but not more than one image size outside it.
 PRINCIPAL_POINT_MARGIN = 1.0
 # Focal lengths outside [0.01, 1000] x the longer image side are FOVs of ~178 deg or ~0.06 deg:
 # nonsense that only makes the back-projection overflow.
 FOCAL_RANGE = (0.01, 1000.0)
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-IncludeField = Literal["corners_2d", "corners_3d"]
-
-# A 1x1 transparent PNG keeps the examples short and valid.
-_EXAMPLE_IMAGE = (
-    "data:image/png;base64,iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAYAAAAfFcSJAAAADUlEQVR42mNkYPhfDwAChw"
-    "GA60e6kgAAAABJRU5ErkJggg=="
-)
-
-
-class Camera(BaseModel):
-    """Intrinsics of the image as uploaded: ``fx, fy, cx, cy``, or ``K``, or ``fov_deg``
-    (none: the default FOV), and optionally the ground plane the objects stand on."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {"fx": 721.5377, "fy": 721.5377, "cx": 609.5593, "cy": 172.854},
-                {"K": [[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]]},
-                {"fov_deg": 60},
-                {"fov_deg": 80, "ground_plane": [0, -1, 0, 1.65]},
-            ]
-        },
-    )
-
-    fx: Positive | None = None
-    fy: Positive | None = None
-    cx: Finite | None = None
-    cy: Finite | None = None
-    K: (
-        tuple[
-            tuple[Finite, Finite, Finite],
-            tuple[Finite, Finite, Finite],
-            tuple[Finite, Finite, Finite],
-        ]
-        | None
-    ) = None
-    fov_deg: Annotated[float, Field(gt=0, lt=180, allow_inf_nan=False)] | None = None
-    ground_plane: tuple[Finite, Finite, Finite, Finite] | None = Field(
-        None,
-        description="a X + b Y + c Z + d = 0 in the camera frame (metres), e.g. [0, -1, 0, 1.65] "
-        "for a level camera 1.65 m above the ground: boxes are moved along their rays to rest "
-        "on it (objects that clearly do not stand on it keep the model's depth)",
-    )
-
-    @model_validator(mode="after")
-    def _one_form(self) -> Camera:
-        pinhole = (self.fx, self.fy, self.cx, self.cy)
-        forms = [any(v is not None for v in pinhole), self.K is not None, self.fov_deg is not None]
-        if sum(forms) > 1 or (sum(forms) == 0 and self.ground_plane is None):
-            raise ValueError(
-                "give exactly one of: fx/fy/cx/cy, K, fov_deg (or none, beside a ground_plane)"
-            )
-        if self.ground_plane is not None:
-            normalise_plane(torch.tensor(self.ground_plane, dtype=torch.float64))
-        if forms[0] and any(v is None for v in pinhole):
-            raise ValueError("fx, fy, cx and cy must all be given")
-        if self.K is not None:
-            (fx, _, _), (k10, fy, _), bottom = self.K
-            if not (fx > 0 and fy > 0):
-                raise ValueError(f"K focal lengths must be positive, got fx={fx}, fy={fy}")
-            if k10 != 0 or tuple(bottom) != (0, 0, 1):
-                raise ValueError("K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
-        return self
-
-
-class Prompt(BaseModel):
-    """A caption (or a VQA question), optionally with a 2D box or point in image pixels."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {"text": "the white car on the left"},
-                {"text": "this car", "box_2d": [387.6, 181.5, 423.8, 203.1]},
-                {"text": "the car here", "point_2d": [405.0, 192.0]},
-            ]
-        },
-    )
-
-    text: str = Field(min_length=1)
-    box_2d: tuple[Finite, Finite, Finite, Finite] | None = None  # x1, y1, x2, y2
-    point_2d: tuple[Finite, Finite] | None = None  # x, y
-
-    @model_validator(mode="after")
-    def _check(self) -> Prompt:
-        if not self.text.strip():
-            raise ValueError("text must not be blank")
-        if self.box_2d is not None:
-            x1, y1, x2, y2 = self.box_2d
-            if not (x2 > x1 and y2 > y1):
-                raise ValueError(f"box_2d needs x1 < x2 and y1 < y2, got {list(self.box_2d)}")
-        if self.box_2d is not None and self.point_2d is not None:
-            raise ValueError("give box_2d or point_2d, not both")
-        return self
-
-
-class GroundParams(BaseModel):
-    """Everything of a grounding request but the image (the multipart ``request`` part)."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {
-                    "camera": {"fx": 721.5, "fy": 721.5, "cx": 609.6, "cy": 172.9},
-                    "prompt": {"text": "the white car on the left"},
-                    "task": "ground",
-                    "include": ["corners_2d", "corners_3d"],
-                }
-            ]
-        },
-    )
-
-    camera: Camera | None = None  # None: 60 deg horizontal FOV, centred principal point
-    prompt: Prompt
-    task: Literal["ground", "vqa"] = "ground"
-    include: list[IncludeField] = Field(default_factory=list, max_length=2)
-
-
-class GroundRequest(GroundParams):
-    """The JSON body of ``POST /ground``: the image as a base64 data URL plus the parameters."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {
-                    "image": _EXAMPLE_IMAGE,
-                    "camera": {"fov_deg": 60},
-                    "prompt": {"text": "the white car on the left"},
-                    "include": ["corners_2d"],
-                }
-            ]
-        },
-    )
-
-    image: str = Field(min_length=1)
-
-
-# --------------------------------------------------------------------------------------------
-# Responses
-# --------------------------------------------------------------------------------------------
-
-
-class Size3D(BaseModel):
-    length: float  # along the object's local x
-    width: float  # along local z
-    height: float  # along local y
-
-
-class Rotation(BaseModel):
-    matrix: tuple[
-        tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]
-    ]
-    quaternion_wxyz: tuple[float, float, float, float]
-
-
-class Box3D(BaseModel):
-    center: tuple[float, float, float]  # (X, Y, Z) camera frame, metres
-    size: Size3D
-    rotation: Rotation
-
-
-class Detection(BaseModel):
-    label: str
-    center_2d: tuple[float, float]  # projection of the box centre, pixels
-    depth: float  # Z, metres
-    box_3d: Box3D
-    bbox_2d: tuple[float, float, float, float] | None  # clipped extent; None: box behind camera
-    corners_3d: list[tuple[float, float, float]] | None = None  # 8, order v0..v7
-    corners_2d: list[tuple[float, float] | None] | None = None  # None where not projectable
-    corners_in_front: list[bool] | None = None
-
-    @model_serializer(mode="wrap")
-    def _drop_unrequested(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        data = handler(self)
-        for key in ("corners_3d", "corners_2d", "corners_in_front"):
-            if data.get(key) is None:
-                data.pop(key, None)
-        return data
-
-
-class ImageInfo(BaseModel):
-    width: int
-    height: int
-
-
-class CameraOut(BaseModel):
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    source: Literal["provided", "default_fov"]
-    # the request's plane as n · X = d with n the unit normal towards the ground: [n, -d];
-    # left out of the response when the request gave none
-    ground_plane: tuple[float, float, float, float] | None = None
-
-    @model_serializer(mode="wrap")
-    def _drop_no_plane(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
-        data = handler(self)
-        if self.ground_plane is None:
-            data.pop("ground_plane", None)
-        return data
-
-
-class Timing(BaseModel):
-    queue: float  # waiting for the worker
-    preprocess: float  # decode + visual prompt + letterbox + tokenize
-    model: float  # the batch's forward pass (shared by its items)
-    total: float  # arrival to response
-
-
-class GroundResponse(BaseModel):
-    id: str
-    model: str
-    image: ImageInfo
-    camera: CameraOut
-    answer: str | None  # the VQA answer; None for task "ground"
-    detections: list[Detection]
-    timing_ms: Timing
-    batch_size: int  # how many requests shared this one's forward pass
-
-
-class ProblemItem(BaseModel):
-    loc: list[str | int]
-    msg: str
-    type: str
-
-
-class Problem(BaseModel):
-    """RFC 9457 problem details (``application/problem+json``)."""
-
-    type: str = "about:blank"
-    title: str
-    status: int
-    detail: str
-    errors: list[ProblemItem] | None = None
-    request_id: str
+__all__ = [
+    "DEFAULT_FOV_DEG",
+    "Box3D",
+    "Camera",
+    "CameraOut",
+    "Detection",
+    "GroundParams",
+    "GroundRequest",
+    "GroundResponse",
+    "ImageInfo",
+    "IncludeField",
+    "Problem",
+    "ProblemItem",
+    "Prompt",
+    "Rotation",
+    "Size3D",
+    "Timing",
+    "check_prompt_geometry",
+    "detection_from_prediction",
+    "resolve_camera",
+]
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,41 +84,62 @@ def _field_error(loc: list[str | int], msg: str) -> ProblemError:
 
 
 def resolve_camera(camera: Camera | None, width: int, height: int) -> tuple[np.ndarray, CameraOut]:
-    """(3, 3) float64 K of the uploaded image and its echo; 422 for implausible intrinsics."""
+    """(3, 3) float64 K of the uploaded image and its echo; 422 for implausible intrinsics.
+
+    The 422 names the field the client sent (``fx``, ``K``, ``fov_deg``, ``ground_plane``). The
+    server's own default (60 deg, nothing sent) is never refused: a 1 x 16000 strip gets it too.
+    """
+    lo, hi = FOCAL_RANGE
+    side = max(width, height)
     if camera is None or (camera.K is None and camera.fx is None):
-        fov = DEFAULT_FOV_DEG if camera is None or camera.fov_deg is None else camera.fov_deg
-        K = geometry.default_intrinsics(width, height, fov).numpy()  # (3, 3)
         given = camera is not None and camera.fov_deg is not None
+        fov = camera.fov_deg if given and camera is not None else DEFAULT_FOV_DEG
+        assert fov is not None
+        half = math.tan(math.radians(fov) / 2)
+        # fx = (W/2) / tan(fov/2); a tiny fov underflows tan to 0 (or fx to inf)
+        if given and not (half > 0 and lo * side <= (width / 2) / half <= hi * side):
+            raise _field_error(
+                ["body", "camera", "fov_deg"],
+                f"a {fov:g} deg field of view is implausible for a {width}x{height} image",
+            )
+        K = geometry.default_intrinsics(width, height, fov).numpy()  # (3, 3)
         source: Literal["provided", "default_fov"] = "provided" if given else "default_fov"
+        check_focal = False
+        prefix = ["body", "camera", "fov_deg"]
     elif camera.K is not None:
         K = np.asarray(camera.K, dtype=np.float64)  # (3, 3)
-        source = "provided"
+        source, check_focal = "provided", True
+        prefix = ["body", "camera", "K"]
     else:
         assert camera.fx and camera.fy and camera.cx is not None and camera.cy is not None
         K = np.array(
             [[camera.fx, 0.0, camera.cx], [0.0, camera.fy, camera.cy], [0.0, 0.0, 1.0]]
         )  # (3, 3)
-        source = "provided"
+        source, check_focal = "provided", True
+        prefix = ["body", "camera"]
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    side = max(width, height)
-    lo, hi = FOCAL_RANGE
     for name, f in (("fx", fx), ("fy", fy)):
-        if not lo * side <= f <= hi * side:
+        if check_focal and not lo * side <= f <= hi * side:
             raise _field_error(
-                ["body", "camera", name],
-                f"focal length {f:g} px is implausible for a {width}x{height} image "
+                [*prefix, name] if prefix[-1] == "camera" else prefix,
+                f"focal length {name} = {f:g} px is implausible for a {width}x{height} image "
                 f"(allowed {lo * side:g} to {hi * side:g})",
             )
     m = PRINCIPAL_POINT_MARGIN
     for name, c, extent in (("cx", cx, width), ("cy", cy, height)):
-        if not -m * extent <= c <= (1 + m) * extent:
+        if check_focal and not -m * extent <= c <= (1 + m) * extent:
             raise _field_error(
-                ["body", "camera", name],
-                f"principal point {c:g} is far outside the image (0 to {extent})",
+                [*prefix, name] if prefix[-1] == "camera" else prefix,
+                f"principal point {name} = {c:g} is far outside the image (0 to {extent})",
             )
     plane = None
     if camera is not None and camera.ground_plane is not None:
-        normal, distance = normalise_plane(torch.tensor(camera.ground_plane, dtype=torch.float64))
+        try:
+            normal, distance = normalise_plane(
+                torch.tensor(camera.ground_plane, dtype=torch.float64)
+            )
+        except ValueError as exc:
+            raise _field_error(["body", "camera", "ground_plane"], str(exc)) from None
         plane = (*(float(x) for x in normal), -float(distance))
     return K, CameraOut(fx=fx, fy=fy, cx=cx, cy=cy, source=source, ground_plane=plane)
 

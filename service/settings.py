@@ -40,16 +40,28 @@ class Settings(BaseSettings):
     max_queue: int = Field(256, ge=1)  # waiting + being-decoded requests; full -> 503
     request_timeout_s: float = Field(30.0, gt=0)  # per-request deadline -> 504
     drain_timeout_s: float = Field(30.0, ge=0)  # shutdown: time to finish accepted work
+    # the body must be in within this; the queue slot is taken only once it is (slow uploads)
+    body_timeout_s: float = Field(30.0, gt=0)
+
+    # --- below the app: uvicorn's connection handling (service/server.py) ---
+    max_header_bytes: int = Field(16 * 1024, ge=1024)  # request line + headers -> 431
+    max_header_count: int = Field(100, ge=8)  # -> 431
+    header_timeout_s: float = Field(10.0, gt=0)  # a request head not in by then -> 408, closed
+    max_connections: int = Field(1024, ge=1)  # uvicorn limit_concurrency: past it 503
 
     # --- input limits (DESIGN section 4) ---
     max_image_bytes: int = Field(20 * 1024 * 1024, ge=1024)
-    max_image_pixels: int = Field(40_000_000, ge=1)
+    max_image_pixels: int = Field(4096 * 4096, ge=1)  # decoded pixels per image -> 413
+    # decoded pixels held at once, server-wide: /ground in flight + chat session images; a
+    # request that would go over waits for nobody: 503 + Retry-After (~3 bytes per pixel)
+    max_pixels_in_flight: int = Field(4 * 4096 * 4096, ge=1)
     max_prompt_chars: int = Field(2000, ge=1)  # capped at the model's max_text_bytes on load
     allow_image_urls: bool = False  # server-side http(s) fetching (SSRF risk), off by default
-    image_url_timeout_s: float = Field(10.0, gt=0)
+    image_url_timeout_s: float = Field(10.0, gt=0)  # the whole fetch, resolve to last byte
 
     # --- auth: comma-separated keys; empty = no auth ---
     api_keys: Annotated[list[str], NoDecode] = []
+    metrics_require_key: bool = True  # /metrics needs a key too when keys are configured
 
     # --- WebSocket /chat (DESIGN section 5) ---
     chat_idle_timeout_s: float = Field(300.0, gt=0)
@@ -72,7 +84,14 @@ class Settings(BaseSettings):
                 raise ValueError("API keys must be printable characters without spaces")
         return keys
 
-    @field_validator("max_wait_ms", "request_timeout_s", "drain_timeout_s", "image_url_timeout_s")
+    @field_validator(
+        "max_wait_ms",
+        "request_timeout_s",
+        "drain_timeout_s",
+        "image_url_timeout_s",
+        "body_timeout_s",
+        "header_timeout_s",
+    )
     @classmethod
     def _finite(cls, value: float) -> float:
         if not math.isfinite(value):
@@ -81,6 +100,11 @@ class Settings(BaseSettings):
 
     @model_validator(mode="after")
     def _derive(self) -> Settings:
+        if self.max_pixels_in_flight < self.max_image_pixels:
+            raise ValueError(
+                f"max_pixels_in_flight ({self.max_pixels_in_flight}) must be at least "
+                f"max_image_pixels ({self.max_image_pixels})"
+            )
         if self.ws_max_message_bytes == 0:
             # frozen model: derived fields are set once here, through object.__setattr__
             object.__setattr__(self, "ws_max_message_bytes", self.max_body_bytes)

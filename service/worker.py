@@ -2,9 +2,9 @@
 
 The thread runs, under ``torch.inference_mode()``::
 
-    loop:  batch = batcher.next_batch()      # ground / vqa requests from POST /ground
+    loop:  batch = batcher.next_batch()      # grounding requests (every transport)
            batcher.run_batch(batch)          # one Grounder.ground(...) forward per batch
-           for stepper in steppers:          # chat: one batched decoding step each turn
+           for stepper in steppers:          # the chat engine: every generation (chat, VQA)
                stepper.run_step()
 
 so grounding batches and chat decoding steps interleave: while a chat stepper has work the
@@ -157,20 +157,6 @@ class InferenceWorker:
             "ground", prepared, deadline, is_cancelled, slot=slot, request_id=request_id
         )
 
-    def submit_answer(
-        self,
-        prepared: PreparedInput,
-        deadline: float,
-        is_cancelled: Callable[[], bool] = lambda: False,
-        *,
-        slot: Slot | None = None,
-        request_id: str = "",
-    ) -> asyncio.Future[Outcome]:
-        """VQA without streaming: ``Outcome.value`` is ``(answer, Box3DPrediction | None)``."""
-        return self.submit(
-            "vqa", prepared, deadline, is_cancelled, slot=slot, request_id=request_id
-        )
-
     # ---- chat steppers ----
 
     def attach(self, stepper: Stepper) -> None:
@@ -189,13 +175,9 @@ class InferenceWorker:
     # ---- the thread ----
 
     def _predict(self, kind: str, batch: list[Any]) -> Sequence[Any]:
+        # Generations (chat and /ground task "vqa") are the chat engine's, a stepper below.
         if kind == "ground":
             return self.grounder.ground(batch)
-        if kind == "vqa":  # batched prefill + batched decoding steps until every answer is done
-            generations = self.grounder.start(batch)
-            while live := [g for g in generations if not g.done]:
-                self.grounder.step(live)
-            return [(g.answer or "", g.detection) for g in generations]
         raise ValueError(f"unknown work kind {kind!r}")
 
     def _stepper_work(self) -> list[Stepper]:

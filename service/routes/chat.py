@@ -41,32 +41,25 @@ from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter, FastAPI, WebSocket
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
-from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from service.auth import api_key_ok, presented_api_key
-from service.batcher import Outcome
-from service.chat_engine import ChatEngine, ChatMetrics, GenerationError, GenerationStream
+from service.chat_engine import ChatMetrics, GenerationError, GenerationStream
 from service.errors import ProblemError, from_validation_error, problem_json
-from service.images import decode_data_url, decode_image
+from service.grounding import GroundingService, SessionImage
 from service.schemas import (
     Camera,
-    CameraOut,
     GroundParams,
     IncludeField,
     Prompt,
-    check_prompt_geometry,
     detection_from_prediction,
-    resolve_camera,
 )
 from service.settings import Settings
 
 if TYPE_CHECKING:
     from model.inference import Box3DPrediction, Grounder, PreparedInput
-    from service.worker import InferenceWorker
 
 logger = logging.getLogger(__name__)
 
@@ -131,31 +124,34 @@ FRAMES: dict[str, type[_Frame]] = {
 
 
 class ChatHub:
-    """What all sessions of one app share: the engine on the worker, the open sessions."""
+    """What all sessions of one app share: the grounding service and its engine, the sessions."""
 
     def __init__(self, app: FastAPI) -> None:
         state = app.state
         self.settings: Settings = state.settings
-        self.grounder: Grounder = state.grounder
-        self.worker: InferenceWorker = state.worker
-        self.metrics = ChatMetrics(state.metrics.registry)
-        config = self.grounder.config
-        # Below the model's own budget, so a capped answer still gets its <pos> + box.
-        max_new = max(1, min(self.settings.chat_max_new_tokens, config.max_new_tokens - 1))
-        max_batch = getattr(self.settings, "chat_max_batch_size", self.settings.max_batch_size)
-        self.engine = ChatEngine(
-            self.grounder,
-            max_batch=max_batch,
-            max_new_tokens=max_new,
-            metrics=self.metrics,
-            notify=self.worker.wake,
-        )
-        self.worker.attach(self.engine)
+        self.service: GroundingService = state.grounding
+        self.grounder: Grounder = self.service.grounder
+        self.engine = self.service.engine
+        self.metrics = self.engine.metrics or ChatMetrics()
         self.sessions: set[ChatSession] = set()
         self.closing = False
         # The loop the sessions live on: another thread (a signal handler) closes them with
         # asyncio.run_coroutine_threadsafe(hub.close_all(), hub.loop).
         self.loop = asyncio.get_running_loop()
+
+    async def drain(self, timeout: float) -> None:
+        """Shutdown: no new questions; running answers finish (``response.done``) within
+        ``timeout`` s, then every session closes with 1001."""
+        self.closing = True
+        tasks = [
+            item.task
+            for session in list(self.sessions)
+            for item in session.running.values()
+            if item.kind == "chat"
+        ]
+        if tasks:
+            await asyncio.wait(tasks, timeout=timeout)
+        await self.close_all()
 
     async def close_all(
         self, code: int = CLOSE_GOING_AWAY, reason: str = "server shutdown"
@@ -166,21 +162,26 @@ class ChatHub:
             *(session.close(code, reason) for session in list(self.sessions)),
             return_exceptions=True,
         )
-        self.worker.detach(self.engine)
 
 
 def setup(app: FastAPI) -> None:
-    """Called by ``create_app``: start the hub once the worker runs, close sessions on shutdown."""
+    """Called by ``create_app``: start the hub once the worker runs, drain and close sessions
+    on shutdown (on SIGTERM before uvicorn closes connections, see service/server.py)."""
     app.state.chat = None
 
     async def start(app: FastAPI) -> None:
         app.state.chat = ChatHub(app)
+
+    async def drain(app: FastAPI) -> None:
+        if app.state.chat is not None:
+            await app.state.chat.drain(app.state.settings.drain_timeout_s)
 
     async def stop(app: FastAPI) -> None:
         if app.state.chat is not None:
             await app.state.chat.close_all()
 
     app.state.startup_hooks.append(start)
+    app.state.drain_hooks.append(drain)
     app.state.shutdown_hooks.append(stop)
 
 
@@ -219,18 +220,10 @@ async def chat(websocket: WebSocket) -> None:
         hub.sessions.discard(session)
         hub.metrics.active_sessions.dec()
         await session.stop_requests()
+        session.forget_image()
 
 
 # ---- one session ---------------------------------------------------------------------------
-
-
-@dataclass
-class _SessionImage:
-    pixels: np.ndarray  # (H, W, 3) uint8 RGB
-    K: np.ndarray  # (3, 3) float64
-    camera: CameraOut
-    width: int
-    height: int
 
 
 @dataclass
@@ -257,7 +250,8 @@ class ChatSession:
         self.hub = hub
         self.settings = hub.settings
         self.id = uuid.uuid4().hex
-        self.image: _SessionImage | None = None
+        self.service = hub.service
+        self.image: SessionImage | None = None  # holds a pixel lease while kept
         self.history: deque[tuple[str, str]] = deque(maxlen=MAX_HISTORY_TURNS)
         self.running: dict[str, _Running] = {}
         self.last_activity = time.monotonic()
@@ -291,13 +285,22 @@ class ChatSession:
             with contextlib.suppress(WebSocketDisconnect, RuntimeError, OSError):
                 await self.ws.close(code, reason)
 
+    def key(self, request_id: str) -> tuple[str, str]:
+        """The engine's key: a client's request id is scoped to its session (DESIGN 5)."""
+        return (self.id, request_id)
+
+    def forget_image(self) -> None:
+        if self.image is not None:
+            self.image.release()
+            self.image = None
+
     async def stop_requests(self) -> None:
         """Cancel what is running; a chat answer still gets its ``response.done`` cancelled."""
         running = list(self.running.items())
         for request_id, item in running:
             item.cancelled = True
             if item.kind == "chat":
-                self.hub.engine.cancel(request_id)  # its stream ends and it sends its done frame
+                self.hub.engine.cancel(self.key(request_id))  # it ends and sends its done frame
             else:
                 item.task.cancel()
         tasks = [item.task for _, item in running]
@@ -406,10 +409,13 @@ class ChatSession:
             await self._cancel(frame.request_id)
         elif isinstance(frame, ChatMessage):
             request_id = self._new_request_id(frame.request_id, "chat")
+            if self.hub.closing:
+                problem = ProblemError(503, detail="the server is shutting down")
+                raise FrameError(problem, request_id)
             prepared = await self._prepare_chat(frame, request_id)
             # Submitted here, not in the task: a request.cancel read next always finds it.
-            stream = self.hub.engine.submit(prepared, request_id)
-            self._spawn("chat", request_id, self._stream_answer(frame, stream))
+            stream = self.hub.engine.submit(prepared, self.key(request_id))
+            self._spawn("chat", request_id, self._stream_answer(frame, stream, request_id))
         elif isinstance(frame, GroundFrame):
             request_id = self._new_request_id(frame.request_id, "ground")
             self._spawn("ground", request_id, self._ground(frame, request_id))
@@ -424,6 +430,7 @@ class ChatSession:
         image = await self._resolve_image(frame.image, frame.camera, rid)
         if frame.image is not None:
             self.history.clear()  # a new picture is a new conversation
+            self.forget_image()  # its lease goes back to the budget
         self.image = image
         width, height, camera = image.width, image.height, image.camera
         await self.send(
@@ -449,13 +456,12 @@ class ChatSession:
                 400, detail="send session.update with an image before chat.message"
             )
             raise FrameError(problem, request_id)
-        _check_text(frame.text, self.ws.app.state.max_prompt_chars, request_id)
         try:
-            check_prompt_geometry(frame, image.width, image.height)
+            self.service.check_text(frame.text)
+            history = self._fitting_history(frame.text)
+            return await self.service.prepare_turn(image, frame, history)
         except ProblemError as problem:
             raise FrameError(problem, request_id) from None
-        history = self._fitting_history(frame.text)
-        return await run_in_threadpool(_prepare_vqa, self.hub.grounder, image, frame, history)
 
     def _fitting_history(self, text: str) -> list[tuple[str, str]]:
         """The latest turns whose tokens fit the model's prompt budget with this question."""
@@ -469,9 +475,11 @@ class ChatSession:
             kept.append((question, answer))
         return kept[::-1]
 
-    async def _stream_answer(self, frame: ChatMessage, stream: GenerationStream) -> None:
+    async def _stream_answer(
+        self, frame: ChatMessage, stream: GenerationStream, rid: str
+    ) -> None:
         assert self.image is not None
-        image, rid, include = self.image, stream.request_id, set(frame.include)
+        image, include = self.image, set(frame.include)
         pieces: list[str] = []
         status, answer = "cancelled", None
         try:
@@ -494,7 +502,7 @@ class ChatSession:
             return
         finally:
             if status != "completed":
-                self.hub.engine.cancel(rid)  # task cancelled (session closing): free the slot
+                self.hub.engine.cancel(self.key(rid))  # task cancelled (closing): free the slot
         if answer is not None:
             self.history.append((frame.text, answer))
         ttft = stream.ttft_s
@@ -512,7 +520,7 @@ class ChatSession:
         )
 
     async def _send_detection(
-        self, prediction: Box3DPrediction, image: _SessionImage, include: set[str], rid: str
+        self, prediction: Box3DPrediction, image: SessionImage, include: set[str], rid: str
     ) -> None:
         try:
             detection = detection_from_prediction(
@@ -533,69 +541,69 @@ class ChatSession:
 
     async def _ground(self, frame: GroundFrame, rid: str) -> None:
         started = time.monotonic()
-        settings, worker = self.settings, self.hub.worker
-        try:
-            _check_text(frame.prompt.text, self.ws.app.state.max_prompt_chars, rid)
-            with worker.check_capacity() as slot:  # before decoding: a full queue costs nothing
-                image = await self._ground_image(frame, rid)
-                prepared = await run_in_threadpool(
-                    _prepare_ground, self.hub.grounder, image, frame, rid
-                )
-                submit = worker.submit_answer if frame.task == "vqa" else worker.submit_ground
-                deadline = started + settings.request_timeout_s
-                running = self.running[rid]
-                future = submit(
-                    prepared, deadline, lambda: running.cancelled, slot=slot, request_id=rid
-                )
-                outcome = await _await_outcome(future, deadline, settings.request_timeout_s)
-        except FrameError as exc:
-            await self.send_error(exc.problem, exc.request_id)
+        params = GroundParams(
+            camera=frame.camera, prompt=frame.prompt, task=frame.task, include=frame.include
+        )
+        image: str | SessionImage
+        if frame.image is not None:
+            image = frame.image
+        elif self.image is None:
+            problem = ProblemError(
+                400, detail="ground.request needs an image, or one set by session.update"
+            )
+            await self.send_error(problem, rid)
             return
+        else:
+            image = self.image
+            if frame.camera is None:  # the session's camera for the session's image
+                params = params.model_copy(update={"camera": self.image.camera_in})
+        running = self.running[rid]
+        try:
+            response = await self.service.ground(
+                params,
+                image,
+                started=started,
+                is_cancelled=lambda: running.cancelled,
+                request_id=rid,
+            )
         except ProblemError as problem:
             await self.send_error(problem, rid)
             return
-        answer, predictions = _ground_results(frame.task, outcome)
-        for prediction in predictions:
-            await self._send_detection(prediction, image, set(frame.include), rid)
+        for detection in response.detections:
+            await self.send(
+                {
+                    "type": "response.detection",
+                    "request_id": rid,
+                    "detection": detection.model_dump(mode="json"),
+                }
+            )
+        timing = response.timing_ms
         await self.send(
             {
                 "type": "response.done",
                 "request_id": rid,
                 "status": "completed",
-                "answer": answer,
-                "batch_size": outcome.batch_size,
+                "answer": response.answer,
+                "batch_size": response.batch_size,
                 "timing_ms": {
-                    "queue": round(1000 * outcome.queue_s, 3),
-                    "model": round(1000 * outcome.model_s, 3),
-                    "total": round(1000 * (time.monotonic() - started), 3),
+                    "queue": round(timing.queue, 3),
+                    "model": round(timing.model, 3),
+                    "total": round(timing.total, 3),
                 },
             }
         )
 
-    async def _ground_image(self, frame: GroundFrame, rid: str) -> _SessionImage:
-        if frame.image is None:
-            if self.image is None:
-                problem = ProblemError(
-                    400, detail="ground.request needs an image, or one set by session.update"
-                )
-                raise FrameError(problem, rid)
-            if frame.camera is None:
-                return self.image
-        return await self._resolve_image(frame.image, frame.camera, rid)
-
-    async def _resolve_image(self, image: str | None, camera: Any, rid: str) -> _SessionImage:
-        """Decode `image` (None: reuse the session's pixels) and resolve `camera` for it."""
-        if image is None:
-            assert self.image is not None  # callers checked
-            pixels = self.image.pixels
-        else:
-            pixels = await run_in_threadpool(_decode, image, self.settings, rid)
-        height, width = pixels.shape[:2]
+    async def _resolve_image(
+        self, image: str | None, camera: Camera | None, rid: str | None
+    ) -> SessionImage:
+        """Decode `image` (leased) or, with None, the session's pixels under `camera`."""
         try:
-            K, resolved = resolve_camera(camera, width, height)
+            if image is None:
+                assert self.image is not None  # callers checked
+                return await self.service.with_camera(self.image, camera)
+            return await self.service.decode_image(image, camera)
         except ProblemError as problem:
             raise FrameError(problem, rid) from None
-        return _SessionImage(pixels, K, resolved, width, height)
 
     # ---- requests ----
 
@@ -634,7 +642,7 @@ class ChatSession:
             raise FrameError(problem, request_id)
         running.cancelled = True
         if running.kind == "chat":
-            self.hub.engine.cancel(request_id)  # its stream ends; it sends the done frame
+            self.hub.engine.cancel(self.key(request_id))  # it ends; it sends the done frame
             return
         running.task.cancel()  # ground: the worker drops the item if it has not run yet
         with contextlib.suppress(asyncio.CancelledError):
@@ -647,97 +655,3 @@ class ChatSession:
                 "answer": None,
             }
         )
-
-
-# ---- blocking helpers (thread pool) --------------------------------------------------------
-
-
-def _decode(image: str, settings: Settings, request_id: str | None) -> np.ndarray:
-    try:
-        return decode_image(decode_data_url(image), settings)  # (H, W, 3) RGB
-    except ProblemError as problem:
-        raise FrameError(problem, request_id) from None
-
-
-def _check_text(text: str, limit: int, request_id: str) -> None:
-    n_bytes = len(text.encode("utf-8"))
-    if len(text) > limit or n_bytes > limit:
-        detail = (
-            f"text is {len(text)} characters ({n_bytes} UTF-8 bytes), over the limit of {limit}"
-        )
-        raise FrameError(ProblemError(413, detail=detail), request_id)
-
-
-def _prepare_vqa(
-    grounder: Grounder,
-    image: _SessionImage,
-    frame: ChatMessage,
-    history: list[tuple[str, str]],
-) -> PreparedInput:
-    from model.inference import GroundingInput
-
-    while True:
-        item = GroundingInput(
-            image=image.pixels,
-            K=image.K,
-            text=frame.text,
-            box_2d=frame.box_2d,
-            point_2d=frame.point_2d,
-            task="vqa",
-            history=tuple(history),
-            ground_plane=image.camera.ground_plane,
-        )
-        try:
-            return grounder.prepare(item)
-        except ValueError as exc:
-            if history:  # most likely the context: drop the oldest turn and try again
-                history = history[1:]
-                continue
-            raise FrameError(ProblemError(400, detail=str(exc)), frame.request_id) from None
-
-
-def _prepare_ground(
-    grounder: Grounder, image: _SessionImage, frame: GroundFrame, request_id: str
-) -> PreparedInput:
-    from model.inference import GroundingInput
-
-    try:
-        check_prompt_geometry(frame.prompt, image.width, image.height)
-    except ProblemError as problem:
-        raise FrameError(problem, request_id) from None
-    prompt = frame.prompt
-    item = GroundingInput(
-        image=image.pixels,
-        K=image.K,
-        text=prompt.text,
-        box_2d=prompt.box_2d,
-        point_2d=prompt.point_2d,
-        task=frame.task,
-        ground_plane=image.camera.ground_plane,
-    )
-    try:
-        return grounder.prepare(item)
-    except ValueError as exc:
-        raise FrameError(ProblemError(400, detail=str(exc)), request_id) from None
-
-
-async def _await_outcome(
-    future: asyncio.Future[Outcome], deadline: float, timeout_s: float
-) -> Outcome:
-    try:
-        return await asyncio.wait_for(asyncio.shield(future), max(deadline - time.monotonic(), 0))
-    except TimeoutError:
-        raise ProblemError(504, detail=f"no result within the deadline ({timeout_s} s)") from None
-    except ProblemError:
-        raise
-    except Exception:  # logged by the batcher with the request id; no details to the client
-        raise ProblemError(500, detail="internal error") from None
-    finally:
-        future.cancel()
-
-
-def _ground_results(task: str, outcome: Outcome) -> tuple[str | None, list[Box3DPrediction]]:
-    if task == "vqa":
-        answer, prediction = outcome.value
-        return answer, [prediction] if prediction is not None else []
-    return None, [outcome.value]

@@ -1,57 +1,34 @@
 """``POST /ground`` (DESIGN section 4): one image + prompt -> 3D boxes (or a VQA answer).
 
-The request flow, cheapest refusals first:
-
-1. API key (401), model ready (503), a queue slot reserved (503 + Retry-After) — before the body
-   is even read, so an overloaded server spends nothing on a request it cannot take;
-2. body: JSON (``GroundRequest`` with a data-URL image) or multipart (``image`` file part +
-   ``request`` JSON part); size guard 413, content type 415, JSON syntax / UTF-8 400, schema 422,
-   prompt length 413;
-3. off the event loop: image bytes -> header -> pixel limit -> decode (400/413/415), camera and
-   prompt checks against the image (422), ``Grounder.prepare`` (400 for bad prompt geometry);
-4. the worker (batched forward), bounded by the request deadline (504); a client that hangs up
-   is noticed and its item dropped before it runs;
-5. geometry of the response from ``model/geometry.py`` (``detection_from_prediction``).
+This module is the HTTP transport only: API key (401), model ready (503), then the body under
+``body_timeout_s`` (408): JSON (``GroundRequest`` with a data-URL image, in the ``charset`` the
+client names) or multipart (``image`` file part + ``request`` JSON part); size guard 413,
+content type 415, JSON syntax / encoding 400, schema 422. Everything after that (prompt length,
+queue slot, decode and pixel budget, camera and prompt checks, the model, the deadline, the
+response geometry) is ``service.grounding.GroundingService.ground``, shared with every other
+transport. A client that hangs up is noticed and its item dropped before it runs.
 """
 
 from __future__ import annotations
 
 import asyncio
+import codecs
 import threading
 import time
-import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
-import httpx
-import numpy as np
 from fastapi import APIRouter, Depends, Request, Response
 from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 
 from service.auth import RequireApiKey
-from service.batcher import Outcome, Slot
 from service.errors import ProblemError, from_validation_error, request_id_of
-from service.images import decode_data_url, decode_image
-from service.schemas import (
-    CameraOut,
-    GroundParams,
-    GroundRequest,
-    GroundResponse,
-    ImageInfo,
-    Problem,
-    Timing,
-    check_prompt_geometry,
-    detection_from_prediction,
-    resolve_camera,
-)
+from service.grounding import GroundingService
+from service.protocol import GroundParams, GroundRequest, GroundResponse, Problem
 from service.settings import Settings, get_settings
 from service.worker import InferenceWorker
-
-if TYPE_CHECKING:
-    from model.inference import Grounder, GroundingInput, PreparedInput
 
 router = APIRouter(tags=["grounding"])
 
@@ -100,17 +77,6 @@ def openapi_schemas() -> dict[str, Any]:
     return schemas
 
 
-@dataclass(frozen=True)
-class _Prepared:
-    prepared: PreparedInput
-    K: np.ndarray  # (3, 3) intrinsics of the uploaded image
-    camera: CameraOut
-    width: int
-    height: int
-    decode_s: float
-    preprocess_s: float  # decode + checks + Grounder.prepare
-
-
 def ready_worker(request: Request) -> InferenceWorker:
     """The running worker, or 503 while loading / draining / after a failed load."""
     state = request.app.state
@@ -138,59 +104,32 @@ async def ground(request: Request, settings: SettingsDep) -> Response:
 
 async def _ground(request: Request, settings: Settings) -> Response:
     started = time.monotonic()
-    deadline = started + settings.request_timeout_s
-    request_id = request_id_of(request.scope)
-    worker = ready_worker(request)
-    with worker.check_capacity() as slot:
-        params, image = await _read_body(request, settings)
-        _check_text(params, request.app.state.max_prompt_chars)
-        if isinstance(image, str) and _is_url(image):
-            image = await _fetch_image(image, settings)
-        grounder: Grounder = request.app.state.grounder
-        pool = request.app.state.preprocess_pool
-        if pool is None:
-            ready = await run_in_threadpool(
-                prepare_request, params, image, settings, prepare=grounder.prepare
-            )
-        else:  # a separate process: this one's GIL stays with the model (service/preprocess.py)
-            from service.preprocess import run_prepare_request
-
-            future = pool.submit(run_prepare_request, params, image, settings)
-            ready = await asyncio.wrap_future(future)
-        outcome = await _run(request, worker, slot, params, ready, deadline, request_id)
-
-    finish = time.perf_counter()
-    if params.task == "vqa":
-        answer, prediction = outcome.value
-        predictions = [prediction] if prediction is not None else []
-    else:
-        answer, predictions = None, [outcome.value]
-    include = set(params.include)
-    detections = [
-        detection_from_prediction(p, ready.K, ready.width, ready.height, include)
-        for p in predictions
-    ]
-    metrics = request.app.state.metrics
-    metrics.observe_stage("decode", ready.decode_s)
-    metrics.observe_stage("preprocess", ready.preprocess_s)
-    metrics.observe_stage("postprocess", time.perf_counter() - finish)
-    total = time.monotonic() - started
-    metrics.observe_stage("total", total)
-    body = GroundResponse(
-        id=uuid.uuid4().hex,
-        model=grounder.name,
-        image=ImageInfo(width=ready.width, height=ready.height),
-        camera=ready.camera,
-        answer=answer,
-        detections=detections,
-        timing_ms=Timing(
-            queue=1000 * outcome.queue_s,
-            preprocess=1000 * ready.preprocess_s,
-            model=1000 * outcome.model_s,
-            total=1000 * total,
-        ),
-        batch_size=outcome.batch_size,
-    )
+    ready_worker(request)
+    service: GroundingService = request.app.state.grounding
+    # The body first, under its own deadline; only then a queue slot (service.ground): a client
+    # trickling its upload holds a connection, never a place in the queue.
+    try:
+        async with asyncio.timeout(settings.body_timeout_s):
+            params, image = await _read_body(request, settings)
+    except TimeoutError:
+        raise ProblemError(
+            408,
+            detail=f"the request body did not arrive within {settings.body_timeout_s:g} s",
+            headers={"Connection": "close"},
+        ) from None
+    gone = threading.Event()
+    watcher = asyncio.create_task(_watch_disconnect(request.receive, gone.set))
+    try:
+        body = await service.ground(
+            params,
+            image,
+            started=started,
+            is_cancelled=gone.is_set,
+            request_id=request_id_of(request.scope),
+        )
+    finally:
+        gone.set()  # past this point nobody waits: the worker drops the item if not yet run
+        watcher.cancel()
     return Response(body.model_dump_json(), media_type="application/json")
 
 
@@ -198,9 +137,10 @@ async def _ground(request: Request, settings: Settings) -> Response:
 
 
 async def _read_body(request: Request, settings: Settings) -> tuple[GroundParams, str | bytes]:
-    media_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    content_type = request.headers.get("content-type", "")
+    media_type = content_type.split(";")[0].strip().lower()
     if media_type == "application/json" or media_type.endswith("+json"):
-        body = await request.body()
+        body = text_of(await request.body(), content_type)
         parsed = await run_in_threadpool(_parse_json, GroundRequest, body, ("body",))
         assert isinstance(parsed, GroundRequest)
         return parsed, parsed.image
@@ -253,6 +193,26 @@ async def _read_multipart(request: Request) -> tuple[GroundParams, bytes]:
     return params, data
 
 
+def text_of(body: bytes, content_type: str) -> str | bytes:
+    """The body as text in the ``charset`` the client named (415 for one Python lacks); bytes
+    (JSON's own UTF-8 / UTF-16 detection) when it named none or UTF-8."""
+    charset = ""
+    for part in content_type.split(";")[1:]:
+        name, _, value = part.partition("=")
+        if name.strip().lower() == "charset":
+            charset = value.strip().strip('"').lower()
+    if charset in ("", "utf-8", "utf8"):
+        return body
+    try:
+        codecs.lookup(charset)
+    except LookupError:
+        raise ProblemError(415, detail=f"charset {charset[:40]!r} is not supported") from None
+    try:
+        return body.decode(charset)
+    except UnicodeDecodeError:
+        raise ProblemError(400, detail=f"the body is not valid {charset}") from None
+
+
 def _parse_json(model: type[BaseModel], raw: str | bytes, prefix: tuple[str, ...]) -> BaseModel:
     """Validate JSON; a syntax or UTF-8 error is a 400, a schema violation a 422."""
     try:
@@ -263,130 +223,6 @@ def _parse_json(model: type[BaseModel], raw: str | bytes, prefix: tuple[str, ...
             reason = str(syntax[0].get("ctx", {}).get("error", "invalid JSON"))
             raise ProblemError(400, detail=f"the body is not valid JSON: {reason}") from None
         raise from_validation_error(exc, prefix) from None
-
-
-def _check_text(params: GroundParams, limit: int) -> None:
-    text = params.prompt.text
-    n_bytes = len(text.encode("utf-8"))
-    if len(text) > limit or n_bytes > limit:
-        raise ProblemError(
-            413,
-            detail=f"prompt text is {len(text)} characters ({n_bytes} UTF-8 bytes), "
-            f"over the limit of {limit}",
-        )
-
-
-# ---- image URLs (opt-in) -------------------------------------------------------------------
-
-
-def _is_url(image: str) -> bool:
-    return image[:8].lower().startswith(("http://", "https://"))
-
-
-async def _fetch_image(url: str, settings: Settings) -> bytes:
-    """GET an image URL when ``allow_image_urls`` is on: size-capped, time-capped, no redirects."""
-    if not settings.allow_image_urls:
-        raise ProblemError(
-            400,
-            detail="fetching image URLs is disabled on this server (LLMI3D_ALLOW_IMAGE_URLS); "
-            "send the image as a data URL or a multipart file",
-        )
-    limit = settings.max_image_bytes
-    try:
-        async with (
-            httpx.AsyncClient(timeout=settings.image_url_timeout_s, follow_redirects=False) as c,
-            c.stream("GET", url) as response,
-        ):
-            if response.status_code != 200:
-                raise ProblemError(400, detail=f"image URL answered {response.status_code}")
-            chunks, size = [], 0
-            async for chunk in response.aiter_bytes():
-                size += len(chunk)
-                if size > limit:
-                    raise ProblemError(413, detail=f"image at URL is over {limit} bytes")
-                chunks.append(chunk)
-            return b"".join(chunks)
-    except httpx.HTTPError as exc:
-        detail = f"could not fetch the image URL ({type(exc).__name__})"
-        raise ProblemError(400, detail=detail) from None
-
-
-# ---- preparation (thread pool) -------------------------------------------------------------
-
-
-def prepare_request(
-    params: GroundParams,
-    image: str | bytes,
-    settings: Settings,
-    *,
-    prepare: Callable[[GroundingInput], PreparedInput],
-) -> _Prepared:
-    """Decode the image, resolve the camera, check the prompt, `prepare` (Grounder.prepare)."""
-    from model.inference import GroundingInput
-
-    started = time.perf_counter()
-    data = decode_data_url(image) if isinstance(image, str) else image
-    pixels = decode_image(data, settings)  # (H, W, 3) RGB
-    decoded = time.perf_counter()
-    height, width = pixels.shape[:2]
-    K, camera = resolve_camera(params.camera, width, height)
-    prompt = params.prompt
-    check_prompt_geometry(prompt, width, height)
-    item = GroundingInput(
-        image=pixels,
-        K=K,
-        text=prompt.text,
-        box_2d=prompt.box_2d,
-        point_2d=prompt.point_2d,
-        task=params.task,
-        ground_plane=camera.ground_plane,
-    )
-    try:
-        prepared = prepare(item)
-    except ValueError as exc:  # Grounder.prepare's messages are written for the client
-        raise ProblemError(400, detail=str(exc)) from None
-    return _Prepared(
-        prepared=prepared,
-        K=K,
-        camera=camera,
-        width=width,
-        height=height,
-        decode_s=decoded - started,
-        preprocess_s=time.perf_counter() - started,
-    )
-
-
-# ---- the worker ----------------------------------------------------------------------------
-
-
-async def _run(
-    request: Request,
-    worker: InferenceWorker,
-    slot: Slot,
-    params: GroundParams,
-    ready: _Prepared,
-    deadline: float,
-    request_id: str,
-) -> Outcome:
-    gone = threading.Event()
-    watcher = asyncio.create_task(_watch_disconnect(request.receive, gone.set))
-    submit = worker.submit_answer if params.task == "vqa" else worker.submit_ground
-    future = submit(ready.prepared, deadline, gone.is_set, slot=slot, request_id=request_id)
-    try:
-        return await asyncio.wait_for(asyncio.shield(future), max(deadline - time.monotonic(), 0))
-    except TimeoutError:
-        raise ProblemError(
-            504,
-            detail=f"no result within the request deadline ({worker.settings.request_timeout_s} s)",
-        ) from None
-    except ProblemError:
-        raise
-    except Exception:  # the batcher logged it with the request id; the client sees no details
-        raise ProblemError(500, "Internal Server Error", "internal error") from None
-    finally:
-        gone.set()  # past this point nobody waits: the worker drops the item if not yet run
-        future.cancel()
-        watcher.cancel()
 
 
 async def _watch_disconnect(receive: Callable[[], Any], on_disconnect: Callable[[], None]) -> None:

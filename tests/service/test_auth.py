@@ -67,11 +67,22 @@ async def test_ground_needs_a_key(make_app, kitti_url):
         header = await client.post("/ground", json=body, headers={"X-API-Key": "key-two-abcdef"})
         health = await client.get("/health/ready")
         metrics = await client.get("/metrics")
-    for r in (none, wrong):
+        metrics_keyed = await client.get("/metrics", headers={"X-API-Key": "key-two-abcdef"})
+    for r in (none, wrong, metrics):
         assert_problem(r, 401)
         assert r.headers["www-authenticate"].startswith("Bearer")
     assert bearer.status_code == header.status_code == 200
-    assert health.status_code == metrics.status_code == 200  # probes need no key
+    assert health.status_code == 200  # probes need no key
+    assert metrics_keyed.status_code == 200  # /metrics does, by default, when keys are on
+
+
+async def test_metrics_can_be_opened_to_scrapers(make_app):
+    async with asgi_client(make_app(api_keys=KEYS, metrics_require_key=False)) as client:
+        open_metrics = await client.get("/metrics")
+    async with asgi_client(make_app()) as client:
+        no_keys = await client.get("/metrics")
+    assert open_metrics.status_code == no_keys.status_code == 200
+    assert b"llmi3d_queue_depth" in open_metrics.content
 
 
 async def test_auth_is_checked_before_the_body(make_app):

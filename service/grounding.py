@@ -1,0 +1,489 @@
+"""One grounding pipeline for every transport (DESIGN sections 4-6; vLLM's serving-class pattern).
+
+``POST /ground``, the WebSocket ``ground.request`` and ``chat.message``, the OpenAI-compatible
+``/v1/chat/completions``, the preprocessing process pool and ``llmi3d ground`` (in-process) all
+go through ``GroundingService``; the transports only read their frames and write their answers.
+
+    check_text -> image_bytes (data URL / URL fetch) -> [queue slot] -> prepare (decode, pixel
+    lease, camera, prompt checks, Grounder.prepare; thread or process pool) -> run (the batcher
+    for task "ground", the chat engine for every generation) -> response
+
+Errors are ``ProblemError``s, mapped once here: 504 past the deadline, 500 (details logged, never
+shown) for a model fault, 503 when the queue, the generation slots or the pixel budget are full.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+import time
+import uuid
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import anyio
+import numpy as np
+
+from service.batcher import Outcome
+from service.chat_engine import ChatEngine, GenerationError
+from service.errors import ProblemError
+from service.fetch import fetch_image
+from service.images import PixelBudget, PixelLease, check_image_limits, decode_data_url
+from service.images import decode_leased as _decode_leased
+from service.metrics import Metrics
+from service.protocol import (
+    Camera,
+    CameraOut,
+    GroundParams,
+    GroundResponse,
+    ImageInfo,
+    Prompt,
+    Timing,
+)
+from service.schemas import check_prompt_geometry, detection_from_prediction, resolve_camera
+from service.settings import Settings
+
+if TYPE_CHECKING:
+    from concurrent.futures import Executor
+
+    from model.inference import Box3DPrediction, Grounder, GroundingInput, PreparedInput
+    from service.worker import InferenceWorker
+
+logger = logging.getLogger(__name__)
+
+Prepare = Callable[["GroundingInput"], "PreparedInput"]
+
+
+@dataclass
+class SessionImage:
+    """A decoded image with its intrinsics, and the pixel lease it holds while kept."""
+
+    pixels: np.ndarray  # (H, W, 3) uint8 RGB
+    K: np.ndarray  # (3, 3) float64
+    camera: CameraOut
+    camera_in: Camera | None  # as the client sent it
+    lease: PixelLease | None = None
+
+    @property
+    def width(self) -> int:
+        return int(self.pixels.shape[1])
+
+    @property
+    def height(self) -> int:
+        return int(self.pixels.shape[0])
+
+    def release(self) -> None:
+        if self.lease is not None:
+            self.lease.release()
+
+
+@dataclass
+class Prepared:
+    """A request ready for the model, with what its response needs."""
+
+    prepared: PreparedInput
+    K: np.ndarray  # (3, 3) intrinsics of the uploaded image
+    camera: CameraOut
+    width: int
+    height: int
+    decode_s: float
+    preprocess_s: float  # decode + checks + Grounder.prepare
+    lease: PixelLease | None = field(default=None, compare=False)
+
+
+@dataclass(frozen=True)
+class Result:
+    """What the model produced for one request."""
+
+    answer: str | None  # VQA only
+    predictions: list[Box3DPrediction]
+    queue_s: float
+    model_s: float
+    batch_size: int
+
+
+# ---- preparation: blocking, in the thread pool or a pool process ---------------------------
+
+
+def grounding_input(
+    image: SessionImage, prompt: Prompt, task: str, history: tuple[tuple[str, str], ...] = ()
+) -> GroundingInput:
+    from model.inference import GroundingInput
+
+    return GroundingInput(
+        image=image.pixels,
+        K=image.K,
+        text=prompt.text,
+        box_2d=prompt.box_2d,
+        point_2d=prompt.point_2d,
+        task=task,  # type: ignore[arg-type]
+        history=history,
+        ground_plane=image.camera.ground_plane,
+    )
+
+
+def model_prepare(prepare: Prepare, item: GroundingInput) -> PreparedInput:
+    """``Grounder.prepare``; its ValueErrors are written for the client (400)."""
+    try:
+        return prepare(item)
+    except ValueError as exc:
+        raise ProblemError(400, detail=str(exc)) from None
+
+
+def decode_session_image(
+    data: bytes | np.ndarray,
+    camera: Camera | None,
+    settings: Settings,
+    budget: PixelBudget | None,
+) -> SessionImage:
+    """Decode bytes (leasing the pixels) or take decoded pixels; resolve the camera for them."""
+    lease = None
+    if isinstance(data, np.ndarray):
+        pixels = data
+    else:
+        pixels, lease = _decode_leased(data, settings, budget)  # (H, W, 3) RGB
+    try:
+        height, width = pixels.shape[:2]
+        K, resolved = resolve_camera(camera, width, height)
+    except BaseException:
+        if lease is not None:
+            lease.release()
+        raise
+    return SessionImage(pixels, K, resolved, camera, lease)
+
+
+def prepare_request(
+    params: GroundParams,
+    image: bytes | SessionImage,
+    settings: Settings,
+    budget: PixelBudget | None,
+    *,
+    prepare: Prepare,
+) -> Prepared:
+    """Decode (unless given a decoded image), resolve the camera, check the prompt, prepare."""
+    started = time.perf_counter()
+    if isinstance(image, SessionImage):
+        decoded, owned = image, False
+        if params.camera is not None:
+            decoded = decode_session_image(image.pixels, params.camera, settings, None)
+    else:
+        decoded, owned = decode_session_image(image, params.camera, settings, budget), True
+    decode_s = time.perf_counter() - started
+    try:
+        check_prompt_geometry(params.prompt, decoded.width, decoded.height)
+        prepared = model_prepare(prepare, grounding_input(decoded, params.prompt, params.task))
+    except BaseException:
+        if owned:
+            decoded.release()
+        raise
+    return Prepared(
+        prepared=prepared,
+        K=decoded.K,
+        camera=decoded.camera,
+        width=decoded.width,
+        height=decoded.height,
+        decode_s=decode_s,
+        preprocess_s=time.perf_counter() - started,
+        lease=decoded.lease if owned else None,
+    )
+
+
+# ---- the service ---------------------------------------------------------------------------
+
+
+class GroundingService:
+    """The transport-free grounding pipeline around one worker (batcher) and chat engine."""
+
+    def __init__(
+        self,
+        grounder: Grounder,
+        settings: Settings,
+        worker: InferenceWorker,
+        engine: ChatEngine,
+        *,
+        metrics: Metrics | None = None,
+        budget: PixelBudget | None = None,
+        pool: Executor | None = None,
+        max_prompt_chars: int | None = None,
+    ) -> None:
+        self.grounder = grounder
+        self.settings = settings
+        self.worker = worker
+        self.engine = engine
+        self.metrics = metrics
+        self.budget = budget or PixelBudget(settings.max_pixels_in_flight)
+        self.pool = pool  # service/preprocess.py: prepare_request in other processes
+        limit = settings.max_prompt_chars
+        self.max_prompt_chars = max_prompt_chars or min(limit, grounder.config.max_text_bytes)
+
+    @classmethod
+    def start(
+        cls,
+        grounder: Grounder,
+        settings: Settings,
+        metrics: Metrics,
+        *,
+        engine_metrics: Any = None,
+        pool: Executor | None = None,
+        warmup: bool = True,
+    ) -> GroundingService:
+        """Start the inference worker with the chat engine attached (blocks until warm)."""
+        from service.worker import InferenceWorker
+
+        worker = InferenceWorker(grounder, settings, metrics)
+        config = grounder.config
+        # Below the model's own budget, so a capped answer still gets its <pos> + box.
+        max_new = max(1, min(settings.chat_max_new_tokens, config.max_new_tokens - 1))
+        engine = ChatEngine(
+            grounder,
+            max_batch=settings.max_batch_size,
+            max_new_tokens=max_new,
+            metrics=engine_metrics,
+            notify=worker.wake,
+        )
+        worker.attach(engine)
+        worker.start(warmup=warmup)
+        worker.wait_ready()
+        budget = PixelBudget(settings.max_pixels_in_flight, metrics.decoded_pixels.set)
+        return cls(grounder, settings, worker, engine, metrics=metrics, budget=budget, pool=pool)
+
+    @property
+    def name(self) -> str:
+        return self.grounder.name
+
+    # ---- steps ----
+
+    def check_text(self, text: str) -> None:
+        """413 when the prompt is over the model's context (characters or UTF-8 bytes)."""
+        limit, n_bytes = self.max_prompt_chars, len(text.encode("utf-8"))
+        if len(text) > limit or n_bytes > limit:
+            raise ProblemError(
+                413,
+                detail=f"prompt text is {len(text)} characters ({n_bytes} UTF-8 bytes), "
+                f"over the limit of {limit}",
+            )
+
+    async def image_bytes(self, image: str | bytes) -> bytes:
+        """The image file's bytes from a data URL, raw bytes, or (opt-in) an http(s) URL."""
+        if isinstance(image, bytes):
+            return image
+        if image[:8].lower().startswith(("http://", "https://")):
+            settings = self.settings
+            if not settings.allow_image_urls:
+                raise ProblemError(
+                    400,
+                    detail="fetching image URLs is disabled on this server "
+                    "(LLMI3D_ALLOW_IMAGE_URLS); send the image as a data URL or a multipart file",
+                )
+            return await fetch_image(
+                image, max_bytes=settings.max_image_bytes, timeout_s=settings.image_url_timeout_s
+            )
+        if len(image) < 64 * 1024:  # small: cheaper than a hop to the thread pool
+            return decode_data_url(image)
+        return await anyio.to_thread.run_sync(decode_data_url, image)
+
+    async def decode_image(self, image: str, camera: Camera | None) -> SessionImage:
+        """A chat session's image, decoded and leased (release it when it is replaced)."""
+        data = await self.image_bytes(image)
+        decode = functools.partial(decode_session_image, data, camera, self.settings, self.budget)
+        return await anyio.to_thread.run_sync(decode)
+
+    async def with_camera(self, image: SessionImage, camera: Camera | None) -> SessionImage:
+        """The same pixels (no new lease) under other intrinsics."""
+        return decode_session_image(image.pixels, camera, self.settings, None)
+
+    async def prepare(self, params: GroundParams, image: bytes | SessionImage) -> Prepared:
+        """Decode + checks + ``Grounder.prepare``, off the event loop."""
+        if self.pool is None or isinstance(image, SessionImage):
+            return await anyio.to_thread.run_sync(
+                functools.partial(
+                    prepare_request,
+                    params,
+                    image,
+                    self.settings,
+                    self.budget,
+                    prepare=self.grounder.prepare,
+                )
+            )
+        # another process decodes: lease the header's pixel count here, where the budget lives
+        _, width, height = check_image_limits(image, self.settings)
+        lease = self.budget.lease(width * height)
+        try:
+            from service.preprocess import run_prepare_request
+
+            future = self.pool.submit(run_prepare_request, params, image, self.settings)
+            ready: Prepared = await asyncio.wrap_future(future)
+        except BaseException:
+            lease.release()
+            raise
+        ready.lease = lease
+        return ready
+
+    async def prepare_turn(
+        self, image: SessionImage, prompt: Prompt, history: list[tuple[str, str]]
+    ) -> PreparedInput:
+        """A chat turn: the question with as much history as the context takes."""
+        check_prompt_geometry(prompt, image.width, image.height)
+
+        def prepare() -> PreparedInput:
+            turns = list(history)
+            while True:
+                item = grounding_input(image, prompt, "vqa", tuple(turns))
+                try:
+                    return self.grounder.prepare(item)
+                except ValueError as exc:
+                    if turns:  # most likely the context: drop the oldest turn, try again
+                        turns = turns[1:]
+                        continue
+                    raise ProblemError(400, detail=str(exc)) from None
+
+        return await anyio.to_thread.run_sync(prepare)
+
+    async def run(
+        self,
+        params: GroundParams,
+        ready: Prepared,
+        *,
+        deadline: float,
+        is_cancelled: Callable[[], bool] = lambda: False,
+        request_id: str = "",
+    ) -> Result:
+        """The model's answer for a prepared request: the batcher (ground) or the engine (vqa)."""
+        if params.task == "vqa":
+            return await self._generate(ready.prepared, deadline, is_cancelled, request_id)
+        slot = self.worker.check_capacity()
+        future = self.worker.submit_ground(
+            ready.prepared, deadline, is_cancelled, slot=slot, request_id=request_id
+        )
+        outcome: Outcome = await self._await(future, deadline)
+        return Result(None, [outcome.value], outcome.queue_s, outcome.model_s, outcome.batch_size)
+
+    async def _generate(
+        self,
+        prepared: PreparedInput,
+        deadline: float,
+        is_cancelled: Callable[[], bool],
+        request_id: str,
+    ) -> Result:
+        if self.engine.active >= self.settings.max_queue:
+            raise ProblemError(
+                503,
+                detail=f"too many answers are being generated ({self.settings.max_queue})",
+                headers={"Retry-After": "1"},
+            )
+        key = ("ground", uuid.uuid4().hex)  # never collides with a chat session's ids
+        started = time.perf_counter()
+        stream = self.engine.submit(prepared, key)
+
+        async def answer() -> tuple[str, Box3DPrediction | None]:
+            detection, text = None, ""
+            async for event in stream:
+                if event.detection is not None:
+                    detection = event.detection
+                if event.done:
+                    text = event.answer or ""
+                if is_cancelled():
+                    break
+            return text, detection
+
+        try:
+            text, detection = await self._await(asyncio.ensure_future(answer()), deadline)
+        finally:
+            self.engine.cancel(key)  # a no-op once it finished
+        model_s = time.perf_counter() - started
+        predictions = [detection] if detection is not None else []
+        return Result(text, predictions, stream.ttft_s or 0.0, model_s, 1)
+
+    async def _await(self, future: Awaitable[Any], deadline: float) -> Any:
+        """The one error mapping: 504 past the deadline, 500 (logged elsewhere) for a fault."""
+        task = asyncio.ensure_future(future)
+        try:
+            return await asyncio.wait_for(asyncio.shield(task), max(deadline - time.monotonic(), 0))
+        except TimeoutError:
+            timeout = self.settings.request_timeout_s
+            raise ProblemError(504, detail=f"no result within the deadline ({timeout} s)") from None
+        except (ProblemError, asyncio.CancelledError):
+            raise
+        except GenerationError as exc:
+            raise ProblemError(500, detail=str(exc)) from None
+        except Exception:  # logged by the batcher / engine with the request id
+            raise ProblemError(500, detail="internal error") from None
+        finally:
+            task.cancel()
+
+    def response(
+        self, params: GroundParams, ready: Prepared, result: Result, started: float
+    ) -> GroundResponse:
+        """The ``/ground`` response body: geometry of every box from ``model/geometry.py``."""
+        finish = time.perf_counter()
+        include = set(params.include)
+        detections = [
+            detection_from_prediction(p, ready.K, ready.width, ready.height, include)
+            for p in result.predictions
+        ]
+        total = time.monotonic() - started
+        if self.metrics is not None:
+            self.metrics.observe_stage("decode", ready.decode_s)
+            self.metrics.observe_stage("preprocess", ready.preprocess_s)
+            self.metrics.observe_stage("postprocess", time.perf_counter() - finish)
+            self.metrics.observe_stage("total", total)
+        return GroundResponse(
+            id=uuid.uuid4().hex,
+            model=self.grounder.name,
+            image=ImageInfo(width=ready.width, height=ready.height),
+            camera=ready.camera,
+            answer=result.answer,
+            detections=detections,
+            timing_ms=Timing(
+                queue=1000 * result.queue_s,
+                preprocess=1000 * ready.preprocess_s,
+                model=1000 * result.model_s,
+                total=1000 * total,
+            ),
+            batch_size=result.batch_size,
+        )
+
+    async def ground(
+        self,
+        params: GroundParams,
+        image: str | bytes | SessionImage,
+        *,
+        started: float | None = None,
+        is_cancelled: Callable[[], bool] = lambda: False,
+        request_id: str = "",
+    ) -> GroundResponse:
+        """The whole pipeline for one request; ``started`` (``time.monotonic``) starts its
+        deadline (default: now)."""
+        started = time.monotonic() if started is None else started
+        deadline = started + self.settings.request_timeout_s
+        self.check_text(params.prompt.text)
+        if not isinstance(image, SessionImage):
+            image = await self.image_bytes(image)
+        ready = await self.prepare(params, image)
+        try:
+            result = await self.run(
+                params,
+                ready,
+                deadline=deadline,
+                is_cancelled=is_cancelled,
+                request_id=request_id,
+            )
+            return self.response(params, ready, result, started)
+        finally:
+            if ready.lease is not None:
+                ready.lease.release()
+
+
+def ground_local(
+    grounder: Grounder, params: GroundParams, image: bytes, settings: Settings | None = None
+) -> GroundResponse:
+    """``llmi3d ground`` without ``--url``: the server's pipeline, in this process."""
+    settings = settings or Settings(max_wait_ms=0)
+    metrics = Metrics()
+    service = GroundingService.start(grounder, settings, metrics, warmup=False)
+    try:
+        return asyncio.run(service.ground(params, image))
+    finally:
+        service.worker.drain(timeout=5.0)

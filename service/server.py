@@ -1,0 +1,207 @@
+"""uvicorn, hardened: limits below the app and a shutdown that lets chat answers finish.
+
+The app's own checks start once uvicorn has parsed a request head; before that uvicorn accepts
+any header size or count and waits forever for a head that never ends. ``LimitedHttpProtocol``
+(uvicorn's httptools protocol) adds, from ``Settings``:
+
+- ``max_header_bytes`` (request line + headers) and ``max_header_count``: 431 when over;
+- ``header_timeout_s``: a connection that has not finished its request head in time gets 408 and
+  is closed (also between keep-alive requests once the next head has begun);
+- its own parse errors as RFC 9457 ``application/problem+json``, not uvicorn's text/plain.
+
+``max_connections`` is uvicorn's ``limit_concurrency`` (503 past it). ``DrainingServer`` turns
+readiness off and drains WebSocket chats (running answers end with ``response.done``, then close
+1001) *before* uvicorn closes its listeners and fails WebSockets with 1012.
+
+    run_server("service.main:create_app", settings, factory=True)   # what `llmi3d serve` does
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import json
+import logging
+import socket
+from dataclasses import dataclass
+from typing import Any
+
+import httptools
+import uvicorn
+from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+from service.settings import Settings
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class HeadLimits:
+    max_bytes: int  # request line + header names and values
+    max_count: int
+    timeout_s: float
+
+    @classmethod
+    def from_settings(cls, settings: Settings) -> HeadLimits:
+        return cls(settings.max_header_bytes, settings.max_header_count, settings.header_timeout_s)
+
+
+class _HeadTooLarge(Exception):
+    pass
+
+
+def _problem_bytes(status: int, title: str, detail: str) -> bytes:
+    body = json.dumps(
+        {"type": "about:blank", "title": title, "status": status, "detail": detail}
+    ).encode()
+    return (
+        f"HTTP/1.1 {status} {title}\r\n"
+        "content-type: application/problem+json\r\n"
+        f"content-length: {len(body)}\r\n"
+        "connection: close\r\n\r\n"
+    ).encode() + body
+
+
+class LimitedHttpProtocol(HttpToolsProtocol):
+    """uvicorn's httptools protocol with head limits, a head timeout and problem+json errors."""
+
+    def __init__(self, *args: Any, limits: HeadLimits, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.limits = limits
+        self._head_bytes = 0
+        self._head_count = 0
+        self._head_too_large = False
+        self._head_timer: asyncio.TimerHandle | None = None
+
+    # ---- the head timer ----
+
+    def _arm_head_timer(self) -> None:
+        self._disarm_head_timer()
+        self._head_timer = self.loop.call_later(self.limits.timeout_s, self._on_head_timeout)
+
+    def _disarm_head_timer(self) -> None:
+        if self._head_timer is not None:
+            self._head_timer.cancel()
+            self._head_timer = None
+
+    def _on_head_timeout(self) -> None:
+        self._head_timer = None
+        if self.transport.is_closing():
+            return
+        detail = f"the request head did not arrive within {self.limits.timeout_s:g} s"
+        self.transport.write(_problem_bytes(408, "Request Timeout", detail))
+        self.transport.close()
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._arm_head_timer()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._disarm_head_timer()
+        super().connection_lost(exc)
+
+    def on_response_complete(self) -> None:
+        super().on_response_complete()
+        # Idle keep-alive is uvicorn's timeout; this one bounds the next head once it begins.
+        if not self.transport.is_closing() and not self.pipeline:
+            self._disarm_head_timer()
+
+    def data_received(self, data: bytes) -> None:
+        if self._head_timer is None and (self.cycle is None or self.cycle.response_complete):
+            self._arm_head_timer()  # a new head begins on a kept-alive connection
+        super().data_received(data)
+
+    # ---- head size and count (parser callbacks) ----
+
+    def on_message_begin(self) -> None:
+        super().on_message_begin()
+        self._head_bytes = self._head_count = 0
+
+    def _count(self, n_bytes: int, headers: int = 0) -> None:
+        self._head_bytes += n_bytes
+        self._head_count += headers
+        if self._head_bytes > self.limits.max_bytes or self._head_count > self.limits.max_count:
+            self._head_too_large = True
+            raise _HeadTooLarge  # httptools turns it into HttpParserCallbackError
+
+    def on_url(self, url: bytes) -> None:
+        self._count(len(url))
+        super().on_url(url)
+
+    def on_header(self, name: bytes, value: bytes) -> None:
+        self._count(len(name) + len(value), headers=1)
+        super().on_header(name, value)
+
+    def on_headers_complete(self) -> None:
+        self._disarm_head_timer()
+        super().on_headers_complete()
+
+    def send_400_response(self, msg: str) -> None:
+        if self._head_too_large:
+            limits = self.limits
+            response = _problem_bytes(
+                431,
+                "Request Header Fields Too Large",
+                f"the request head is over {limits.max_bytes} bytes or {limits.max_count} headers",
+            )
+        else:
+            response = _problem_bytes(400, "Bad Request", "the request is not valid HTTP/1.1")
+        self.transport.write(response)
+        self.transport.close()
+
+
+assert issubclass(httptools.HttpParserCallbackError, httptools.HttpParserError)
+
+
+def find_app(app: Any) -> Any:
+    """The FastAPI app inside uvicorn's middleware wrappers (``.app`` chains), or None."""
+    from fastapi import FastAPI
+
+    for _ in range(16):
+        if isinstance(app, FastAPI):
+            return app
+        app = getattr(app, "app", None)
+    return None
+
+
+class DrainingServer(uvicorn.Server):
+    """``uvicorn.Server`` that drains the app (readiness off, chats finish) before its shutdown."""
+
+    async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+        app = find_app(getattr(self.config, "loaded_app", None))
+        if app is not None and not self.force_exit:
+            from service.main import drain_before_close
+
+            try:
+                await drain_before_close(app)
+            except Exception:
+                logger.exception("draining before shutdown failed; shutting down anyway")
+        await super().shutdown(sockets)
+
+
+def uvicorn_options(settings: Settings) -> dict[str, Any]:
+    """The uvicorn options that carry ``settings`` (limits, WebSocket frame size, shutdown)."""
+    return {
+        "http": functools.partial(LimitedHttpProtocol, limits=HeadLimits.from_settings(settings)),
+        "limit_concurrency": settings.max_connections,
+        "ws_max_size": settings.ws_max_message_bytes,
+        # chats drain first (drain_timeout_s), then HTTP requests get the same again
+        "timeout_graceful_shutdown": max(1, round(settings.drain_timeout_s)),
+        "log_level": settings.log_level,
+    }
+
+
+def run_server(app: Any, settings: Settings, **options: Any) -> None:
+    """``uvicorn.run`` with ``uvicorn_options(settings)`` (``options`` override them).
+
+    One worker runs a ``DrainingServer``; several are uvicorn's own supervisor (each worker then
+    drains its chats in the lifespan shutdown, after uvicorn's 1012).
+    """
+    merged = {**uvicorn_options(settings), **options}
+    if merged.get("workers", 1) > 1:
+        uvicorn.run(app, **merged)
+        return
+    server = DrainingServer(uvicorn.Config(app, **merged))
+    server.run()
+    if not server.started:
+        raise SystemExit(3)  # uvicorn.run's STARTUP_FAILURE
