@@ -24,7 +24,7 @@ from clients.errors import (
 )
 from clients.results import GroundingResult
 from clients.sdk import AsyncGroundingClient, GroundingClient
-from service.schemas import Box3D, CameraOut, Detection, GroundResponse, Problem
+from service.protocol import Box3D, CameraOut, Detection, GroundResponse, Problem
 
 __all__ = [
     "AsyncGroundingClient",

@@ -49,7 +49,7 @@ from clients.errors import (
 )
 from clients.images import ColorOrder, encode_image
 from clients.sdk import CameraLike, camera_payload
-from service.schemas import CameraOut, Detection, Problem
+from service.protocol import CameraOut, Detection, Problem
 
 logger = logging.getLogger(__name__)
 

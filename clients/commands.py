@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib
 import json
 import math
 import os
 import sys
-import time
-import uuid
 from collections.abc import Callable
 from typing import Any, TextIO
 
@@ -197,73 +196,35 @@ def _ground_remote(args: argparse.Namespace, camera: dict[str, Any] | None) -> A
 
 
 def _ground_local(args: argparse.Namespace, camera: dict[str, Any] | None, rgb: Any) -> Any:
-    """The `/ground` pipeline in-process: same checks and response as the server's."""
+    """The server's pipeline in-process (``service.grounding``: same checks and response).
+
+    Imported by name: the SDK (``llmi3d[client]``) never imports the server, torch or the model.
+    """
     import pydantic
 
     from clients.results import GroundingResult
-    from model.inference import Grounder, GroundingInput
-    from service.errors import ProblemError as ServiceProblem
-    from service.schemas import (
-        Camera,
-        GroundResponse,
-        ImageInfo,
-        Prompt,
-        Timing,
-        check_prompt_geometry,
-        detection_from_prediction,
-        resolve_camera,
-    )
+    from service.protocol import GroundParams
 
-    height, width = rgb.shape[:2]
+    grounding = importlib.import_module("service.grounding")
     try:
-        prompt = Prompt(text=args.text, box_2d=args.box, point_2d=args.point)
-        camera_model = Camera.model_validate(camera) if camera is not None else None
+        params = GroundParams.model_validate(
+            {
+                "camera": camera,
+                "prompt": {"text": args.text, "box_2d": args.box, "point_2d": args.point},
+                "task": args.task,
+                "include": ["corners_2d", "corners_3d"],
+            }
+        )
     except pydantic.ValidationError as exc:
         raise UsageError("; ".join(e["msg"] for e in exc.errors())) from exc
     try:
-        K, camera_out = resolve_camera(camera_model, width, height)
-        check_prompt_geometry(prompt, width, height)
-    except ServiceProblem as exc:
-        raise LocalProblem(exc.status, exc.title, exc.detail) from exc
-    try:
-        grounder = Grounder.from_pretrained(args.model or "default")
+        grounder = grounding.load_grounder(args.model or "default")
     except (ValueError, FileNotFoundError) as exc:
         raise LocalProblem(503, "Model Unavailable", str(exc)) from exc
     try:
-        loaded = time.perf_counter()  # timings as the server reports them: loading excluded
-        item = GroundingInput(
-            image=rgb, K=K, text=prompt.text, box_2d=prompt.box_2d, point_2d=prompt.point_2d,
-            task=args.task, ground_plane=camera_out.ground_plane,
-        )  # fmt: skip
-        prepared = grounder.prepare(item)
-        prepared_at = time.perf_counter()
-        if args.task == "vqa":
-            answer, prediction = grounder.answer(prepared)
-            predictions = [prediction] if prediction is not None else []
-        else:
-            answer, predictions = None, grounder.ground([prepared])
-        done = time.perf_counter()
-        include = {"corners_2d", "corners_3d"}
-        detections = [detection_from_prediction(p, K, width, height, include) for p in predictions]
-    except ServiceProblem as exc:
+        response = grounding.ground_local(grounder, params, rgb)
+    except grounding.ProblemError as exc:
         raise LocalProblem(exc.status, exc.title, exc.detail) from exc
-    except (ValueError, FileNotFoundError) as exc:
-        raise LocalProblem(400, "Bad Request", str(exc)) from exc
-    response = GroundResponse(
-        id=uuid.uuid4().hex,
-        model=grounder.name,
-        image=ImageInfo(width=width, height=height),
-        camera=camera_out,
-        answer=answer,
-        detections=detections,
-        timing_ms=Timing(
-            queue=0.0,
-            preprocess=(prepared_at - loaded) * 1e3,
-            model=(done - prepared_at) * 1e3,
-            total=(done - loaded) * 1e3,
-        ),
-        batch_size=1,
-    )
     return GroundingResult(response)
 
 

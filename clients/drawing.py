@@ -22,7 +22,7 @@ import numpy as np
 
 from clients.images import ColorOrder, to_rgb_array
 from clients.results import camera_matrix, detection_corners_3d, project_points
-from service.schemas import CameraOut, Detection
+from service.protocol import CameraOut, Detection
 
 # Edges as corner index pairs (DESIGN §3 corner order): the z−, z+ rectangles and 4 links.
 EDGES: tuple[tuple[int, int], ...] = (

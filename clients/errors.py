@@ -27,7 +27,7 @@ import time
 from collections.abc import Mapping
 from typing import Any
 
-from service.schemas import Problem, ProblemItem
+from service.protocol import Problem, ProblemItem
 
 
 class LLMI3DError(Exception):

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from clients.images import ColorOrder
-from service.schemas import CameraOut, Detection, GroundResponse
+from service.protocol import CameraOut, Detection, GroundResponse
 
 # Corner signs in local (x, y, z) = (length, height, width) order, v0..v7 (DESIGN §3).
 CORNER_SIGNS = np.array(

@@ -49,7 +49,7 @@ from clients.errors import (
 )
 from clients.images import ColorOrder, EncodedImage, encode_image
 from clients.results import GroundingResult
-from service.schemas import Camera, GroundResponse
+from service.protocol import Camera, GroundResponse
 
 logger = logging.getLogger(__name__)
 

@@ -95,30 +95,28 @@ def run(args: argparse.Namespace) -> int:
     logger.info("serving %r on http://%s:%d", settings.model, settings.host, settings.port)
     run_uvicorn(
         "service.main:create_app",
+        settings,
         factory=True,
         host=settings.host,
         port=settings.port,
         workers=settings.workers,
-        log_level=settings.log_level,
-        timeout_graceful_shutdown=max(1, round(settings.drain_timeout_s)),
-        ws_max_size=settings.ws_max_message_bytes,
     )
     return 0
 
 
-def run_uvicorn(app: Any, **options: Any) -> None:
+def run_uvicorn(app: Any, settings: Settings | None = None, **options: Any) -> None:
     """``uvicorn.run`` that returns normally after a graceful SIGTERM shutdown.
 
     uvicorn re-raises the signal it shut down on once it is done; with this process's own
     SIGTERM handler in place that re-raise is absorbed, so a drained server exits 0 (what
     Docker and Kubernetes expect from a clean stop) instead of dying by the signal.
     """
-    import uvicorn
+    from service.server import run_server
 
     stopped: list[int] = []
     previous = signal.signal(signal.SIGTERM, lambda signum, frame: stopped.append(signum))
-    try:
-        uvicorn.run(app, **options)
+    try:  # the limits below the app and the chat drain on SIGTERM: service/server.py
+        run_server(app, settings or Settings(), **options)
     finally:
         signal.signal(signal.SIGTERM, previous)
     if stopped:

@@ -476,14 +476,28 @@ class GroundingService:
                 ready.lease.release()
 
 
+def load_grounder(model: str) -> Grounder:
+    """A registry name or checkpoint path (``Grounder.from_pretrained``)."""
+    from model.inference import Grounder
+
+    return Grounder.from_pretrained(model)
+
+
 def ground_local(
-    grounder: Grounder, params: GroundParams, image: bytes, settings: Settings | None = None
+    grounder: Grounder,
+    params: GroundParams,
+    image: bytes | np.ndarray,
+    settings: Settings | None = None,
 ) -> GroundResponse:
-    """``llmi3d ground`` without ``--url``: the server's pipeline, in this process."""
-    settings = settings or Settings(max_wait_ms=0)
-    metrics = Metrics()
-    service = GroundingService.start(grounder, settings, metrics, warmup=False)
+    """``llmi3d ground`` without ``--url``: the server's pipeline (worker, batcher, engine) in
+    this process. ``image``: file bytes, or (H, W, 3) RGB pixels the CLI decoded itself."""
+    settings = settings or Settings(
+        max_wait_ms=0, max_image_pixels=10**9, max_pixels_in_flight=10**9
+    )
+    service = GroundingService.start(grounder, settings, Metrics(), warmup=False)
     try:
+        if isinstance(image, np.ndarray):
+            image = decode_session_image(image, params.camera, settings, None)
         return asyncio.run(service.ground(params, image))
     finally:
         service.worker.drain(timeout=5.0)

@@ -475,9 +475,7 @@ class ChatSession:
             kept.append((question, answer))
         return kept[::-1]
 
-    async def _stream_answer(
-        self, frame: ChatMessage, stream: GenerationStream, rid: str
-    ) -> None:
+    async def _stream_answer(self, frame: ChatMessage, stream: GenerationStream, rid: str) -> None:
         assert self.image is not None
         image, include = self.image, set(frame.include)
         pieces: list[str] = []

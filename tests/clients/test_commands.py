@@ -74,7 +74,6 @@ def test_ground_in_process_summary_with_prompt(kitti_frame, capsys):
         (["--url", "http://x", "--model", "tiny"], "--model"),
         (["--url", "127.0.0.1:8000"], "http://"),
         (["--box", "10,10,5,5"], "x1 < x2"),
-        (["--ground-plane", "0", "0", "0", "1.65"], "non-zero normal"),
         (["--ground-plane", "0", "-1", "0", "nan"], "finite"),
     ],
 )
@@ -87,6 +86,14 @@ def test_ground_usage_errors_exit_2(kitti_frame, capsys, extra, message):
         code = exc.code
     assert code == 2
     assert message in capsys.readouterr().err
+
+
+def test_ground_plane_the_model_cannot_use_is_the_servers_422(kitti_frame, capsys):
+    """A zero normal is well-formed JSON; the server (here in-process) refuses it, exit 1."""
+    argv = ["ground", str(kitti_frame.image_path), "--text", "the car", "--model", "tiny"]
+    assert main([*argv, "--ground-plane", "0", "0", "0", "1.65"]) == 1
+    err = capsys.readouterr().err
+    assert "422" in err and "non-zero normal" in err and "camera.ground_plane" in err
 
 
 def test_ground_missing_image_and_missing_text_exit_2(tmp_path, capsys):

@@ -27,6 +27,7 @@ import uvicorn
 from fastapi import FastAPI
 
 from service.main import create_app
+from service.server import DrainingServer, uvicorn_options
 from service.settings import Settings
 from tests.shared_data import shared_data_dir
 
@@ -82,20 +83,17 @@ def _free_socket() -> socket.socket:
 
 
 @contextlib.contextmanager
-def serve(settings: Settings | None = None, grounder: Any = None) -> Iterator[LiveServer]:
-    """uvicorn on a free loopback port in a thread; yields once /health/ready is 200."""
+def serve(
+    settings: Settings | None = None, grounder: Any = None, log_level: str = "warning"
+) -> Iterator[LiveServer]:
+    """uvicorn as ``llmi3d serve`` runs it (service/server.py: limits, draining) on a free
+    loopback port in a thread; yields once /health/ready is 200."""
     settings = settings or tiny_settings()
     app = create_app(settings, grounder=grounder)
     sock = _free_socket()
     port = sock.getsockname()[1]
-    config = uvicorn.Config(
-        app,
-        log_level="warning",
-        lifespan="on",
-        timeout_graceful_shutdown=5,
-        ws_max_size=settings.ws_max_message_bytes,
-    )
-    server = uvicorn.Server(config)
+    options = {**uvicorn_options(settings), "log_level": log_level, "timeout_graceful_shutdown": 5}
+    server = DrainingServer(uvicorn.Config(app, lifespan="on", **options))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     live = LiveServer(app=app, url=f"http://127.0.0.1:{port}", server=server, thread=thread)

@@ -36,6 +36,7 @@ def main() -> None:
     app = create_app(settings, grounder=grounder)
     run_uvicorn(
         app,
+        settings,
         host="127.0.0.1",
         port=args.port,
         log_level="info",

@@ -108,7 +108,7 @@ async def test_unexpected_error_is_a_bare_500_with_request_id(make_app, kitti_ur
     app = make_app()
 
     async with asgi_client(app) as client:
-        app.state.grounder = Broken()  # prepare() is missing: an AttributeError inside the route
+        app.state.grounding.grounder = Broken()  # no prepare(): an AttributeError in the route
         r = await client.post(
             "/ground",
             json={"image": kitti_url, "prompt": {"text": "car"}},
