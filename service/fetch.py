@@ -33,7 +33,9 @@ _NAT64 = ipaddress.ip_network("64:ff9b::/96")
 def public_address(address: IPAddress) -> bool:
     """True only for a globally routable unicast address (mapped / embedded IPv4 unwrapped)."""
     if isinstance(address, ipaddress.IPv6Address):
-        embedded = address.ipv4_mapped or address.sixtofour
+        if address.ipv4_mapped is not None:  # the socket connects to the IPv4 address
+            return public_address(address.ipv4_mapped)
+        embedded = address.sixtofour
         if embedded is None and address in _NAT64:
             embedded = ipaddress.IPv4Address(int(address) & 0xFFFFFFFF)
         if embedded is not None and not public_address(embedded):

@@ -183,11 +183,13 @@ def crafted_png(width: int, height: int, rows: int | None = None, colour_type: i
 
 
 class SlowGrounder:
-    """Wraps a Grounder: ``ground`` sleeps ``delay`` s first and records the labels it ran."""
+    """Wraps a Grounder: ``ground`` sleeps ``delay`` s first and records the labels it ran;
+    with ``step_gate``, chat decoding steps wait until that file exists."""
 
-    def __init__(self, inner: Any, delay: float) -> None:
+    def __init__(self, inner: Any, delay: float, step_gate: Path | None = None) -> None:
         self.inner = inner
         self.delay = delay
+        self.step_gate = step_gate  # decoding steps wait until this file exists
         self.name = inner.name
         self.config = inner.config
         self.ran: list[str] = []
@@ -205,3 +207,8 @@ class SlowGrounder:
             self.ran.extend(item.label for item in batch)
             self.batches.append(len(batch))
         return self.inner.ground(batch)
+
+    def step(self, live: list[Any]) -> Any:
+        while self.step_gate is not None and not self.step_gate.exists():
+            time.sleep(0.01)
+        return self.inner.step(live)

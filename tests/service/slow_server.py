@@ -28,11 +28,12 @@ def main() -> None:
     parser.add_argument("--delay", type=float, default=0.3)
     parser.add_argument("--max-batch-size", type=int, default=2)
     parser.add_argument("--drain-timeout-s", type=float, default=30.0)
+    parser.add_argument("--step-gate", type=Path, help="chat steps wait for this file")
     args = parser.parse_args()
     settings = tiny_settings(
         port=args.port, max_batch_size=args.max_batch_size, drain_timeout_s=args.drain_timeout_s
     )
-    grounder = SlowGrounder(Grounder.from_pretrained("tiny"), args.delay)
+    grounder = SlowGrounder(Grounder.from_pretrained("tiny"), args.delay, args.step_gate)
     app = create_app(settings, grounder=grounder)
     run_uvicorn(
         app,

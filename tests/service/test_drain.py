@@ -6,6 +6,9 @@ model, so requests are still queued and running when SIGTERM lands) and ``llmi3d
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
+import json
 import os
 import signal
 import socket
@@ -14,9 +17,11 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
+import websockets
 from servicekit import REPO, data_url, metric_samples, wait_ready
 
 HERE = Path(__file__).resolve().parent
@@ -139,3 +144,64 @@ def test_llmi3d_serve_starts_serves_and_stops_cleanly(kitti_png):
     assert r.status_code == 200 and r.json()["model"] == "llmi3d-tiny"
     assert bad.status_code == 422
     assert proc.returncode == 0, output[-3000:]
+
+
+@pytest.mark.slow
+def test_sigterm_lets_streaming_chats_finish_then_closes_1001(tmp_path):
+    """8 chats are mid-answer when SIGTERM lands: readiness turns 503 while the listener is
+    still open, every answer ends with response.done "completed", then the socket closes 1001
+    (before: 1012 at once, no response.done)."""
+    port, n = free_port(), 8
+    url = f"http://127.0.0.1:{port}"
+    gate = tmp_path / "steps-may-run"
+    cmd = [sys.executable, str(HERE / "slow_server.py"), "--port", str(port), "--delay", "0"]
+    proc = start([*cmd, "--step-gate", str(gate)], port)
+    image = data_url(_tiny_png())
+
+    async def session(i: int) -> Any:
+        chat = await websockets.connect(f"ws://127.0.0.1:{port}/chat", max_size=None)
+        await chat.recv()  # session.created
+        await chat.send(json.dumps({"type": "session.update", "image": image}))
+        await chat.recv()
+        await chat.send(json.dumps({"type": "chat.message", "request_id": "1", "text": f"q{i}"}))
+        await chat.send(json.dumps({"type": "ping"}))  # frames are handled in order: once
+        assert json.loads(await chat.recv())["type"] == "pong"  # pong, the question is in
+        return chat
+
+    async def to_the_end(chat: Any) -> tuple[list[str], int | None]:
+        kinds = []
+        with contextlib.suppress(websockets.ConnectionClosed):
+            async for text in chat:
+                frame = json.loads(text)
+                kinds.append(frame["type"] if frame["type"] != "response.done" else frame["status"])
+        return kinds, chat.close_code
+
+    async def run() -> tuple[int, list[tuple[list[str], int | None]]]:
+        chats = [await session(i) for i in range(n)]
+        proc.send_signal(signal.SIGTERM)
+        async with httpx.AsyncClient() as client:  # the drain waits for the gated answers
+            ready = await client.get(f"{url}/health/ready", timeout=10)
+            while ready.status_code == 200:
+                ready = await client.get(f"{url}/health/ready", timeout=10)
+        gate.touch()
+        ends = await asyncio.gather(*(to_the_end(chat) for chat in chats))
+        return ready.status_code, ends
+
+    try:
+        ready_status, ends = asyncio.run(run())
+        output = proc.communicate(timeout=60)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert ready_status == 503
+    for kinds, code in ends:
+        assert kinds[-1] == "completed", (kinds, output[-2000:])
+        assert code == 1001
+    assert proc.returncode == 0, output[-3000:]
+
+
+def _tiny_png() -> bytes:
+    import cv2
+    import numpy as np
+
+    return cv2.imencode(".png", np.full((48, 64, 3), 90, np.uint8))[1].tobytes()
