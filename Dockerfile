@@ -19,7 +19,7 @@ COPY model ./model
 COPY service ./service
 COPY clients ./clients
 # The package itself (model/checkpoints/* and service/static/* ship as package data).
-RUN pip install --no-cache-dir . \
+RUN pip install --no-cache-dir '.[server]' \
     && groupadd --gid 10001 llmi3d \
     && useradd --create-home --uid 10001 --gid 10001 --shell /usr/sbin/nologin llmi3d
 

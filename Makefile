@@ -4,13 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: setup serve test lint format bench browser-deps clean
+.PHONY: setup serve test test-fast lint format bench browser-deps clean
 
 $(BIN)/llmi3d: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet -e '.[dev,bench]'
+	$(BIN)/pip install --quiet -e '.[server,dev,bench]'
 	touch $(BIN)/llmi3d
 
 setup: $(BIN)/llmi3d
@@ -20,7 +20,14 @@ serve: setup
 
 test: setup
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
+
+# Inner loop: everything but the slow, browser and Docker tests (`make test` runs all of them).
+test-fast: setup
+	$(BIN)/ruff check .
+	$(BIN)/lint-imports
+	$(BIN)/python -m pytest -q -m "not slow and not browser" --deselect tests/service/test_docker.py
 
 lint: setup
 	$(BIN)/ruff check .

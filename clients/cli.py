@@ -25,6 +25,13 @@ _COMMANDS: tuple[tuple[str, str], ...] = (
 )
 
 
+# What `pip install 'llmi3d[server]'` adds; without it serve / train / eval are not offered.
+_SERVER_PACKAGES = frozenset(
+    {"torch", "fastapi", "starlette", "uvicorn", "pydantic_settings", "cv2", "safetensors"}
+)
+logger = logging.getLogger(__name__)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="llmi3d",
@@ -34,7 +41,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for module_name, function_name in _COMMANDS:
-        module = importlib.import_module(module_name)
+        try:
+            module = importlib.import_module(module_name)
+        except ModuleNotFoundError as exc:  # the SDK alone (llmi3d[client]): no server, model
+            if exc.name is None or exc.name.split(".")[0] not in _SERVER_PACKAGES:
+                raise
+            logger.debug("llmi3d %s needs the server install (%s)", module_name, exc.name)
+            continue
         getattr(module, function_name)(subparsers)
     return parser
 

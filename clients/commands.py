@@ -112,9 +112,12 @@ def _add_server_arguments(parser: argparse.ArgumentParser, url_help: str) -> Non
     parser.add_argument("--timeout", type=_positive, default=60.0, help="seconds (default 60)")
 
 
-def camera_from_args(args: argparse.Namespace, width: int, height: int) -> dict[str, Any] | None:
-    """The request's ``camera`` object from the flags; ``UsageError`` on a bad combination."""
-    camera = _intrinsics_from_args(args, width, height)
+def camera_from_args(
+    args: argparse.Namespace, size: Callable[[], tuple[int, int]]
+) -> dict[str, Any] | None:
+    """The request's ``camera`` object from the flags; ``UsageError`` on a bad combination.
+    ``size()`` gives the image's (width, height), asked only for a default principal point."""
+    camera = _intrinsics_from_args(args, size)
     plane = getattr(args, "ground_plane", None)
     if plane is None:
         return camera
@@ -124,7 +127,7 @@ def camera_from_args(args: argparse.Namespace, width: int, height: int) -> dict[
 
 
 def _intrinsics_from_args(
-    args: argparse.Namespace, width: int, height: int
+    args: argparse.Namespace, size: Callable[[], tuple[int, int]]
 ) -> dict[str, Any] | None:
     pinhole = (args.fx, args.fy, args.cx, args.cy)
     if args.fov is not None:
@@ -140,9 +143,16 @@ def _intrinsics_from_args(
     return {
         "fx": args.fx,
         "fy": args.fy if args.fy is not None else args.fx,
-        "cx": args.cx if args.cx is not None else width / 2,
-        "cy": args.cy if args.cy is not None else height / 2,
+        "cx": args.cx if args.cx is not None else size()[0] / 2,
+        "cy": args.cy if args.cy is not None else size()[1] / 2,
     }
+
+
+def _size_of(encoded: Any, path: str) -> tuple[int, int]:
+    try:
+        return encoded.size
+    except ValueError as exc:
+        raise UsageError(f"cannot read {path!r} as an image ({exc})") from exc
 
 
 def _check_image_arg(path: str) -> None:
@@ -266,11 +276,17 @@ def run_ground(args: argparse.Namespace) -> int:
             raise UsageError("--model runs the model in-process; it cannot be used with --url")
         if args.url and not args.url.startswith(("http://", "https://")):
             raise UsageError(f"--url must start with http:// or https://, got {args.url!r}")
+        rgb = None
+        if not args.url or args.out:  # pixels in hand: in-process model, or an overlay to draw
+            try:
+                rgb = to_rgb_array(args.image)  # (H, W, 3): a bad file is a usage error
+            except ValueError as exc:
+                raise UsageError(f"cannot read {args.image!r} as an image ({exc})") from exc
         try:
-            rgb = to_rgb_array(args.image)  # (H, W, 3): decodes, so a bad file is a usage error
+            encoded = encode_image(args.image)  # sent as is with --url; decoded only for size
         except ValueError as exc:
             raise UsageError(f"cannot read {args.image!r} as an image ({exc})") from exc
-        camera = camera_from_args(args, rgb.shape[1], rgb.shape[0])
+        camera = camera_from_args(args, lambda: _size_of(encoded, args.image))
         result = _ground_remote(args, camera) if args.url else _ground_local(args, camera, rgb)
     except UsageError as exc:
         return _fail("ground", str(exc), EXIT_USAGE)
@@ -382,10 +398,10 @@ def run_chat(args: argparse.Namespace) -> int:
             raise UsageError(f"--url must be http(s):// or ws(s)://, got {args.url!r}")
         encoded = encode_image(args.image)
         try:
-            width, height = encoded.size
+            encoded.size  # noqa: B018 - decodes once: a bad file is a usage error here
         except ValueError as exc:
             raise UsageError(f"cannot read {args.image!r} as an image ({exc})") from exc
-        camera = camera_from_args(args, width, height)
+        camera = camera_from_args(args, lambda: encoded.size)
         return asyncio.run(_chat_loop(args, camera, sys.stdout))
     except UsageError as exc:
         return _fail("chat", str(exc), EXIT_USAGE)

@@ -17,10 +17,9 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from typing import Any
 
-import cv2
 import numpy as np
 
-from clients.images import ColorOrder, to_rgb_array
+from clients.images import ColorOrder, opencv, to_rgb_array
 from clients.results import camera_matrix, detection_corners_3d, project_points
 from service.protocol import CameraOut, Detection
 
@@ -106,6 +105,7 @@ def _as_detections(detections: Detection | Iterable[Detection]) -> list[Detectio
 
 
 def _draw_label(canvas: np.ndarray, text: str, anchor: tuple[int, int], color: tuple) -> None:
+    cv2 = opencv()
     height, width = canvas.shape[:2]
     scale = max(0.4, min(height, width) / 700)
     thickness = max(1, round(scale * 1.5))
@@ -140,6 +140,7 @@ def draw_box(
 
     Returns whether any edge was drawn (False for a box wholly behind or beside the view).
     """
+    cv2 = opencv()
     corners_3d = np.asarray(corners_3d, dtype=np.float64)
     if corners_3d.shape != (8, 3) or not np.isfinite(corners_3d).all():
         raise ValueError(f"corners_3d must be a finite (8, 3) array, got {corners_3d.shape}")

@@ -21,7 +21,6 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 
 ColorOrder = Literal["rgb", "bgr"]
@@ -113,8 +112,21 @@ def _check_color_order(color_order: str | None) -> ColorOrder:
     return color_order  # type: ignore[return-value]
 
 
+def opencv() -> Any:
+    """OpenCV: only pixel work (decoding files, encoding arrays, drawing) needs it, so the SDK
+    itself (``pip install 'llmi3d[client]'``) runs without it."""
+    try:
+        import cv2
+    except ModuleNotFoundError as exc:
+        raise ImportError(
+            "decoding, encoding or drawing pixels needs OpenCV: pip install opencv-python-headless"
+        ) from exc
+    return cv2
+
+
 def _decode(data: bytes) -> np.ndarray:
     """Decode encoded bytes to an ``(H, W, 3)`` uint8 BGR array (OpenCV's order)."""
+    cv2 = opencv()
     array = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), cv2.IMREAD_COLOR)
     if array is None:
         raise ValueError("could not decode the image bytes")
@@ -133,6 +145,7 @@ def encode_image(image: Any, color_order: ColorOrder | None = None) -> EncodedIm
         return encode_image(path.read_bytes())
     if isinstance(image, np.ndarray):
         rgb = to_rgb_array(image, color_order)
+        cv2 = opencv()
         ok, buffer = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
         assert ok, "PNG encoding of a checked uint8 array cannot fail"
         return EncodedImage(buffer.tobytes(), "image/png", (rgb.shape[1], rgb.shape[0]))
@@ -145,6 +158,7 @@ def encode_image(image: Any, color_order: ColorOrder | None = None) -> EncodedIm
 
 def to_rgb_array(image: Any, color_order: ColorOrder | None = None) -> np.ndarray:
     """Any accepted input as an ``(H, W, 3)`` uint8 RGB array (a copy), for drawing."""
+    cv2 = opencv()
     if isinstance(image, np.ndarray):
         array = _check_array(image)
         if array.ndim == 2:
@@ -167,6 +181,7 @@ def to_rgb_array(image: Any, color_order: ColorOrder | None = None) -> np.ndarra
 
 def save_rgb(path: str | os.PathLike[str], rgb: np.ndarray) -> None:
     """Write an ``(H, W, 3)`` uint8 RGB array to an image file (format from the suffix)."""
+    cv2 = opencv()
     rgb = _check_array(rgb)
     if rgb.ndim != 3:
         raise ValueError(f"save_rgb needs an (H, W, 3) array, got shape {rgb.shape}")
