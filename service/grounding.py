@@ -54,6 +54,7 @@ if TYPE_CHECKING:
 logger = logging.getLogger(__name__)
 
 Prepare = Callable[["GroundingInput"], "PreparedInput"]
+OnText = Callable[[str], Awaitable[None]]
 
 
 @dataclass
@@ -349,10 +350,12 @@ class GroundingService:
         deadline: float,
         is_cancelled: Callable[[], bool] = lambda: False,
         request_id: str = "",
+        on_text: OnText | None = None,
     ) -> Result:
-        """The model's answer for a prepared request: the batcher (ground) or the engine (vqa)."""
+        """The model's answer for a prepared request: the batcher (ground) or the engine (vqa,
+        its text deltas to ``on_text`` as they are decoded)."""
         if params.task == "vqa":
-            return await self._generate(ready.prepared, deadline, is_cancelled, request_id)
+            return await self._generate(ready.prepared, deadline, is_cancelled, on_text)
         slot = self.worker.check_capacity()
         future = self.worker.submit_ground(
             ready.prepared, deadline, is_cancelled, slot=slot, request_id=request_id
@@ -365,7 +368,7 @@ class GroundingService:
         prepared: PreparedInput,
         deadline: float,
         is_cancelled: Callable[[], bool],
-        request_id: str,
+        on_text: OnText | None,
     ) -> Result:
         if self.engine.active >= self.settings.max_queue:
             raise ProblemError(
@@ -380,6 +383,8 @@ class GroundingService:
         async def answer() -> tuple[str, Box3DPrediction | None]:
             detection, text = None, ""
             async for event in stream:
+                if event.text_delta and on_text is not None:
+                    await on_text(event.text_delta)
                 if event.detection is not None:
                     detection = event.detection
                 if event.done:
@@ -453,9 +458,10 @@ class GroundingService:
         started: float | None = None,
         is_cancelled: Callable[[], bool] = lambda: False,
         request_id: str = "",
+        on_text: OnText | None = None,
     ) -> GroundResponse:
         """The whole pipeline for one request; ``started`` (``time.monotonic``) starts its
-        deadline (default: now)."""
+        deadline (default: now); a VQA answer's text deltas go to ``on_text`` as decoded."""
         started = time.monotonic() if started is None else started
         deadline = started + self.settings.request_timeout_s
         self.check_text(params.prompt.text)
@@ -469,6 +475,7 @@ class GroundingService:
                 deadline=deadline,
                 is_cancelled=is_cancelled,
                 request_id=request_id,
+                on_text=on_text,
             )
             return self.response(params, ready, result, started)
         finally:

@@ -29,7 +29,7 @@ from service.grounding import GroundingService
 from service.logs import install_log_redaction
 from service.metrics import Metrics
 from service.middleware import BodySizeLimitMiddleware, RequestContextMiddleware
-from service.routes import demo, ground, health
+from service.routes import demo, ground, health, openai
 from service.settings import Settings
 from service.worker import InferenceWorker
 
@@ -69,6 +69,7 @@ def create_app(settings: Settings | None = None, grounder: Grounder | None = Non
     app.add_middleware(BodySizeLimitMiddleware)
     app.add_middleware(RequestContextMiddleware)  # added last = outermost
     app.include_router(ground.router)
+    app.include_router(openai.router)
     app.include_router(health.router)
     app.include_router(health.metrics_router)
     app.include_router(demo.router)
