@@ -46,6 +46,49 @@ class CheckpointError(ValueError):
     """A file that is not a valid LLMI3D checkpoint."""
 
 
+# ---- the one resolver: what a model name or path means -------------------------------------
+
+CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"  # shipped: <name>.safetensors + .json
+RUN_CHECKPOINT = "checkpoint"  # a training run directory holds checkpoint.safetensors
+
+
+def resolve_checkpoint(name_or_path: str | os.PathLike[str]) -> Path | None:
+    """The .safetensors file a name means: a file path, a training run directory, or a shipped
+    checkpoint ``model/checkpoints/<name>.safetensors``; None when it names no file (a bare
+    registry config such as ``tiny``). Every loader (serving, training, evaluation) uses this."""
+    path = Path(name_or_path)
+    if path.is_dir() and (path / f"{RUN_CHECKPOINT}.safetensors").is_file():
+        return path / f"{RUN_CHECKPOINT}.safetensors"
+    if path.is_file() or path.suffix == ".safetensors":
+        return path
+    shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
+    return shipped if shipped.is_file() else None
+
+
+# ---- model-card versions ---------------------------------------------------------------------
+
+CARD_VERSION = 2  # "card_version" in the card; cards without it are version 1
+
+
+def _card_v1_to_v2(card: dict[str, Any]) -> dict[str, Any]:
+    # Version 1 cards were written before the 3D Query readout existed: the paper's plain heads.
+    return {**card, "config": {"query_readout": False, **card["config"]}}
+
+
+_MIGRATIONS = {1: _card_v1_to_v2}  # version -> the step to version + 1
+
+
+def migrate_card(card: dict[str, Any]) -> dict[str, Any]:
+    """A validated card brought to ``CARD_VERSION``, one versioned step at a time."""
+    version = card.get("card_version", 1)
+    if not isinstance(version, int) or not 1 <= version <= CARD_VERSION:
+        raise CheckpointError(f"model card version {version!r} is not one of 1..{CARD_VERSION}")
+    while version < CARD_VERSION:
+        card = _MIGRATIONS[version](card)
+        version += 1
+    return {**card, "card_version": CARD_VERSION}
+
+
 def checkpoint_paths(path: str | os.PathLike[str]) -> tuple[Path, Path]:
     """(`X.safetensors`, `X.json`) for `X`, `X.safetensors` or `X.json`; refuses pickle names."""
     p = Path(path)
@@ -140,6 +183,7 @@ def save_checkpoint(
     full_card = {
         **card,
         "format": CHECKPOINT_FORMAT,
+        "card_version": CARD_VERSION,
         "created": card.get("created") or dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "sha256": sha256_file(tmp_weights),
         "num_parameters": sum(p.numel() for p in model.parameters()),
@@ -164,7 +208,7 @@ def read_model_card(path: str | os.PathLike[str]) -> dict[str, Any]:
         card = json.loads(card_path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise CheckpointError(f"{card_path}: model card is not valid JSON ({exc})") from exc
-    return _validate_card(card, str(card_path))
+    return migrate_card(_validate_card(card, str(card_path)))
 
 
 def check_safetensors_file(path: Path) -> None:

@@ -212,6 +212,7 @@ def add_eval_command(subparsers: Any) -> None:
 def run_eval(args: argparse.Namespace) -> int:
     import torch
 
+    from model.checkpoint import resolve_checkpoint
     from model.evaluate import GroundPlaneUse, evaluate, format_table
     from model.ground import normalise_plane
     from model.train import (
@@ -220,7 +221,6 @@ def run_eval(args: argparse.Namespace) -> int:
         load_grounder,
         parse_overrides,
         record_metrics,
-        resolve_checkpoint,
     )
 
     try:

@@ -501,13 +501,12 @@ class Grounder:
 
         The model is put in eval mode with LoRA merged, ready to serve.
         """
-        path = Path(name_or_path)
+        from model.checkpoint import resolve_checkpoint
+
         name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
-        if name_or_path.endswith(".safetensors") or path.is_file():
+        if (path := resolve_checkpoint(name_or_path)) is not None:
             model, name = _load_checkpoint(path)
-        elif shipped.is_file():
-            model, name = _load_checkpoint(shipped)
         elif name_or_path in ("tiny", "small"):
             config = LLMI3DConfig.from_name(name_or_path)
             with torch.random.fork_rng(devices=[]):
@@ -774,8 +773,7 @@ def _load_checkpoint(path: Path) -> tuple[LLMI3D, str]:
     state, card = load_checkpoint(path)
     if not isinstance(card, dict) or not isinstance(card.get("config"), dict):
         raise ValueError(f"model card of {path} has no 'config' dict")
-    # Cards written before the 3D Query readout existed describe the paper's plain heads.
-    config = LLMI3DConfig.from_dict({"query_readout": False, **card["config"]})
+    config = LLMI3DConfig.from_dict(card["config"])  # migrated: model.checkpoint.migrate_card
     tokenizer = tokenizer_from_dict(card["tokenizer"]) if "tokenizer" in card else None
     model = LLMI3D(config, tokenizer=tokenizer)
     load_state_dict_strict(model, state)

@@ -42,12 +42,13 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.utils.data import DataLoader, Dataset, Sampler
 
+from model.checkpoint import RUN_CHECKPOINT
 from model.data.types import GroundingSample
 
 logger = logging.getLogger(__name__)
 
 PROMPT_KINDS: tuple[str, ...] = ("caption", "box", "point", "vqa")
-CHECKPOINT_NAME = "checkpoint"  # out/checkpoint.safetensors + out/checkpoint.json
+CHECKPOINT_NAME = RUN_CHECKPOINT  # out/checkpoint.safetensors + out/checkpoint.json
 STATE_NAME = "trainer_state.json"
 OPTIMIZER_NAME = "optimizer.safetensors"
 METRICS_NAME = "metrics.jsonl"
@@ -707,19 +708,19 @@ def build_grounder(settings: TrainSettings, device: torch.device) -> Any:
     From a checkpoint, its LoRA update is merged into the base weights and fresh adapters (B = 0,
     so the function is unchanged) are trained on top, at the (possibly overridden) rank.
     """
-    from model.checkpoint import load_checkpoint, load_state_dict_strict
+    from model.checkpoint import load_checkpoint, load_state_dict_strict, resolve_checkpoint
     from model.config import LLMI3DConfig
     from model.heads import head_keys
-    from model.inference import CHECKPOINT_DIR, Grounder
+    from model.inference import Grounder
     from model.llmi3d import LLMI3D
     from model.lora import merge_lora
 
     if settings.init_from is None:
         config = LLMI3DConfig.from_name(settings.config, **settings.overrides)
         return Grounder(LLMI3D(config), device=device)
-    path = Path(settings.init_from)
-    if not path.suffix and not path.exists():
-        path = CHECKPOINT_DIR / f"{settings.init_from}.safetensors"
+    path = resolve_checkpoint(settings.init_from)
+    if path is None:
+        raise FileNotFoundError(f"no checkpoint for --init-from {settings.init_from!r}")
     state, card = load_checkpoint(path)
     base = LLMI3D(LLMI3DConfig.from_dict(card["config"]))
     load_state_dict_strict(base, state)
@@ -836,27 +837,11 @@ def _locked(path: Path) -> Iterator[None]:
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
-def resolve_checkpoint(name_or_path: str) -> Path | None:
-    """The .safetensors file a model name, checkpoint path or run directory means, if any."""
-    from model.inference import CHECKPOINT_DIR
-
-    path = Path(name_or_path)
-    if path.is_dir() and (path / f"{CHECKPOINT_NAME}.safetensors").is_file():
-        return path / f"{CHECKPOINT_NAME}.safetensors"
-    if path.is_file():
-        return path
-    shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
-    return shipped if shipped.is_file() else None
-
-
 def load_grounder(name_or_path: str, device: str = "cpu") -> Any:
     """`Grounder.from_pretrained`, also accepting a training run directory."""
     from model.inference import Grounder
 
-    path = Path(name_or_path)
-    if path.is_dir() and (path / f"{CHECKPOINT_NAME}.safetensors").is_file():
-        name_or_path = str(path / f"{CHECKPOINT_NAME}.safetensors")
-    return Grounder.from_pretrained(name_or_path, device=device)
+    return Grounder.from_pretrained(name_or_path, device=device)  # resolves run directories
 
 
 # --------------------------------------------------------------------------------------------

@@ -191,3 +191,36 @@ def test_load_state_dict_strict_allows_missing_lora_keys_when_asked() -> None:
         load_state_dict_strict(adapted, base.state_dict())
     load_state_dict_strict(adapted, base.state_dict(), allow_missing=["lora_"])
     assert torch.equal(outputs(adapted), outputs(base))  # B = 0: adapter is the identity
+
+
+def test_one_resolver_for_files_run_directories_and_shipped_names(tmp_path, monkeypatch):
+    from model import checkpoint
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.safetensors").write_bytes(b"")
+    shipped = tmp_path / "shipped"
+    shipped.mkdir()
+    (shipped / "mine.safetensors").write_bytes(b"")
+    monkeypatch.setattr(checkpoint, "CHECKPOINT_DIR", shipped)
+    assert checkpoint.resolve_checkpoint(run) == run / "checkpoint.safetensors"
+    assert checkpoint.resolve_checkpoint(str(run / "checkpoint.safetensors")) == (
+        run / "checkpoint.safetensors"
+    )
+    assert checkpoint.resolve_checkpoint("mine") == shipped / "mine.safetensors"
+    assert checkpoint.resolve_checkpoint("tiny") is None  # a registry config, no file
+    assert checkpoint.resolve_checkpoint("gone.safetensors") == Path("gone.safetensors")
+
+
+def test_model_cards_migrate_one_version_at_a_time():
+    from model.checkpoint import CARD_VERSION, CheckpointError, migrate_card
+
+    v1 = {"config": {"name": "tiny"}}
+    migrated = migrate_card(v1)
+    assert migrated["card_version"] == CARD_VERSION
+    assert migrated["config"]["query_readout"] is False  # v1 cards had the plain heads
+    current = {"card_version": CARD_VERSION, "config": {"name": "tiny", "query_readout": True}}
+    assert migrate_card(current)["config"]["query_readout"] is True  # nothing to change
+    for bad in (0, CARD_VERSION + 1, "2"):
+        with pytest.raises(CheckpointError, match="version"):
+            migrate_card({"card_version": bad, "config": {}})

@@ -441,7 +441,10 @@ def test_a_card_from_before_the_readout_loads_the_paper_heads(tmp_path) -> None:
         "training": {},
         "metrics": {},
     }
-    path, _ = save_checkpoint(tmp_path / "old", model, card)
+    path, card_path = save_checkpoint(tmp_path / "old", model, card)
+    written = json.loads(card_path.read_text())
+    del written["card_version"]  # as version-1 cards were written
+    card_path.write_text(json.dumps(written))
     loaded = Grounder.from_pretrained(str(path))
     assert loaded.config.query_readout is False and loaded.model.heads.readout is None
     item = loaded.prepare(mixed_inputs()[0])
