@@ -1,4 +1,5 @@
-"""Fixtures of the client tests: a live loopback server with the `tiny` model.
+"""Fixtures of the client tests: the one live test server (``tests/service/servicekit.serve``:
+uvicorn as ``llmi3d serve`` runs it, the ``tiny`` model on loopback), here with an API key.
 
 The KITTI frame comes from ``tests/conftest.py`` (``kitti_frame``); helpers that build
 responses live in ``client_helpers.py``.
@@ -6,19 +7,12 @@ responses live in ``client_helpers.py``.
 
 from __future__ import annotations
 
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 
 import pytest
 
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+from tests.service.servicekit import serve, tiny_settings
 
 
 @dataclass
@@ -29,36 +23,10 @@ class LiveServer:
 
 @pytest.fixture(scope="session")
 def live_server() -> Iterator[LiveServer]:
-    """`service.main:create_app` with the `tiny` model under uvicorn in a thread (loopback).
-
-    Auth is on (one key), so the tests exercise the SDK's and the page's key handling.
-    """
-    uvicorn = pytest.importorskip("uvicorn")
-    from service.main import create_app
-    from service.settings import Settings
+    """Auth is on (one key), so the tests exercise the SDK's and the page's key handling."""
+    from model.inference import Grounder
 
     api_key = "test-key-123"
-    settings = Settings(model="tiny", api_keys=[api_key], max_wait_ms=1.0)
-    app = create_app(settings=settings)
-    port = free_port()
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning")
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, name="uvicorn-test", daemon=True)
-    thread.start()
-    url = f"http://127.0.0.1:{port}"
-    import httpx
-
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        try:
-            if httpx.get(url + "/health/ready", timeout=1).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        time.sleep(0.05)
-    else:
-        server.should_exit = True
-        pytest.fail("the test server did not become ready in 60 s")
-    yield LiveServer(url, api_key)
-    server.should_exit = True
-    thread.join(timeout=30)
+    settings = tiny_settings(api_keys=[api_key], max_wait_ms=1.0)
+    with serve(settings, grounder=Grounder.from_pretrained("tiny")) as live:
+        yield LiveServer(live.url, api_key)

@@ -73,42 +73,63 @@ def test_batch_closes_at_max_batch_size_and_unbatches_in_order() -> None:
     assert results.by_payload[4][1].batch_size == 1
 
 
+class FakeClock:
+    """The batcher's clock, moved by the test: no wall-time windows."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
 def test_wait_starts_at_first_item_while_more_are_on_their_way() -> None:
-    batcher, _ = make_batcher(max_wait_s=0.2)
+    clock = FakeClock()
+    batcher, _ = make_batcher(max_wait_s=0.2, clock=clock)
     results = Results()
     pending = batcher.reserve()  # a request still being decoded: worth waiting for
+    clock.now += 5.0  # time before the first item does not count
     submit(batcher, results, 1)
-    started = time.monotonic()
-    batch = batcher.next_batch(timeout=5.0)
-    waited = time.monotonic() - started
+    clock.now += 0.19
+    assert batcher.next_batch(timeout=0.0) == []  # 0.19 s after the first item: still waiting
+    clock.now += 0.01
+    batch = batcher.next_batch(timeout=0.0)  # max_wait_s after the first item: it closes
     assert [item.payload for item in batch] == [1]
-    assert 0.15 <= waited < 1.5, waited
     pending.release()
 
 
 def test_idle_server_adds_no_wait() -> None:
-    batcher, _ = make_batcher(max_wait_s=2.0)
+    clock = FakeClock()
+    batcher, _ = make_batcher(max_wait_s=2.0, clock=clock)
     results = Results()
     submit(batcher, results, 1)  # nothing else reserved: the batch closes at once
-    started = time.monotonic()
-    batch = batcher.next_batch(timeout=5.0)
-    assert len(batch) == 1
-    assert time.monotonic() - started < 0.5
+    batch = batcher.next_batch(timeout=0.0)  # no time has passed on the clock
+    assert [item.payload for item in batch] == [1]
 
 
 def test_reserved_item_that_arrives_in_time_joins_the_batch() -> None:
-    batcher, _ = make_batcher(max_wait_s=1.0)
+    clock = FakeClock()
+    batcher, _ = make_batcher(max_wait_s=1.0, clock=clock)
     results = Results()
     late = batcher.reserve()
     submit(batcher, results, 1)
-
-    def arrive() -> None:
-        time.sleep(0.05)
-        late.submit(WorkItem(2, results.deliver_for(2), time.monotonic() + 60))
-
-    threading.Thread(target=arrive).start()
-    batch = batcher.next_batch(timeout=5.0)
+    clock.now += 0.5
+    assert batcher.next_batch(timeout=0.0) == []  # waiting for the reserved one
+    late.submit(WorkItem(2, results.deliver_for(2), clock.now + 60))
+    batch = batcher.next_batch(timeout=0.0)  # nothing else on its way: closes now
     assert [item.payload for item in batch] == [1, 2]
+
+
+def test_reserved_item_that_arrives_too_late_waits_for_the_next_batch() -> None:
+    clock = FakeClock()
+    batcher, _ = make_batcher(max_wait_s=1.0, clock=clock)
+    results = Results()
+    late = batcher.reserve()
+    submit(batcher, results, 1)
+    clock.now += 1.0
+    assert [item.payload for item in batcher.next_batch(timeout=0.0)] == [1]
+    late.submit(WorkItem(2, results.deliver_for(2), clock.now + 60))
+    assert [item.payload for item in batcher.next_batch(timeout=0.0)] == [2]
 
 
 def test_full_queue_is_refused_with_retry_after_and_frees_on_release() -> None:

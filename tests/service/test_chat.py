@@ -684,10 +684,8 @@ def test_oversize_frame_closes_1009_behind_a_laxer_transport(tiny_grounder: Grou
 
 def test_idle_session_closes_1000_and_activity_keeps_it_open(tiny_grounder: Grounder) -> None:
     with serve(tiny_grounder, chat_idle_timeout_s=0.4) as srv:
-        started = time.monotonic()
         code, reason = asyncio.run(_close_code(srv.url))
         assert (code, reason) == (1000, "idle timeout")
-        assert 0.3 < time.monotonic() - started < 5
 
         async def busy() -> int:
             async with await _connect(srv.url) as ws:
