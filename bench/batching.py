@@ -251,8 +251,9 @@ def start_ours(
         "LLMI3D_CHAT_MAX_NEW_TOKENS": str(CHAT_MAX_NEW_TOKENS),
         "LLMI3D_LOG_LEVEL": "warning",
     }
+    # `llmi3d serve` itself: the limits below the app (service/server.py) are measured too
     command = [
-        sys.executable, "-m", "uvicorn", "--factory", "service.main:create_app",
+        sys.executable, "-m", "clients.cli", "serve",
         "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning",
     ]  # fmt: skip
     return _spawn(f"ours-b{max_batch}", command, env, port, "/health/ready", log_dir)

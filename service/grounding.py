@@ -216,6 +216,7 @@ class GroundingService:
         self.metrics = metrics
         self.budget = budget or PixelBudget(settings.max_pixels_in_flight)
         self.pool = pool  # service/preprocess.py: prepare_request in other processes
+        self.in_flight = 0  # requests inside ground() (event loop only)
         limit = settings.max_prompt_chars
         self.max_prompt_chars = max_prompt_chars or min(limit, grounder.config.max_text_bytes)
 
@@ -296,8 +297,10 @@ class GroundingService:
         return decode_session_image(image.pixels, camera, self.settings, None)
 
     async def prepare(self, params: GroundParams, image: bytes | SessionImage) -> Prepared:
-        """Decode + checks + ``Grounder.prepare``, off the event loop."""
-        if self.pool is None or isinstance(image, SessionImage):
+        """Decode + checks + ``Grounder.prepare``, off the event loop: in this process's thread
+        pool, or in the process pool when there is one and other requests are in flight (a
+        lone request skips the pickling round trip; under load the pool frees this GIL)."""
+        if self.pool is None or isinstance(image, SessionImage) or self.in_flight <= 1:
             return await anyio.to_thread.run_sync(
                 functools.partial(
                     prepare_request,
@@ -465,6 +468,28 @@ class GroundingService:
         started = time.monotonic() if started is None else started
         deadline = started + self.settings.request_timeout_s
         self.check_text(params.prompt.text)
+        if type(params) is not GroundParams:  # a GroundRequest: drop its copy of the image
+            params = GroundParams.model_construct(
+                **{name: getattr(params, name) for name in GroundParams.model_fields}
+            )
+        self.in_flight += 1
+        try:
+            return await self._ground(
+                params, image, started, deadline, is_cancelled, request_id, on_text
+            )
+        finally:
+            self.in_flight -= 1
+
+    async def _ground(
+        self,
+        params: GroundParams,
+        image: str | bytes | SessionImage,
+        started: float,
+        deadline: float,
+        is_cancelled: Callable[[], bool],
+        request_id: str,
+        on_text: OnText | None,
+    ) -> GroundResponse:
         if not isinstance(image, SessionImage):
             image = await self.image_bytes(image)
         ready = await self.prepare(params, image)

@@ -40,13 +40,24 @@ def test_pool_gives_the_in_process_answer_and_its_errors(
         serve(tiny_settings(preprocess_processes=1), grounder=tiny_grounder) as pooled,
         pooled.client() as client,
     ):
-        assert pooled.app.state.preprocess_pool is not None
+        pool = pooled.app.state.preprocess_pool
+        assert pool is not None
+        service = pooled.app.state.grounding
+        submitted = []
+        submit = pool.submit
+        pool.submit = lambda *args: submitted.append(args) or submit(*args)
+        alone = client.post("/ground", json={**BODY, "image": kitti_url})
+        assert alone.status_code == 200 and submitted == []  # a lone request skips the pool
+        service.in_flight += 1  # as if another request were in flight: the pool decodes
         got = client.post("/ground", json={**BODY, "image": kitti_url})
         bad = client.post(
             "/ground",
             json={**BODY, "image": kitti_url, "prompt": {"text": "x", "box_2d": [5, 5, 2, 2]}},
         )
         junk = client.post("/ground", json={**BODY, "image": "data:image/png;base64,AAAA"})
+        service.in_flight -= 1
+    assert len(submitted) == 1  # got went through the pool (bad and junk fail before it)
+    assert type(submitted[0][1]).__name__ == "GroundParams"  # not the image a second time
     assert got.status_code == 200
     a, b = expected.json()["detections"][0], got.json()["detections"][0]
     assert np.allclose(a["corners_2d"], b["corners_2d"], atol=1e-4)
