@@ -293,8 +293,10 @@ class GroundingService:
         return await anyio.to_thread.run_sync(decode)
 
     async def with_camera(self, image: SessionImage, camera: Camera | None) -> SessionImage:
-        """The same pixels (no new lease) under other intrinsics."""
-        return decode_session_image(image.pixels, camera, self.settings, None)
+        """The same pixels under other intrinsics; the new object holds ``image``'s lease."""
+        moved = decode_session_image(image.pixels, camera, self.settings, None)
+        moved.lease = image.lease
+        return moved
 
     async def prepare(self, params: GroundParams, image: bytes | SessionImage) -> Prepared:
         """Decode + checks + ``Grounder.prepare``, off the event loop: in this process's thread

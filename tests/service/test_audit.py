@@ -401,6 +401,9 @@ def test_pixel_budget_covers_requests_and_chat_images(tiny_grounder):
                 await chat.recv()  # session.created
                 await chat.send(json.dumps({"type": "session.update", "image": image}))
                 assert json.loads(await chat.recv())["type"] == "session.updated"
+                camera_only = {"type": "session.update", "camera": {"fov_deg": 70}}
+                await chat.send(json.dumps(camera_only))  # same pixels: the same lease
+                assert json.loads(await chat.recv())["type"] == "session.updated"
                 held = live.metric("llmi3d_decoded_pixels")
                 refused = await asyncio.to_thread(client.post, "/ground", json=body)
             return refused, held
