@@ -100,15 +100,10 @@ class LimitedHttpProtocol(HttpToolsProtocol):
         self._disarm_head_timer()
         super().connection_lost(exc)
 
-    def on_response_complete(self) -> None:
-        super().on_response_complete()
-        # Idle keep-alive is uvicorn's timeout; this one bounds the next head once it begins.
-        if not self.transport.is_closing() and not self.pipeline:
-            self._disarm_head_timer()
-
     def data_received(self, data: bytes) -> None:
+        # Idle keep-alive is uvicorn's own timeout; this one bounds the next head once it begins.
         if self._head_timer is None and (self.cycle is None or self.cycle.response_complete):
-            self._arm_head_timer()  # a new head begins on a kept-alive connection
+            self._arm_head_timer()
         super().data_received(data)
 
     # ---- head size and count (parser callbacks) ----
