@@ -282,7 +282,7 @@ class GroundingService:
             return await fetch_image(
                 image, max_bytes=settings.max_image_bytes, timeout_s=settings.image_url_timeout_s
             )
-        if len(image) < 64 * 1024:  # small: cheaper than a hop to the thread pool
+        if len(image) < 1024 * 1024:  # base64 of up to ~750 KB: cheaper than a thread hop
             return decode_data_url(image)
         return await anyio.to_thread.run_sync(decode_data_url, image)
 

@@ -34,6 +34,7 @@ router = APIRouter(tags=["grounding"])
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]
 MAX_REQUEST_PART_BYTES = 256 * 1024  # the multipart "request" JSON part (prompt + camera)
+INLINE_PARSE_BYTES = 1024 * 1024  # bodies up to this are parsed on the loop (~1 ms at most)
 
 _PROBLEM = {"model": Problem, "content": {"application/problem+json": {}}}
 _ERRORS: dict[int | str, dict[str, Any]] = {
@@ -141,7 +142,10 @@ async def _read_body(request: Request, settings: Settings) -> tuple[GroundParams
     media_type = content_type.split(";")[0].strip().lower()
     if media_type == "application/json" or media_type.endswith("+json"):
         body = text_of(await request.body(), content_type)
-        parsed = await run_in_threadpool(_parse_json, GroundRequest, body, ("body",))
+        if len(body) <= INLINE_PARSE_BYTES:  # pydantic holds the GIL: a thread hop buys nothing
+            parsed = _parse_json(GroundRequest, body, ("body",))
+        else:  # a long parse would stall every other connection on the loop
+            parsed = await run_in_threadpool(_parse_json, GroundRequest, body, ("body",))
         assert isinstance(parsed, GroundRequest)
         return parsed, parsed.image
     if media_type == "multipart/form-data":
