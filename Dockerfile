@@ -18,7 +18,9 @@ COPY pyproject.toml README.md ./
 COPY model ./model
 COPY service ./service
 COPY clients ./clients
-# The package itself (model/checkpoints/* and service/static/* ship as package data).
+# The package itself with its server extra (model/checkpoints/* and service/static/* ship as
+# package data); DL3013 takes ".[server]" for an unpinned PyPI name, but it is this directory.
+# hadolint ignore=DL3013
 RUN pip install --no-cache-dir '.[server]' \
     && groupadd --gid 10001 llmi3d \
     && useradd --create-home --uid 10001 --gid 10001 --shell /usr/sbin/nologin llmi3d

@@ -33,6 +33,7 @@ import torch
 from torch import Tensor
 
 from model import geometry
+from model.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
@@ -46,7 +47,6 @@ from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_po
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 # Config fields that change no weight and may differ from the card at inference time.
 INFERENCE_SETTINGS = ("dense_window",)
 Task = Literal["ground", "vqa"]
@@ -501,8 +501,6 @@ class Grounder:
 
         The model is put in eval mode with LoRA merged, ready to serve.
         """
-        from model.checkpoint import resolve_checkpoint
-
         name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
         if (path := resolve_checkpoint(name_or_path)) is not None:
