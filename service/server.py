@@ -9,9 +9,10 @@ any header size or count and waits forever for a head that never ends. ``Limited
   is closed (also between keep-alive requests once the next head has begun);
 - its own parse errors as RFC 9457 ``application/problem+json``, not uvicorn's text/plain.
 
-``max_connections`` is uvicorn's ``limit_concurrency`` (503 past it). ``DrainingServer`` turns
-readiness off and drains WebSocket chats (running answers end with ``response.done``, then close
-1001) *before* uvicorn closes its listeners and fails WebSockets with 1012.
+``max_connections`` is uvicorn's ``limit_concurrency`` (past it: 503 problem+json with
+Retry-After). ``DrainingServer`` turns readiness off and drains WebSocket chats (running answers
+end with ``response.done``, then close 1001) *before* uvicorn closes its listeners and fails
+WebSockets with 1012.
 
     run_server("service.main:create_app", settings, factory=True)   # what `llmi3d serve` does
 """
@@ -50,15 +51,20 @@ class _HeadTooLarge(Exception):
     pass
 
 
-def _problem_bytes(status: int, title: str, detail: str) -> bytes:
+class _Overloaded(Exception):
+    pass
+
+
+def _problem_bytes(status: int, title: str, detail: str, retry_after: int | None = None) -> bytes:
     body = json.dumps(
         {"type": "about:blank", "title": title, "status": status, "detail": detail}
     ).encode()
+    retry = f"retry-after: {retry_after}\r\n" if retry_after is not None else ""
     return (
         f"HTTP/1.1 {status} {title}\r\n"
         "content-type: application/problem+json\r\n"
         f"content-length: {len(body)}\r\n"
-        "connection: close\r\n\r\n"
+        f"{retry}connection: close\r\n\r\n"
     ).encode() + body
 
 
@@ -71,6 +77,7 @@ class LimitedHttpProtocol(HttpToolsProtocol):
         self._head_bytes = 0
         self._head_count = 0
         self._head_too_large = False
+        self._overloaded = False
         self._head_timer: asyncio.TimerHandle | None = None
 
     # ---- the head timer ----
@@ -129,10 +136,27 @@ class LimitedHttpProtocol(HttpToolsProtocol):
 
     def on_headers_complete(self) -> None:
         self._disarm_head_timer()
+        upgrading = self.parser.should_upgrade() and self._should_upgrade()
+        limit = self.limit_concurrency
+        if (
+            not upgrading
+            and limit is not None
+            and (len(self.connections) >= limit or len(self.tasks) >= limit)
+        ):
+            # uvicorn's own answer here is a text/plain 503; stop parsing and send ours
+            self._overloaded = True
+            raise _Overloaded
         super().on_headers_complete()
 
     def send_400_response(self, msg: str) -> None:
-        if self._head_too_large:
+        if self._overloaded:
+            response = _problem_bytes(
+                503,
+                "Service Unavailable",
+                f"the server is at its connection limit ({self.limit_concurrency}); retry shortly",
+                retry_after=1,
+            )
+        elif self._head_too_large:
             limits = self.limits
             response = _problem_bytes(
                 431,

@@ -161,8 +161,10 @@ def test_connections_over_the_cap_get_503(limited):
         time.sleep(0.05)  # let the server accept them
         with _connect(limited.url) as sock:
             sock.sendall(b"GET /health/live HTTP/1.1\r\nHost: x\r\n\r\n")
-            status, _, _ = _read_response(sock)
+            status, headers, body = _read_response(sock)
         assert status == 503
+        assert headers["content-type"] == "application/problem+json"
+        assert headers["retry-after"] == "1" and "connection limit" in json.loads(body)["detail"]
     finally:
         for sock in idle:
             sock.close()
