@@ -10,6 +10,7 @@ import logging
 
 from starlette.datastructures import Headers, MutableHeaders
 from starlette.requests import ClientDisconnect
+from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.errors import (
@@ -20,10 +21,12 @@ from service.errors import (
     request_id_of,
     sane_request_id,
 )
+from service.openai_protocol import openai_error
 
 logger = logging.getLogger(__name__)
 
 CLIENT_CLOSED = 499  # nginx's "client closed request": counted, never a 500
+OPENAI_PREFIX = "/v1/"  # service/routes/openai.py answers errors in OpenAI's shape
 
 
 def route_label(scope: Scope) -> str:
@@ -108,7 +111,12 @@ class BodySizeLimitMiddleware:
             elif int(length) > limit:
                 problem = _too_large(limit)
             if problem is not None:
-                response = problem_response(problem, request_id_of(scope), {"Connection": "close"})
+                headers = {"Connection": "close"}
+                if scope.get("path", "").startswith(OPENAI_PREFIX):  # OpenAI's error shape there
+                    body = openai_error(problem.status, problem.detail)
+                    response = JSONResponse(body, problem.status, headers=headers)
+                else:
+                    response = problem_response(problem, request_id_of(scope), headers)
                 await response(scope, receive, send)
                 return
 

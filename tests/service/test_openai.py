@@ -141,3 +141,21 @@ def test_streamed_refusal_is_an_http_error_too(server, kitti_url):
         timeout=30,
     )
     assert r.status_code == 400 and r.json()["error"]["type"] == "invalid_request_error"
+
+
+def test_body_over_the_limit_is_an_openai_413(make_app):
+    from servicekit import asgi_client
+
+    async def post() -> httpx.Response:
+        async with asgi_client(make_app(max_image_bytes=1024)) as client:
+            return await client.post(
+                "/v1/chat/completions",
+                content=b"{" + b" " * 200_000 + b"}",
+                headers={"content-type": "application/json"},
+            )
+
+    import asyncio
+
+    r = asyncio.run(post())
+    assert r.status_code == 413
+    assert r.json()["error"]["type"] == "invalid_request_error"
