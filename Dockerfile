@@ -32,9 +32,10 @@ RUN if [ -n "$TORCH_WHEEL_DIR" ]; then \
       pip install --no-cache-dir --index-url "$TORCH_INDEX_URL" torch==2.13.0; \
     fi
 
-# The dependencies in their own layer: a source change reinstalls only the package.
+# The dependencies (the client core and the server extra) in their own layer: a source change
+# reinstalls only the package.
 COPY pyproject.toml README.md ./
-RUN python -c "import tomllib; print(*tomllib.load(open('pyproject.toml', 'rb'))['project']['dependencies'], sep='\n')" > /tmp/requirements.txt \
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print(*p['dependencies'], *p['optional-dependencies']['server'], sep='\n')" > /tmp/requirements.txt \
     && pip install --no-cache-dir -r /tmp/requirements.txt
 
 COPY model ./model

@@ -4,13 +4,13 @@ VENV := .venv
 BIN := $(VENV)/bin
 TORCH := torch==2.13.0
 
-.PHONY: setup serve test lint format bench browser-deps docker-deps docker-test clean
+.PHONY: setup serve test test-fast lint format bench browser-deps docker-deps docker-test clean
 
 $(BIN)/llmi3d: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet -e '.[dev,bench,ray]'
+	$(BIN)/pip install --quiet -e '.[server,dev,bench,ray]'
 	touch $(BIN)/llmi3d
 
 setup: $(BIN)/llmi3d
@@ -21,7 +21,14 @@ serve: setup
 # The docker tests build and run the image (minutes): `make docker-test`, and .ci/run.
 test: setup
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q -m "not docker"
+
+# Inner loop: everything but the slow, browser and Docker tests (`make test` runs all of them).
+test-fast: setup
+	$(BIN)/ruff check .
+	$(BIN)/lint-imports
+	$(BIN)/python -m pytest -q -m "not slow and not browser and not docker"
 
 lint: setup
 	$(BIN)/ruff check .

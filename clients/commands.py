@@ -12,12 +12,11 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib
 import json
 import math
 import os
 import sys
-import time
-import uuid
 from collections.abc import Callable
 from typing import Any, TextIO
 
@@ -113,9 +112,12 @@ def _add_server_arguments(parser: argparse.ArgumentParser, url_help: str) -> Non
     parser.add_argument("--timeout", type=_positive, default=60.0, help="seconds (default 60)")
 
 
-def camera_from_args(args: argparse.Namespace, width: int, height: int) -> dict[str, Any] | None:
-    """The request's ``camera`` object from the flags; ``UsageError`` on a bad combination."""
-    camera = _intrinsics_from_args(args, width, height)
+def camera_from_args(
+    args: argparse.Namespace, size: Callable[[], tuple[int, int]]
+) -> dict[str, Any] | None:
+    """The request's ``camera`` object from the flags; ``UsageError`` on a bad combination.
+    ``size()`` gives the image's (width, height), asked only for a default principal point."""
+    camera = _intrinsics_from_args(args, size)
     plane = getattr(args, "ground_plane", None)
     if plane is None:
         return camera
@@ -125,7 +127,7 @@ def camera_from_args(args: argparse.Namespace, width: int, height: int) -> dict[
 
 
 def _intrinsics_from_args(
-    args: argparse.Namespace, width: int, height: int
+    args: argparse.Namespace, size: Callable[[], tuple[int, int]]
 ) -> dict[str, Any] | None:
     pinhole = (args.fx, args.fy, args.cx, args.cy)
     if args.fov is not None:
@@ -141,9 +143,16 @@ def _intrinsics_from_args(
     return {
         "fx": args.fx,
         "fy": args.fy if args.fy is not None else args.fx,
-        "cx": args.cx if args.cx is not None else width / 2,
-        "cy": args.cy if args.cy is not None else height / 2,
+        "cx": args.cx if args.cx is not None else size()[0] / 2,
+        "cy": args.cy if args.cy is not None else size()[1] / 2,
     }
+
+
+def _size_of(encoded: Any, path: str) -> tuple[int, int]:
+    try:
+        return encoded.size
+    except ValueError as exc:
+        raise UsageError(f"cannot read {path!r} as an image ({exc})") from exc
 
 
 def _check_image_arg(path: str) -> None:
@@ -197,73 +206,35 @@ def _ground_remote(args: argparse.Namespace, camera: dict[str, Any] | None) -> A
 
 
 def _ground_local(args: argparse.Namespace, camera: dict[str, Any] | None, rgb: Any) -> Any:
-    """The `/ground` pipeline in-process: same checks and response as the server's."""
+    """The server's pipeline in-process (``service.grounding``: same checks and response).
+
+    Imported by name: the SDK (``llmi3d[client]``) never imports the server, torch or the model.
+    """
     import pydantic
 
     from clients.results import GroundingResult
-    from model.inference import Grounder, GroundingInput
-    from service.errors import ProblemError as ServiceProblem
-    from service.schemas import (
-        Camera,
-        GroundResponse,
-        ImageInfo,
-        Prompt,
-        Timing,
-        check_prompt_geometry,
-        detection_from_prediction,
-        resolve_camera,
-    )
+    from service.protocol import GroundParams
 
-    height, width = rgb.shape[:2]
+    grounding = importlib.import_module("service.grounding")
     try:
-        prompt = Prompt(text=args.text, box_2d=args.box, point_2d=args.point)
-        camera_model = Camera.model_validate(camera) if camera is not None else None
+        params = GroundParams.model_validate(
+            {
+                "camera": camera,
+                "prompt": {"text": args.text, "box_2d": args.box, "point_2d": args.point},
+                "task": args.task,
+                "include": ["corners_2d", "corners_3d"],
+            }
+        )
     except pydantic.ValidationError as exc:
         raise UsageError("; ".join(e["msg"] for e in exc.errors())) from exc
     try:
-        K, camera_out = resolve_camera(camera_model, width, height)
-        check_prompt_geometry(prompt, width, height)
-    except ServiceProblem as exc:
-        raise LocalProblem(exc.status, exc.title, exc.detail) from exc
-    try:
-        grounder = Grounder.from_pretrained(args.model or "default")
+        grounder = grounding.load_grounder(args.model or "default")
     except (ValueError, FileNotFoundError) as exc:
         raise LocalProblem(503, "Model Unavailable", str(exc)) from exc
     try:
-        loaded = time.perf_counter()  # timings as the server reports them: loading excluded
-        item = GroundingInput(
-            image=rgb, K=K, text=prompt.text, box_2d=prompt.box_2d, point_2d=prompt.point_2d,
-            task=args.task, ground_plane=camera_out.ground_plane,
-        )  # fmt: skip
-        prepared = grounder.prepare(item)
-        prepared_at = time.perf_counter()
-        if args.task == "vqa":
-            answer, prediction = grounder.answer(prepared)
-            predictions = [prediction] if prediction is not None else []
-        else:
-            answer, predictions = None, grounder.ground([prepared])
-        done = time.perf_counter()
-        include = {"corners_2d", "corners_3d"}
-        detections = [detection_from_prediction(p, K, width, height, include) for p in predictions]
-    except ServiceProblem as exc:
+        response = grounding.ground_local(grounder, params, rgb)
+    except grounding.ProblemError as exc:
         raise LocalProblem(exc.status, exc.title, exc.detail) from exc
-    except (ValueError, FileNotFoundError) as exc:
-        raise LocalProblem(400, "Bad Request", str(exc)) from exc
-    response = GroundResponse(
-        id=uuid.uuid4().hex,
-        model=grounder.name,
-        image=ImageInfo(width=width, height=height),
-        camera=camera_out,
-        answer=answer,
-        detections=detections,
-        timing_ms=Timing(
-            queue=0.0,
-            preprocess=(prepared_at - loaded) * 1e3,
-            model=(done - prepared_at) * 1e3,
-            total=(done - loaded) * 1e3,
-        ),
-        batch_size=1,
-    )
     return GroundingResult(response)
 
 
@@ -305,11 +276,17 @@ def run_ground(args: argparse.Namespace) -> int:
             raise UsageError("--model runs the model in-process; it cannot be used with --url")
         if args.url and not args.url.startswith(("http://", "https://")):
             raise UsageError(f"--url must start with http:// or https://, got {args.url!r}")
+        rgb = None
+        if not args.url or args.out:  # pixels in hand: in-process model, or an overlay to draw
+            try:
+                rgb = to_rgb_array(args.image)  # (H, W, 3): a bad file is a usage error
+            except ValueError as exc:
+                raise UsageError(f"cannot read {args.image!r} as an image ({exc})") from exc
         try:
-            rgb = to_rgb_array(args.image)  # (H, W, 3): decodes, so a bad file is a usage error
+            encoded = encode_image(args.image)  # sent as is with --url; decoded only for size
         except ValueError as exc:
             raise UsageError(f"cannot read {args.image!r} as an image ({exc})") from exc
-        camera = camera_from_args(args, rgb.shape[1], rgb.shape[0])
+        camera = camera_from_args(args, lambda: _size_of(encoded, args.image))
         result = _ground_remote(args, camera) if args.url else _ground_local(args, camera, rgb)
     except UsageError as exc:
         return _fail("ground", str(exc), EXIT_USAGE)
@@ -421,10 +398,10 @@ def run_chat(args: argparse.Namespace) -> int:
             raise UsageError(f"--url must be http(s):// or ws(s)://, got {args.url!r}")
         encoded = encode_image(args.image)
         try:
-            width, height = encoded.size
+            encoded.size  # noqa: B018 - decodes once: a bad file is a usage error here
         except ValueError as exc:
             raise UsageError(f"cannot read {args.image!r} as an image ({exc})") from exc
-        camera = camera_from_args(args, width, height)
+        camera = camera_from_args(args, lambda: encoded.size)
         return asyncio.run(_chat_loop(args, camera, sys.stdout))
     except UsageError as exc:
         return _fail("chat", str(exc), EXIT_USAGE)

@@ -36,6 +36,7 @@ from torch import Tensor
 
 from model import geometry
 from model.box_fit import SIGMA_BOX, BoxFit, allocentric_yaw, box_iou_2d, fit_box, projected_extent
+from model.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
@@ -50,7 +51,6 @@ from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_po
 
 logger = logging.getLogger(__name__)
 
-CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"
 # Config fields that change no weight and may differ from the card at inference time.
 INFERENCE_SETTINGS = ("dense_window",)
 # The heads' own box is trusted for a box prompt when its projection overlaps the prompt box
@@ -572,10 +572,8 @@ class Grounder:
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
         storage = parse_dtype(dtype)
         region = None
-        if name_or_path.endswith(".safetensors") or path.is_file():
-            model, name, region = _load_checkpoint(path, storage)
-        elif shipped.is_file():
-            model, name, region = _load_checkpoint(shipped, storage)
+        if (checkpoint := resolve_checkpoint(name_or_path)) is not None:
+            model, name, region = _load_checkpoint(checkpoint, storage)
         elif path.is_dir() and is_llava_folder(path):
             config = config_for_folder(path)
             with torch.random.fork_rng(devices=[]):
