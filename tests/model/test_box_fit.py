@@ -59,7 +59,7 @@ def test_the_model_depth_pulls_only_as_much_as_it_is_trusted() -> None:
     a = allocentric_yaw(R, center)
     wrong = center[:, 2] * 1.5
     weak = fit_box(size, box, K, a, depth=wrong, sigma_depth=10.0)
-    strong = fit_box(size, box, K, a, depth=wrong, sigma_depth=0.01)
+    strong = fit_box(size, box, K, a, depth=wrong, sigma_depth=1e-4)
     assert (weak.center[:, 2] / center[:, 2] - 1).abs().max() < 0.02
     assert (strong.center[:, 2] / wrong - 1).abs().max() < 0.05
 
