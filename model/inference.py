@@ -652,7 +652,7 @@ class Grounder:
         - a box prompt: yaw and size from the region reader (or the heads' yaw and the size
           table's prior without one), then the translation that fits the prompt box, weighed
           against the heads' depth where the two agree within a factor e^`DEPTH_GATE`;
-        - a point prompt: the centre is moved along the depth onto the point's ray;
+        - a point prompt is any pixel of the object (not its centre): the heads' box stands;
         - a caption naming a category the model was not trained on: the size table's prior.
         """
         out = list(predictions)
@@ -665,8 +665,6 @@ class Grounder:
             ):
                 out[i] = pred
         for i, item in enumerate(batch):
-            if item.box_2d is None and item.point_2d is not None:
-                out[i] = _onto_ray(out[i], item)
             if item.box_2d is None and item.size_prior is not None and not self._knows(item):
                 out[i] = dataclasses.replace(out[i], size=_lhw(item.size_prior))
         return out
@@ -976,19 +974,6 @@ class Grounder:
 
 def _lhw(size: Sequence[float]) -> tuple[float, float, float]:
     return (float(size[0]), float(size[1]), float(size[2]))
-
-
-def _onto_ray(pred: Box3DPrediction, item: PreparedInput) -> Box3DPrediction:
-    """The box moved, at its depth, onto the ray through the prompt point."""
-    assert item.point_2d is not None
-    K = torch.from_numpy(item.K_image)
-    uv = torch.tensor(item.point_2d, dtype=torch.float64)
-    center = geometry.back_project(uv, torch.tensor(pred.depth, dtype=torch.float64), K).numpy()
-    return dataclasses.replace(
-        pred,
-        center_2d=item.point_2d,
-        center=(float(center[0]), float(center[1]), float(center[2])),
-    )
 
 
 def _load_checkpoint(

@@ -489,15 +489,6 @@ def test_an_untrusted_box_uses_the_size_table(grounder: Grounder) -> None:
         np.testing.assert_allclose(pred.size, (5.08, 2.21, 1.90))
 
 
-def test_a_point_prompt_puts_the_centre_on_the_point(grounder: Grounder) -> None:
-    K = intrinsics(200, 300, 180.0)
-    item = GroundingInput(image(300, 200, 2), K, "that", point_2d=(50.0, 60.0))
-    (pred,) = grounder.ground([grounder.prepare(item)])
-    uv = geometry.project_points(torch.tensor([pred.center]), torch.from_numpy(K))[0]
-    np.testing.assert_allclose(uv.numpy(), (50.0, 60.0), atol=1e-6)
-    assert pred.center_2d == (50.0, 60.0)
-
-
 def test_a_caption_of_an_unseen_category_gets_the_table_size(grounder: Grounder) -> None:
     item = GroundingInput(image(375, 1242, 0), intrinsics(1242, 375, 721.5), "the pedestrian")
     (pred,) = grounder.ground([grounder.prepare(item)])
