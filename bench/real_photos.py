@@ -150,7 +150,8 @@ def draw(
     frames: dict[str, list[int]] = {}
     for i, s in enumerate(samples):
         frames.setdefault(s.scene.image_id, []).append(i)
-    chosen = list(frames)[:: max(1, len(frames) // n_frames)][:n_frames]
+    ids = list(frames)  # spread over the file, first and last frame included (by position only)
+    chosen = list(dict.fromkeys(ids[round(i)] for i in np.linspace(0, len(ids) - 1, n_frames)))
     rows = []
     for image_id in chosen:
         idx = frames[image_id]
