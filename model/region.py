@@ -55,6 +55,7 @@ CONTEXT = 1.2  # crop side / longest box side: a margin of context around the ob
 BINS = 24  # allocentric yaw bins over [0, π): 7.5° each
 FALLBACK_SIZE = (1.0, 1.0, 1.0)  # (L, H, W) m when the caption names no known category
 N_BOX_NUMBERS = 9  # 5 box numbers + 3 log prior sizes + 1 "prior known" flag
+SIZE_RESIDUAL_GAIN = 0.95  # the size head must cut the prior's held-out log-size error by 5 %
 
 
 def crop_region(image: np.ndarray, box: Sequence[float], side: int = CROP) -> np.ndarray:
@@ -156,10 +157,14 @@ class RegionEstimate:
 class RegionModel(nn.Module):
     """Frozen Lite0 backbone + trained `RegionHead` (the backbone is never saved)."""
 
-    def __init__(self, backbone: EfficientNetLite | None = None) -> None:
+    def __init__(
+        self, backbone: EfficientNetLite | None = None, size_residual: bool = True
+    ) -> None:
         super().__init__()
         self.backbone = backbone if backbone is not None else load_pretrained()
         self.head = RegionHead()
+        # False: sizes are the table's category means (the head's residual is not applied).
+        self.size_residual = size_residual
 
     @torch.inference_mode()
     def estimate(
@@ -174,7 +179,8 @@ class RegionModel(nn.Module):
         features = self.backbone.forward_features(x)[1]  # (B, 1280, 4, 4)
         logits, log_residual = self.head(features, torch.from_numpy(np.stack(numbers)).to(device))
         base = np.array([p if p is not None else FALLBACK_SIZE for p in priors], dtype=np.float64)
-        size = base * np.exp(log_residual.double().cpu().numpy().clip(-1.0, 1.0))
+        residual = log_residual.double().cpu().numpy().clip(-1.0, 1.0)
+        size = base * np.exp(residual if self.size_residual else 0.0 * residual)
         return RegionEstimate(
             alpha=decode_yaw(logits.cpu()).numpy(),
             size=size,
@@ -202,7 +208,14 @@ def load_region(path: str | Path) -> RegionModel:
             f"region checkpoint {path} was built on {pretrained.get('name')!r} "
             f"(sha256 {pretrained.get('sha256')}), not the installed {PRETRAINED_NAME}"
         )
-    model = RegionModel()
+    # The size residual is applied only where it beat the category mean on the held-out
+    # synthetic crops by SIZE_RESIDUAL_GAIN; otherwise a head that does not help in its own
+    # domain is not trusted in another.
+    metrics = card.get("metrics", {})
+    useful = metrics.get("val_log_size_l1", math.inf) < SIZE_RESIDUAL_GAIN * metrics.get(
+        "val_log_size_l1_prior_only", 0.0
+    )
+    model = RegionModel(size_residual=bool(useful))
     model.head.load_state_dict(state, strict=True)
     model.eval()
     for p in model.parameters():

@@ -167,6 +167,10 @@ def test_a_region_checkpoint_stores_only_the_head_and_names_its_backbone(tmp_pat
     assert stored["region"]["pretrained"]["sha256"] == card["region"]["pretrained"]["sha256"]
     model = load_region(tmp_path / "region.safetensors")
     assert not model.training and not any(p.requires_grad for p in model.parameters())
+    assert not model.size_residual  # no held-out evidence that the size head helps
+    card["metrics"] = {"val_log_size_l1": 0.08, "val_log_size_l1_prior_only": 0.10}
+    save_checkpoint(tmp_path / "useful", head, card)
+    assert load_region(tmp_path / "useful.safetensors").size_residual
     card["region"] = {**region_card(), "pretrained": {"name": "other", "sha256": "0" * 64}}
     save_checkpoint(tmp_path / "other", head, card)
     with pytest.raises(ValueError, match="built on"):
