@@ -43,7 +43,8 @@ from model.data.real import scene_source
 from model.data.types import GroundingSample, PromptKind
 from model.evaluate import compute_metrics, ground_batched, image_metrics
 from model.inference import Box3DPrediction
-from model.region import FALLBACK_SIZE, category_prior
+from model.region import FALLBACK_SIZE
+from model.size_priors import size_prior
 
 RESULTS = Path(__file__).resolve().parent / "results"
 KINDS: tuple[PromptKind, ...] = ("box", "point", "caption")
@@ -84,7 +85,7 @@ def prior_baseline(
     for s in samples:
         box = np.asarray(s.object.bbox_2d, dtype=np.float64)
         K = np.asarray(s.scene.K, dtype=np.float64)
-        size = np.asarray(category_prior(s.text) or FALLBACK_SIZE, dtype=np.float64)
+        size = np.asarray(size_prior(s.text) or FALLBACK_SIZE, dtype=np.float64)
         if fit:
             f = fit_box(
                 torch.from_numpy(size)[None],

@@ -23,7 +23,6 @@ yaw θ = α + atan2(X, Z) (KITTI's `rotation_y = alpha + atan2(x, z)`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -40,10 +39,16 @@ NEAR = 0.05  # metres: corners are kept in front of the camera while the solver 
 @dataclass(frozen=True)
 class BoxFit:
     center: Tensor  # (B, 3) camera frame, metres
-    yaw: Tensor  # (B,) egocentric yaw θ about camera y: R = R_y(θ)
-    alpha: Tensor  # (B,) allocentric yaw α
     rotation: Tensor  # (B, 3, 3)
     box_iou: Tensor  # (B,) 2D IoU of the fitted box's projected extent with the prompt box
+
+    def where(self, mask: Tensor, other: BoxFit) -> BoxFit:
+        """`other`'s fits where `mask` (B,) is True, these elsewhere."""
+        return BoxFit(
+            center=torch.where(mask[:, None], other.center, self.center),
+            rotation=torch.where(mask[:, None, None], other.rotation, self.rotation),
+            box_iou=torch.where(mask, other.box_iou, self.box_iou),
+        )
 
 
 def azimuth(center: Tensor) -> Tensor:
@@ -96,6 +101,11 @@ def projected_extent(center: Tensor, size: Tensor, rotation: Tensor, K: Tensor) 
     return torch.cat([uv.amin(dim=-2), uv.amax(dim=-2)], dim=-1)
 
 
+def clip_extent(extent: Tensor, image_size: Tensor) -> Tensor:
+    """(B, 4) extents clipped to images of (B, 2) width, height, as a drawn box is."""
+    return torch.minimum(extent.clamp(min=0), image_size.repeat(1, 2))
+
+
 def box_iou_2d(a: Tensor, b: Tensor) -> Tensor:
     """IoU of (..., 4) x1, y1, x2, y2 boxes."""
     lo = torch.maximum(a[..., :2], b[..., :2])
@@ -114,15 +124,16 @@ def _residuals(
     alpha: Tensor,
     w_depth: Tensor,
     w_yaw: Tensor,
-    bounds: Tensor,
+    image_size: Tensor | None,
     tilt: Tensor,
     sigma_width: float,
 ) -> Tensor:
     center, rotation = _pose(p, K, tilt)
     scale = ((box[:, 2] - box[:, 0]) + (box[:, 3] - box[:, 1])).clamp(min=1.0)[:, None] / 2
     # The prompt box of a truncated object is clipped at the image border: so is the extent.
-    extent = torch.minimum(projected_extent(center, size, rotation, K), bounds[:, 2:].repeat(1, 2))
-    extent = torch.maximum(extent, bounds[:, :2].repeat(1, 2))
+    extent = projected_extent(center, size, rotation, K)
+    if image_size is not None:
+        extent = clip_extent(extent, image_size)
     # Centre x, top, bottom at the box's precision; the width loosely: it depends on the yaw,
     # which is the least certain input, and would otherwise drag the depth with it.
     centre = (extent[:, 0] + extent[:, 2] - box[:, 0] - box[:, 2]) / 2
@@ -183,11 +194,9 @@ def fit_box(
     w_yaw = torch.full((B,), 1.0 / sigma_yaw, dtype=dtype)  # sigma_yaw inf: the box alone
     p = torch.stack([(box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2, z0.log(), alpha], 1)
     free = torch.tensor([1.0, 1.0, 1.0, 1.0 if fit_yaw else 0.0], dtype=dtype)
-    big = torch.full((B, 2), 1e9, dtype=dtype)
-    far = big if image_size is None else image_size.to(dtype)
-    bounds = torch.cat([-big if image_size is None else torch.zeros_like(big), far], dim=1)
+    image_size = None if image_size is None else image_size.to(dtype)
     tilt = align_y(up.to(dtype)) if up is not None else torch.eye(3, dtype=dtype).expand(B, 3, 3)
-    args = (size, box, K, log_z, alpha, w_depth, w_yaw, bounds, tilt, sigma_width)
+    args = (size, box, K, log_z, alpha, w_depth, w_yaw, image_size, tilt, sigma_width)
     r = _residuals(p, *args)
     cost = (r**2).sum(1)
     lam = torch.full((B,), 1e-2, dtype=dtype)
@@ -214,15 +223,4 @@ def fit_box(
         lam = torch.where(better, lam / 3, lam * 4).clamp(1e-7, 1e7)
     center, rotation = _pose(p, K, tilt)
     extent = projected_extent(center, size, rotation, K)
-    return BoxFit(
-        center=center,
-        yaw=_wrap(p[:, 3] + azimuth(center)),
-        alpha=_wrap(p[:, 3]),
-        rotation=rotation,
-        box_iou=box_iou_2d(extent, box),
-    )
-
-
-def alpha_candidates(n: int) -> Tensor:
-    """n allocentric yaws evenly over [0, π) (a box is the same box turned by π)."""
-    return torch.arange(n, dtype=torch.float64) * (math.pi / n)
+    return BoxFit(center=center, rotation=rotation, box_iou=box_iou_2d(extent, box))

@@ -35,7 +35,14 @@ import torch
 from torch import Tensor
 
 from model import geometry
-from model.box_fit import SIGMA_BOX, BoxFit, allocentric_yaw, box_iou_2d, fit_box, projected_extent
+from model.box_fit import (
+    SIGMA_BOX,
+    allocentric_yaw,
+    box_iou_2d,
+    clip_extent,
+    fit_box,
+    projected_extent,
+)
 from model.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
@@ -44,7 +51,8 @@ from model.ground import normalise_plane, rest_on_plane
 from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
-from model.region import RegionModel, box_numbers, category_prior, crop_region, load_region
+from model.region import RegionModel, box_numbers, crop_region, load_region
+from model.size_priors import size_prior
 from model.text3d import format_box_text, parse_box_text
 from model.tokenizer import StreamDecoderLike, Tokenizer
 from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
@@ -53,12 +61,12 @@ logger = logging.getLogger(__name__)
 
 # Config fields that change no weight and may differ from the card at inference time.
 INFERENCE_SETTINGS = ("dense_window",)
-# The heads' own box is trusted for a box prompt when its projection overlaps the prompt box
-# at least this much (model/box_fit.py; `Grounder._fit_boxes`); their depth then weighs with
-# this log-depth sigma against the box.
+# Box prompts (`Grounder._fit_boxes`, model/box_fit.py), chosen on the synthetic selection
+# seeds: the heads' own box is trusted when its projection overlaps the prompt box at least
+# TRUST_IOU, their depth then weighs with log-sigma SIGMA_DEPTH_TRUSTED against the box; a fit
+# that overlaps its prompt less than MIN_PROMPT_IOU is refitted with a tight width.
 TRUST_IOU = 0.3
 SIGMA_DEPTH_TRUSTED = 0.15
-FIT_YAW = True
 MIN_PROMPT_IOU = 0.5
 SIGMA_WIDTH = 0.3  # the box width is fitted loosely: it depends on the yaw (model/box_fit.py)
 Task = Literal["ground", "vqa"]
@@ -326,7 +334,7 @@ def _prompt_geometry(
     text: str,
 ) -> dict[str, Any]:
     """The `PreparedInput` fields that carry the prompt's geometry (already checked)."""
-    prior = category_prior(text)
+    prior = size_prior(text)
     out: dict[str, Any] = {"size_prior": prior}
     if point_2d is not None:
         out["point_2d"] = (float(point_2d[0]), float(point_2d[1]))
@@ -649,9 +657,9 @@ class Grounder:
     ) -> list[Box3DPrediction]:
         """Apply what the prompt's geometry and the size table know to the heads' boxes.
 
-        - a box prompt: yaw and size from the region reader (or the heads' yaw and the size
-          table's prior without one), then the translation that fits the prompt box, weighed
-          against the heads' depth where the two agree within a factor e^`DEPTH_GATE`;
+        - a box prompt: the translation that fits the prompt box, with the heads' size, yaw
+          and depth where their own box meets the prompt, else the region reader's yaw and
+          size (`_fit_boxes`);
         - a point prompt is any pixel of the object (not its centre): the heads' box stands;
         - a caption naming a category the model was not trained on: the size table's prior.
         """
@@ -694,8 +702,7 @@ class Grounder:
         rotation = torch.tensor([p.rotation for p in predictions], dtype=torch.float64)
         size = torch.tensor([p.size for p in predictions], dtype=torch.float64)
         alpha = allocentric_yaw(rotation, center)
-        own = projected_extent(center, size, rotation, K)
-        own = torch.minimum(torch.maximum(own, torch.zeros_like(own)), wh.repeat(1, 2))
+        own = clip_extent(projected_extent(center, size, rotation, K), wh)
         trusted = box_iou_2d(own, box) >= TRUST_IOU  # (B,)
         up = rotation[:, :, 1]
         level = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(up)
@@ -723,7 +730,6 @@ class Grounder:
             sigma_depth=sigma,
             image_size=wh,
             up=up,
-            fit_yaw=FIT_YAW,
             sigma_width=SIGMA_WIDTH,
         )
         # A box prompt never comes back off its box: where the loose-width fit overlaps the
@@ -734,15 +740,7 @@ class Grounder:
             tight = fit_box(
                 size, box, K, alpha, image_size=wh, up=up, sigma_yaw=math.inf, sigma_width=SIGMA_BOX
             )
-            better = off & (tight.box_iou > fits.box_iou)
-            fits = BoxFit(
-                *(
-                    torch.where(better.view(-1, *[1] * (a.ndim - 1)), b, a)
-                    for a, b in zip(
-                        dataclasses.astuple(fits), dataclasses.astuple(tight), strict=True
-                    )
-                )
-            )
+            fits = fits.where(off & (tight.box_iou > fits.box_iou), tight)
         out = []
         for i, (item, pred) in enumerate(zip(items, predictions, strict=True)):
             if bool(trusted[i]):

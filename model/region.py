@@ -43,7 +43,6 @@ from torch import Tensor, nn
 
 from model.box_fit import allocentric_yaw
 from model.efficientnet import PRETRAINED_NAME, WEIGHTS_SHA256, EfficientNetLite, load_pretrained
-from model.size_priors import ALL_PRIORS, canonical_category
 
 if TYPE_CHECKING:
     from model.data.synthetic import SyntheticConfig
@@ -90,12 +89,6 @@ def box_numbers(box: Sequence[float], K: np.ndarray, prior: Sequence[float] | No
         ],
         dtype=np.float32,
     )
-
-
-def category_prior(text: str) -> tuple[float, float, float] | None:
-    """The size table's (L, H, W) for the category a caption names, or None."""
-    category = canonical_category(text)
-    return None if category is None else ALL_PRIORS[category]
 
 
 def crop_tensor(crops: Sequence[np.ndarray]) -> Tensor:
@@ -179,8 +172,9 @@ class RegionModel(nn.Module):
         features = self.backbone.forward_features(x)[1]  # (B, 1280, 4, 4)
         logits, log_residual = self.head(features, torch.from_numpy(np.stack(numbers)).to(device))
         base = np.array([p if p is not None else FALLBACK_SIZE for p in priors], dtype=np.float64)
-        residual = log_residual.double().cpu().numpy().clip(-1.0, 1.0)
-        size = base * np.exp(residual if self.size_residual else 0.0 * residual)
+        size = base
+        if self.size_residual:
+            size = base * np.exp(log_residual.double().cpu().numpy().clip(-1.0, 1.0))
         return RegionEstimate(
             alpha=decode_yaw(logits.cpu()).numpy(),
             size=size,
