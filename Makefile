@@ -10,7 +10,7 @@ $(BIN)/llmi3d: pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet $(TORCH)
-	$(BIN)/pip install --quiet -e '.[server,dev,bench,ray]'
+	$(BIN)/pip install --quiet -e '.[server,dev,bench,ray,train]'
 	touch $(BIN)/llmi3d
 
 setup: $(BIN)/llmi3d

@@ -116,16 +116,26 @@ class EfficientNetLite(nn.Module):
         """(B, 3, H, W) RGB in [0, 1] → ImageNet-normalised input."""
         return (rgb - self.mean) / self.std
 
-    def forward_features(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
+    def trunk(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
         """(B, 3, H, W) RGB in [0, 1] → (stride-16 map (B, 112, H/16, W/16),
-        head map (B, 1280, H/32, W/32))."""
+        last block's map (B, 320, H/32, W/32)), before the 1×1 head convolution."""
         x = F.relu6(self._bn0(self._conv_stem(self.normalise(rgb))))  # (B, 32, H/2, W/2)
         mid = x
         for i, block in enumerate(self._blocks):
             x = block(x)
             if i == self.stride16_block:
                 mid = x  # (B, 112, H/16, W/16)
-        return mid, F.relu6(self._bn1(self._conv_head(x)))  # (B, 1280, H/32, W/32)
+        return mid, x
+
+    def head_map(self, x: Tensor) -> Tensor:
+        """The last block's map (B, 320, h, w) → the head map (B, 1280, h, w)."""
+        return F.relu6(self._bn1(self._conv_head(x)))
+
+    def forward_features(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, 3, H, W) RGB in [0, 1] → (stride-16 map (B, 112, H/16, W/16),
+        head map (B, 1280, H/32, W/32))."""
+        mid, x = self.trunk(rgb)
+        return mid, self.head_map(x)
 
     def classify(self, rgb: Tensor) -> Tensor:
         """ImageNet logits (B, 1000): the pretrained classifier, for checking the weights."""

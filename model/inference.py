@@ -690,7 +690,8 @@ class Grounder:
         """The box-prompt step of `use_prompt_geometry` (model/box_fit.py).
 
         The heads' box is *trusted* when its projection already overlaps the prompt box
-        (2D IoU >= TRUST_IOU): the scene looks like the ones they learnt, and their size, yaw,
+        (2D IoU >= TRUST_IOU) and the caption names a category they were trained on: the scene
+        looks like the ones they learnt, and their size, yaw,
         tilt and depth (as a prior, SIGMA_DEPTH_TRUSTED) go into the fit, which only moves the
         translation to fit the box. Otherwise (a photograph unlike their training scenes) the
         size and yaw come from the region reader (or the size table and the heads' yaw without
@@ -703,7 +704,10 @@ class Grounder:
         size = torch.tensor([p.size for p in predictions], dtype=torch.float64)
         alpha = allocentric_yaw(rotation, center)
         own = clip_extent(projected_extent(center, size, rotation, K), wh)
-        trusted = box_iou_2d(own, box) >= TRUST_IOU  # (B,)
+        # The heads learnt sizes only for the synthetic world's categories (CATEGORY_SIZES):
+        # for any other category their box is never trusted, however well it overlaps.
+        known = torch.tensor([self._knows(it) for it in items])
+        trusted = (box_iou_2d(own, box) >= TRUST_IOU) & known  # (B,)
         up = rotation[:, :, 1]
         level = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(up)
         up = torch.where(trusted[:, None], up, level)

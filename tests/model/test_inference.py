@@ -480,13 +480,37 @@ def test_a_box_prompt_comes_back_on_the_prompt_box(grounder: Grounder, box: tupl
     assert pred.depth > 0
 
 
-def test_an_untrusted_box_uses_the_size_table(grounder: Grounder) -> None:
+def test_a_box_of_a_category_the_heads_never_learnt_uses_the_size_table(
+    grounder: Grounder,
+) -> None:
+    """Vans are not in the synthetic world the heads learnt: wherever their box lands, the
+    size is the table's van and the heads' box is not used."""
     K = intrinsics(1242, 375, 721.5)
     box = (600.0, 170.0, 700.0, 250.0)
-    item = GroundingInput(image(375, 1242, 4), K, "the van", box_2d=box)
-    (pred,) = grounder.ground([grounder.prepare(item)])
-    if "model" not in pred.depth_sources:  # the random heads missed the box: the table's van
+    for seed in range(6):
+        item = GroundingInput(image(375, 1242, seed), K, "the van", box_2d=box)
+        (pred,) = grounder.ground([grounder.prepare(item)])
+        assert "model" not in pred.depth_sources
         np.testing.assert_allclose(pred.size, (5.08, 2.21, 1.90))
+
+
+@pytest.mark.parametrize(("caption", "trusted"), [("the car", True), ("the van", False)])
+def test_the_heads_box_is_trusted_only_for_categories_they_learnt(
+    grounder: Grounder, caption: str, trusted: bool
+) -> None:
+    """A heads' box whose projection is the prompt box is used (size, yaw, depth) for a car,
+    which the synthetic world has, and never for a van, which it has not."""
+    K = intrinsics(1242, 375, 721.5)
+    R = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    heads = Box3DPrediction("x", (0.0, 0.0), 12.0, (1.0, 1.2, 12.0), (4.2, 1.5, 1.8), R)
+    t = [torch.tensor(np.asarray(a, dtype=np.float64)) for a in (heads.center, heads.size, R)]
+    box = tuple(float(v) for v in geometry.bbox_2d_from_box(*t, torch.from_numpy(K), 1242, 375))
+    item = grounder.prepare(GroundingInput(image(375, 1242, 0), K, caption, box_2d=box))
+    (pred,) = grounder.use_prompt_geometry([item], [heads])
+    assert ("model" in pred.depth_sources) is trusted
+    expected = (4.2, 1.5, 1.8) if trusted else (5.08, 2.21, 1.90)
+    if trusted or grounder.region is None:
+        np.testing.assert_allclose(pred.size, expected, atol=1e-9)
 
 
 def test_a_caption_of_an_unseen_category_gets_the_table_size(grounder: Grounder) -> None:

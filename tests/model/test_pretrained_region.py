@@ -175,3 +175,90 @@ def test_a_region_checkpoint_stores_only_the_head_and_names_its_backbone(tmp_pat
     save_checkpoint(tmp_path / "other", head, card)
     with pytest.raises(ValueError, match="built on"):
         load_region(tmp_path / "other.safetensors")
+
+
+# ------------------------------------------------------------------ training that transfers
+
+
+def test_the_texture_photos_load_from_the_installed_wheel() -> None:
+    from model.data.photos import PHOTO_FILES, load_photos, photo_patch
+
+    photos = load_photos()
+    assert len(photos) == len(PHOTO_FILES)  # `make setup` installs the train extra
+    patch = photo_patch(photos, np.random.default_rng(0), 40, 90)
+    assert patch.shape == (40, 90, 3) and patch.dtype == np.uint8 and patch.std() > 5
+
+
+def test_photo_augmentation_keeps_the_image_edge_black_and_changes_the_object() -> None:
+    from model.data.photos import load_photos
+    from model.region import _photo_augment
+
+    crop = np.full((CROP, CROP, 3), 120, np.uint8)
+    crop[:, :20] = 0  # outside the image
+    ids = np.zeros((CROP, CROP), np.uint8)
+    ids[40:90, 40:90] = 1
+    changed = np.zeros((CROP, CROP), bool)
+    for seed in range(20):
+        out = _photo_augment(crop, ids, load_photos(), np.random.default_rng(seed))
+        assert out.shape == crop.shape and out.dtype == np.uint8
+        changed |= (out != crop).any(-1)
+    assert changed[40:90, 40:90].any() and changed[:, 20:][ids[:, 20:] == 0].any()
+
+
+def test_truncation_cuts_the_image_and_ends_the_box_at_the_cut() -> None:
+    from model.region import _truncate
+
+    image = np.full((100, 200, 3), 50, np.uint8)
+    box = np.array([40.0, 20.0, 140.0, 80.0])
+    for seed in range(12):
+        cut, new = _truncate(image, box, np.random.default_rng(seed))
+        assert (new[:2] >= box[:2]).all() and (new[2:] <= box[2:]).all()
+        assert (new[2] - new[0]) * (new[3] - new[1]) < 0.9 * 100 * 60  # 15-50 % cut off
+        x1, y1, x2, y2 = (round(v) for v in new)
+        assert (cut[y1 + 1 : y2 - 1, x1 + 1 : x2 - 1] == 50).all()  # the box keeps its pixels
+        assert (cut == 0).any() and (image == 50).all()  # the input is not touched
+
+
+def test_a_fine_tuned_head_conv_replaces_the_pretrained_one_and_round_trips(
+    tmp_path, lite0
+) -> None:
+    from model.checkpoint import read_model_card, save_checkpoint
+    from model.region import TRUNK_CHANNELS, load_region, region_card
+
+    model = RegionModel(lite0)
+    last = torch.rand(2, TRUNK_CHANNELS, 4, 4)
+    frozen = model.features(last)
+    torch.testing.assert_close(frozen, lite0.head_map(last))
+    model.head = RegionHead(tune_head_conv=True)
+    model.head.head_conv.weight.data.copy_(lite0._conv_head.weight)
+    torch.testing.assert_close(model.features(last), frozen)
+    model.head.head_conv.weight.data.mul_(1.5)
+    tuned = model.features(last)
+    assert not torch.allclose(tuned, frozen)
+    card = {
+        "config": {"name": "region"},
+        "config_name": "region",
+        "tokenizer": {},
+        "training": {},
+        "metrics": {},
+        "region": region_card(tune_head_conv=True),
+    }
+    save_checkpoint(tmp_path / "tuned", model.head, card)
+    stored = read_model_card(tmp_path / "tuned")
+    assert stored["region"]["pretrained"]["frozen"] is False
+    assert stored["region"]["pretrained"]["fine_tuned"] == ["_conv_head"]
+    loaded = load_region(tmp_path / "tuned.safetensors")
+    torch.testing.assert_close(loaded.features(last), tuned)
+    torch.testing.assert_close(lite0.head_map(last), frozen)  # the backbone is not modified
+
+
+def test_region_crops_cache_round_trips(tmp_path) -> None:
+    from model.region import RegionData
+
+    data = RegionData(
+        torch.rand(3, 320, 4, 4).half(), torch.rand(3, 9), torch.rand(3), torch.rand(3, 3)
+    )
+    data.save(tmp_path / "d.safetensors")
+    back = RegionData.load(tmp_path / "d.safetensors")
+    for k, v in vars(data).items():
+        torch.testing.assert_close(getattr(back, k), v)
