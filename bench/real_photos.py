@@ -184,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", help="results JSON (default bench/results/real_photos-MODEL.json)")
     p.add_argument("--picture", help="also draw frames with the boxes to this PNG")
     p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--region", help="a region reader checkpoint to use instead of the model card's")
     p.add_argument("--note", default="", help="why this run (kept in the run log)")
     p.add_argument("--log", default=str(RESULTS / "real_photos_runs.jsonl"), help="run log")
     args = p.parse_args(argv)
@@ -191,6 +192,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     samples = list(load_dataset(f"real:{args.data}"))
     grounder = load_grounder(args.model)
+    if args.region:
+        from model.region import load_region
+
+        grounder.region = load_region(args.region).to(grounder.device)
     rows: dict[str, Any] = {}
     boxes: dict[str, list[Box3DPrediction]] = {}
     for kind in KINDS:
@@ -215,6 +220,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     result = {
         "model": grounder.name,
+        "region": args.region or "the model card's",
         "data": args.data,
         "n_objects": len(samples),
         "n_unique_category": len(unique),
@@ -228,6 +234,7 @@ def main(argv: list[str] | None = None) -> int:
     log = {
         "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "model": grounder.name,
+        "region": args.region or "the model card's",
         "data": args.data,
         "note": args.note,
         "box_acc25": rows["box"]["Acc@0.25"],

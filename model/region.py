@@ -52,9 +52,15 @@ logger = logging.getLogger(__name__)
 CROP = 128  # side of the region crop, px (Lite0 stride 32 → a 4×4 map)
 CONTEXT = 1.2  # crop side / longest box side: a margin of context around the object
 BINS = 24  # allocentric yaw bins over [0, π): 7.5° each
+PEAK_HALF_WIDTH = 2  # bins each side of the top bin that `decode_yaw(peak=True)` averages
 FALLBACK_SIZE = (1.0, 1.0, 1.0)  # (L, H, W) m when the caption names no known category
 TRUNK_CHANNELS = 320  # Lite0's last block, before the head convolution
 N_BOX_NUMBERS = 9  # 5 box numbers + 3 log prior sizes + 1 "prior known" flag
+# How the yaw is read at inference (chosen on synthetic validation crops, bench/region_decode.py).
+FLIP_AVERAGE = False
+PEAK_DECODE = False
+# A left-right mirror of the image negates the box centre's x (the first box number).
+MIRROR_NUMBERS = torch.tensor([-1.0] + [1.0] * (N_BOX_NUMBERS - 1))
 SIZE_RESIDUAL_GAIN = 0.95  # the size head must cut the prior's held-out log-size error by 5 %
 
 
@@ -141,10 +147,22 @@ def bin_centres() -> Tensor:
     return (torch.arange(BINS, dtype=torch.float64) + 0.5) * (math.pi / BINS)
 
 
-def decode_yaw(logits: Tensor) -> Tensor:
-    """(B, BINS) → (B,) α in [0, π): the circular mean (period π) of the softmax over bins."""
-    p = logits.double().softmax(-1)  # (B, BINS)
-    two = 2 * bin_centres()
+def decode_yaw(logits: Tensor, peak: bool = False) -> Tensor:
+    """(B, BINS) → (B,) α in [0, π): the circular mean (period π) of the softmax over bins,
+    or with `peak` over the highest bin and its two neighbours each side only (a two-peaked
+    distribution, such as a mirror ambiguity, then gives one of its peaks, not the middle)."""
+    return decode_yaw_probs(logits.double().softmax(-1), peak)
+
+
+def decode_yaw_probs(p: Tensor, peak: bool = False) -> Tensor:
+    """`decode_yaw` from bin probabilities (B, BINS)."""
+    p = p.double()
+    if peak:
+        top = p.argmax(-1, keepdim=True)  # (B, 1)
+        offset = torch.arange(BINS, device=p.device)[None] - top  # (B, BINS)
+        offset = torch.remainder(offset + BINS // 2, BINS) - BINS // 2
+        p = p * (offset.abs() <= PEAK_HALF_WIDTH)
+    two = 2 * bin_centres().to(p.device)
     mean = torch.stack([(p * two.cos()).sum(-1), (p * two.sin()).sum(-1)], -1)  # (B, 2)
     return torch.atan2(mean[:, 1], mean[:, 0]).remainder(2 * math.pi) / 2
 
@@ -189,18 +207,33 @@ class RegionModel(nn.Module):
         crops: Sequence[np.ndarray],
         numbers: Sequence[np.ndarray],
         priors: Sequence[tuple[float, float, float] | None],
+        flip: bool = FLIP_AVERAGE,
+        peak: bool = PEAK_DECODE,
     ) -> RegionEstimate:
-        """Prepared crops (`crop_region`), their `box_numbers` and size priors → yaw and size."""
+        """Prepared crops (`crop_region`), their `box_numbers` and size priors → yaw and size.
+
+        `flip`: also read the mirrored crop (α → −α, which reverses the bins) and average the
+        two; `peak`: decode the yaw around its most likely bin (`decode_yaw`)."""
         device = next(self.head.parameters()).device
         x = crop_tensor(crops).to(device)
+        nums = torch.from_numpy(np.stack(numbers)).to(device)
+        if flip:
+            x = torch.cat([x, x.flip(-1)])
+            nums = torch.cat([nums, nums * MIRROR_NUMBERS.to(device)])
         features = self.features(self.backbone.trunk(x)[1])  # (B, 1280, 4, 4)
-        logits, log_residual = self.head(features, torch.from_numpy(np.stack(numbers)).to(device))
+        logits, log_residual = self.head(features, nums)
+        probs = logits.double().softmax(-1).cpu()
+        log_residual = log_residual.double().cpu()
+        if flip:
+            b = len(crops)
+            probs = (probs[:b] + probs[b:].flip(-1)) / 2
+            log_residual = (log_residual[:b] + log_residual[b:]) / 2
         base = np.array([p if p is not None else FALLBACK_SIZE for p in priors], dtype=np.float64)
         size = base
         if self.size_residual:
-            size = base * np.exp(log_residual.double().cpu().numpy().clip(-1.0, 1.0))
+            size = base * np.exp(log_residual.numpy().clip(-1.0, 1.0))
         return RegionEstimate(
-            alpha=decode_yaw(logits.cpu()).numpy(),
+            alpha=decode_yaw_probs(probs, peak).numpy(),
             size=size,
             prior_known=np.array([p is not None for p in priors]),
         )

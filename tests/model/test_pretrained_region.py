@@ -262,3 +262,36 @@ def test_region_crops_cache_round_trips(tmp_path) -> None:
     back = RegionData.load(tmp_path / "d.safetensors")
     for k, v in vars(data).items():
         torch.testing.assert_close(getattr(back, k), v)
+
+
+def test_peak_decoding_picks_one_peak_of_a_two_peaked_yaw() -> None:
+    from model.region import bin_centres
+
+    probs = torch.zeros(1, BINS, dtype=torch.float64)
+    probs[0, 3], probs[0, 9] = 0.55, 0.45  # two peaks 45° apart: the mean lies between them
+    logits = probs.clamp(min=1e-9).log()
+    peak = float(decode_yaw(logits, peak=True))
+    assert abs(peak - float(bin_centres()[3])) < 1e-6
+    assert abs(float(decode_yaw(logits)) - float(bin_centres()[3])) > 0.2
+
+
+def test_mirror_averaging_is_mirror_symmetric(lite0) -> None:
+    """Reading a crop with its mirror averaged in, and reading the mirrored crop the same
+    way, give yaws that mirror each other (α ↔ −α mod π), whatever the head's weights."""
+    torch.manual_seed(0)
+    model = RegionModel(lite0).eval()
+    for p in model.head.parameters():
+        p.data.normal_(0, 0.05)
+    rng = np.random.default_rng(0)
+    crops = [rng.integers(0, 255, (CROP, CROP, 3), dtype=np.uint8) for _ in range(3)]
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    numbers = [box_numbers((10 + 40 * i, 10, 90, 70), K, (3.9, 1.5, 1.6)) for i in range(3)]
+    mirrored = [c[:, ::-1].copy() for c in crops]
+    mirrored_numbers = [n * np.array([-1.0] + [1.0] * (len(n) - 1), np.float32) for n in numbers]
+    a = model.estimate(crops, numbers, [None] * 3, flip=True).alpha
+    b = model.estimate(mirrored, mirrored_numbers, [None] * 3, flip=True).alpha
+    d = np.remainder(a + b, math.pi)
+    assert np.minimum(d, math.pi - d).max() < 1e-4
+    plain = model.estimate(crops, numbers, [None] * 3, flip=False).alpha
+    d = np.remainder(plain - a, math.pi)
+    assert np.minimum(d, math.pi - d).max() > 1e-3  # the mirror does change the reading
