@@ -57,8 +57,8 @@ FALLBACK_SIZE = (1.0, 1.0, 1.0)  # (L, H, W) m when the caption names no known c
 TRUNK_CHANNELS = 320  # Lite0's last block, before the head convolution
 N_BOX_NUMBERS = 9  # 5 box numbers + 3 log prior sizes + 1 "prior known" flag
 # How the yaw is read at inference (chosen on synthetic validation crops, bench/region_decode.py).
-FLIP_AVERAGE = False
-PEAK_DECODE = False
+FLIP_AVERAGE = True
+PEAK_DECODE = True
 # A left-right mirror of the image negates the box centre's x (the first box number).
 MIRROR_NUMBERS = torch.tensor([-1.0] + [1.0] * (N_BOX_NUMBERS - 1))
 SIZE_RESIDUAL_GAIN = 0.95  # the size head must cut the prior's held-out log-size error by 5 %
