@@ -47,6 +47,7 @@ from model.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
+from model.detector import Detector, load_detector, prompted_box
 from model.ground import normalise_plane, rest_on_plane
 from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
@@ -95,7 +96,8 @@ class Box3DPrediction:
     size: tuple[float, float, float]  # (length, height, width) metres
     rotation: tuple[tuple[float, float, float], ...]  # (3, 3) R: object axes -> camera axes
     # What set the depth: "model" (the heads' geometry projection), "box_fit" (the translation
-    # that fits the prompt box, model/box_fit.py), "ground_plane" (model/ground.py).
+    # that fits the prompt box, model/box_fit.py), "ground_plane" (model/ground.py);
+    # "detector": the box fitted was the 2D detector's for a caption or point (model/detector.py).
     depth_sources: tuple[str, ...] = ("model",)
 
 
@@ -136,6 +138,9 @@ class PreparedInput:
     region_crop: np.ndarray | None = None  # (CROP, CROP, 3) uint8
     region_numbers: np.ndarray | None = None  # (N_BOX_NUMBERS,) float32
     size_prior: tuple[float, float, float] | None = None
+    # box_2d is the 2D detector's box for a caption or point prompt (model/detector.py): the
+    # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
+    detected: bool = False
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""
@@ -294,14 +299,24 @@ def _box_tail_ids(tokenizer: Tokenizer, config: LLMI3DConfig, task: Task) -> lis
 
 
 def prepare_input(
-    item: GroundingInput, config: LLMI3DConfig, tokenizer: Tokenizer
+    item: GroundingInput,
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+    detector: Detector | None = None,
 ) -> PreparedInput:
-    """`Grounder.prepare` without a Grounder (thread-safe, CPU only)."""
+    """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
+
+    With a `detector`, a caption or point prompt to ground with no box gets the detector's box
+    for it (`model.detector.prompted_box`), if it finds one, as its geometry."""
     if item.task not in ("ground", "vqa"):
         raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = _prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
+    box, found = item.box_2d, None
+    if detector is not None and item.task == "ground" and box is None:
+        found = prompted_box(detector, item.image, item.text, item.point_2d)
+        box = None if found is None else found.box
     ids = _prompt_ids(tokenizer, config, item.text, item.history)
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
@@ -322,7 +337,8 @@ def prepare_input(
         task=item.task,
         label=item.text,
         ground_plane=plane,
-        **_prompt_geometry(item.image, item.K, item.box_2d, item.point_2d, item.text),
+        detected=found is not None,
+        **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
 
 
@@ -546,6 +562,8 @@ class Grounder:
         # The prompted region's pretrained reader (model/region.py): yaw and size for box
         # prompts, whose translation then fits the prompt box (model/box_fit.py).
         self.region: RegionModel | None = None
+        # The 2D detector that gives captions and points a box to fit (model/detector.py).
+        self.detector: Detector | None = None
         self.config: LLMI3DConfig = model.config
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
@@ -610,6 +628,7 @@ class Grounder:
         grounder = cls(model, name=name, device=device, num_threads=num_threads, dtype=storage)
         if region is not None:
             grounder.region = load_region(region).to(grounder.device)
+            grounder.detector = load_detector()
         return grounder
 
     # ------------------------------------------------------------------------- preparation
@@ -628,7 +647,7 @@ class Grounder:
 
     def prepare(self, item: GroundingInput) -> PreparedInput:
         """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""
-        return prepare_input(item, self.config, self.tokenizer)
+        return prepare_input(item, self.config, self.tokenizer, self.detector)
 
     def prepare_training(self, sample: GroundingSample) -> PreparedInput:
         """Inputs + targets (head space, depth map, text labels) for `LLMI3D.loss`."""
@@ -661,6 +680,8 @@ class Grounder:
           and depth where their own box meets the prompt, else the region reader's yaw and
           size (`_fit_boxes`);
         - a point prompt is any pixel of the object (not its centre): the heads' box stands;
+        - a caption or point prompt the 2D detector found a box for (`PreparedInput.detected`):
+          that box, fitted as a box prompt's, with "detector" among the depth sources;
         - a caption naming a category the model was not trained on: the size table's prior.
         """
         out = list(predictions)
@@ -671,7 +692,8 @@ class Grounder:
                 self._fit_boxes([batch[i] for i in boxed], [out[i] for i in boxed]),
                 strict=True,
             ):
-                out[i] = pred
+                detected = ("detector",) if batch[i].detected else ()
+                out[i] = dataclasses.replace(pred, depth_sources=(*pred.depth_sources, *detected))
         for i, item in enumerate(batch):
             if item.box_2d is None and item.size_prior is not None and not self._knows(item):
                 out[i] = dataclasses.replace(out[i], size=_lhw(item.size_prior))
