@@ -106,7 +106,11 @@ OPENIMAGES_NAMES: dict[str, str | None] = {
 VEHICLES = frozenset({"car", "van", "truck", "bus", "tram", "trailer", "construction vehicle"})
 
 INPUT_SIDE = 300
-MIN_SCORE = 0.3  # detections below this score are dropped (chosen on synthetic scenes)
+# The least score a detection needs to stand for a prompt, per prompt kind, chosen on synthetic
+# held-out scenes only (bench/detector_threshold.py, seeds 1 000 000 × 500): the lowest at which
+# neither kind's Acc@0.25 falls below the detector-free path's (caption 0.4: 0.248 < 0.258;
+# point 0.3: 0.304 < 0.306). A point needs less: it already says where the object is.
+MIN_SCORE: dict[str, float] = {"caption": 0.5, "point": 0.4}
 NMS_IOU = 0.5
 MAX_DETECTIONS = 100
 REFINE_ZOOM = 4.0  # refinement window side / the box's longest side
@@ -244,7 +248,9 @@ def default_path() -> Path | None:
 class Detector:
     """The Objectron SSD-MobileNetV2 (Open Images V4) on CPU; `detect` is thread-safe."""
 
-    def __init__(self, path: Path, min_score: float = MIN_SCORE, num_threads: int = 1) -> None:
+    def __init__(
+        self, path: Path, min_score: float = min(MIN_SCORE.values()), num_threads: int = 1
+    ) -> None:
         from ai_edge_litert.interpreter import Interpreter
 
         digest = sha256_file(path)
@@ -370,22 +376,30 @@ def choose_detection(
 ) -> Detection | None:
     """The detection a caption or a point prompt means, or None.
 
-    A caption: the highest-scoring detection of the caption's category. A point: among the
-    detections that contain it, those of the caption's category first, then the smallest (a
-    point on a car in front of a bus is on the car), then the highest score."""
+    A caption: the highest-scoring detection of the caption's category. A point: the smallest
+    detection that contains it (a point on a car in front of a bus is on the car), the highest
+    score among equals; of the caption's category when the caption names one (a "Table" box
+    around a point on a sofa is the wrong object's, and on synthetic scenes such boxes cost more
+    than they gave: bench/results/detector_threshold.json)."""
     category = canonical_category(caption)
     if point is None:
         matching = [d for d in detections if d.matches(category)]
         return max(matching, key=lambda d: d.score, default=None)
     around = [d for d in detections if d.contains(point)]
-    return min(around, key=lambda d: (not d.matches(category), d.area, -d.score), default=None)
+    if category is not None:
+        around = [d for d in around if d.matches(category)]
+    return min(around, key=lambda d: (d.area, -d.score), default=None)
 
 
 def prompted_box(
     detector: Detector, image: np.ndarray, caption: str, point: Sequence[float] | None = None
 ) -> Detection | None:
-    """The 2D box a caption or point prompt means: detect, choose (`choose_detection`), refine."""
-    found = choose_detection(detector.detect(image), caption, point)
+    """The 2D box a caption or point prompt means: detect, keep what scores at least the prompt
+    kind's `MIN_SCORE`, choose (`choose_detection`), refine."""
+    least = MIN_SCORE["caption" if point is None else "point"]
+    found = choose_detection(
+        [d for d in detector.detect(image) if d.score >= least], caption, point
+    )
     return None if found is None else detector.refine(image, found)
 
 
