@@ -169,6 +169,7 @@ async def _load(app: FastAPI) -> None:
                 settings.preprocess_processes,
                 grounder.config.to_dict(),
                 grounder.tokenizer.to_dict(),
+                None if grounder.detector is None else str(grounder.detector.path),
             )
             state.preprocess_pool = await anyio.to_thread.run_sync(start)
         start_service = functools.partial(

@@ -3,9 +3,10 @@ tokenize), so that this per-request CPU work does not share the inference proces
 
 Off by default (``preprocess_processes = 0``: the event loop's thread pool does it). With
 ``N > 0`` each of N spawned processes holds the model's config and tokenizer (never its weights)
-and runs `service.grounding.prepare_request` (the caller takes its pixel lease). Only our own
-objects cross the process boundary: request parameters, image bytes, prepared arrays, and
-`ProblemError`s.
+and, when the model has one, its own copy of the 2D detector for caption and point prompts
+(model/detector.py, loaded from the same file), and runs `service.grounding.prepare_request`
+(the caller takes its pixel lease). Only our own objects cross the process boundary: request
+parameters, image bytes, prepared arrays, and `ProblemError`s.
 """
 
 from __future__ import annotations
@@ -21,9 +22,14 @@ if TYPE_CHECKING:
 _prepare: Any = None  # in a pool process: GroundingInput -> PreparedInput
 
 
-def _initialise(config: dict[str, Any], tokenizer: dict[str, Any]) -> None:
+def _initialise(
+    config: dict[str, Any], tokenizer: dict[str, Any], detector: str | None = None
+) -> None:
     global _prepare
+    from pathlib import Path
+
     from model.config import LLMI3DConfig
+    from model.detector import Detector
     from model.inference import prepare_input
     from model.tokenizer import tokenizer_from_dict
 
@@ -31,6 +37,7 @@ def _initialise(config: dict[str, Any], tokenizer: dict[str, Any]) -> None:
         prepare_input,
         config=LLMI3DConfig.from_dict(config),
         tokenizer=tokenizer_from_dict(tokenizer),
+        detector=None if detector is None else Detector(Path(detector)),
     )
 
 
@@ -47,13 +54,17 @@ def run_prepare_request(*args: Any) -> Any:
 
 
 def start_pool(
-    processes: int, config: dict[str, Any], tokenizer: dict[str, Any]
+    processes: int,
+    config: dict[str, Any],
+    tokenizer: dict[str, Any],
+    detector: str | None = None,
 ) -> ProcessPoolExecutor:
+    """`detector`: the path of the serving model's 2D detector file, if it has one."""
     pool = ProcessPoolExecutor(
         max_workers=processes,
         mp_context=multiprocessing.get_context("spawn"),  # no fork of a process with threads
         initializer=_initialise,
-        initargs=(config, tokenizer),
+        initargs=(config, tokenizer, detector),
     )
     # Start the processes now (imports take seconds), not on the first request.
     for future in [pool.submit(int, 0) for _ in range(processes)]:

@@ -63,3 +63,26 @@ def test_pool_gives_the_in_process_answer_and_its_errors(
     assert np.allclose(a["corners_2d"], b["corners_2d"], atol=1e-4)
     assert bad.status_code == 422 and bad.headers["content-type"] == "application/problem+json"
     assert junk.status_code in (400, 415) and "detail" in junk.json()
+
+
+def test_a_pool_process_prepares_with_the_serving_models_detector(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """What `_initialise` gives a pool process: a caption gets the detector's box there too."""
+    import cv2
+
+    from model.detector import default_path
+    from model.inference import Grounder, GroundingInput
+    from service import preprocess
+    from tests.shared_data import shared_data_dir
+
+    monkeypatch.setattr(preprocess, "_prepare", None)
+    tiny = Grounder.from_pretrained("tiny")
+    preprocess._initialise(tiny.config.to_dict(), tiny.tokenizer.to_dict(), str(default_path()))
+    frame = shared_data_dir() / "kitti_000007" / "000007.png"
+    rgb = cv2.cvtColor(cv2.imread(str(frame)), cv2.COLOR_BGR2RGB)
+    K = np.array([[721.54, 0, 609.56], [0, 721.54, 172.85], [0, 0, 1.0]])
+    item = preprocess.prepare_in_pool(GroundingInput(rgb, K, "the car"))
+    assert item.detected and item.box_2d is not None
+    preprocess._initialise(tiny.config.to_dict(), tiny.tokenizer.to_dict())
+    assert not preprocess.prepare_in_pool(GroundingInput(rgb, K, "the car")).detected
