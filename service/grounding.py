@@ -28,6 +28,7 @@ import numpy as np
 
 from service.batcher import Outcome
 from service.chat_engine import ChatEngine, GenerationError
+from service.clock import Clock, first_of
 from service.errors import ProblemError
 from service.fetch import fetch_image
 from service.images import PixelBudget, PixelLease, check_image_limits, decode_data_url
@@ -55,6 +56,7 @@ logger = logging.getLogger(__name__)
 
 Prepare = Callable[["GroundingInput"], "PreparedInput"]
 OnText = Callable[[str], Awaitable[None]]
+History = tuple[tuple[str, str], ...]  # earlier (user, assistant) turns, oldest first
 
 
 @dataclass
@@ -109,7 +111,7 @@ class Result:
 
 
 def grounding_input(
-    image: SessionImage, prompt: Prompt, task: str, history: tuple[tuple[str, str], ...] = ()
+    image: SessionImage, prompt: Prompt, task: str, history: History = ()
 ) -> GroundingInput:
     from model.inference import GroundingInput
 
@@ -125,12 +127,20 @@ def grounding_input(
     )
 
 
-def model_prepare(prepare: Prepare, item: GroundingInput) -> PreparedInput:
-    """``Grounder.prepare``; its ValueErrors are written for the client (400)."""
-    try:
-        return prepare(item)
-    except ValueError as exc:
-        raise ProblemError(400, detail=str(exc)) from None
+def model_prepare(
+    prepare: Prepare, image: SessionImage, prompt: Prompt, task: str, history: History = ()
+) -> PreparedInput:
+    """``Grounder.prepare`` with as many of the latest ``history`` turns as the context takes
+    (the oldest go first); its ValueErrors are written for the client (400)."""
+    turns = history
+    while True:
+        try:
+            return prepare(grounding_input(image, prompt, task, turns))
+        except ValueError as exc:
+            if turns:  # most likely the context: drop the oldest turn, try again
+                turns = turns[1:]
+                continue
+            raise ProblemError(400, detail=str(exc)) from None
 
 
 def decode_session_image(
@@ -162,8 +172,10 @@ def prepare_request(
     budget: PixelBudget | None,
     *,
     prepare: Prepare,
+    history: History = (),
 ) -> Prepared:
-    """Decode (unless given a decoded image), resolve the camera, check the prompt, prepare."""
+    """Decode (unless given a decoded image), resolve the camera, check the prompt, prepare
+    (with the conversation's earlier turns, as many as fit)."""
     started = time.perf_counter()
     if isinstance(image, SessionImage):
         decoded, owned = image, False
@@ -174,7 +186,7 @@ def prepare_request(
     decode_s = time.perf_counter() - started
     try:
         check_prompt_geometry(params.prompt, decoded.width, decoded.height)
-        prepared = model_prepare(prepare, grounding_input(decoded, params.prompt, params.task))
+        prepared = model_prepare(prepare, decoded, params.prompt, params.task, history)
     except BaseException:
         if owned:
             decoded.release()
@@ -210,6 +222,7 @@ class GroundingService:
         max_prompt_chars: int | None = None,
     ) -> None:
         self.grounder = grounder
+        self.clock: Clock = worker.clock  # deadlines: the batcher's clock
         self.settings = settings
         self.worker = worker
         self.engine = engine
@@ -230,11 +243,12 @@ class GroundingService:
         engine_metrics: Any = None,
         pool: Executor | None = None,
         warmup: bool = True,
+        clock: Clock | None = None,
     ) -> GroundingService:
         """Start the inference worker with the chat engine attached (blocks until warm)."""
         from service.worker import InferenceWorker
 
-        worker = InferenceWorker(grounder, settings, metrics)
+        worker = InferenceWorker(grounder, settings, metrics, clock)
         config = grounder.config
         # Below the model's own budget, so a capped answer still gets its <pos> + box.
         max_new = max(1, min(settings.chat_max_new_tokens, config.max_new_tokens - 1))
@@ -298,11 +312,13 @@ class GroundingService:
         moved.lease = image.lease
         return moved
 
-    async def prepare(self, params: GroundParams, image: bytes | SessionImage) -> Prepared:
+    async def prepare(
+        self, params: GroundParams, image: bytes | SessionImage, history: History = ()
+    ) -> Prepared:
         """Decode + checks + ``Grounder.prepare``, off the event loop: in this process's thread
         pool, or in the process pool when there is one and other requests are in flight (a
         lone request skips the pickling round trip; under load the pool frees this GIL)."""
-        if self.pool is None or isinstance(image, SessionImage) or self.in_flight <= 1:
+        if self.pool is None or isinstance(image, SessionImage) or history or self.in_flight <= 1:
             return await anyio.to_thread.run_sync(
                 functools.partial(
                     prepare_request,
@@ -311,6 +327,7 @@ class GroundingService:
                     self.settings,
                     self.budget,
                     prepare=self.grounder.prepare,
+                    history=history,
                 )
             )
         # another process decodes: lease the header's pixel count here, where the budget lives
@@ -332,19 +349,9 @@ class GroundingService:
     ) -> PreparedInput:
         """A chat turn: the question with as much history as the context takes."""
         check_prompt_geometry(prompt, image.width, image.height)
-
-        def prepare() -> PreparedInput:
-            turns = list(history)
-            while True:
-                item = grounding_input(image, prompt, "vqa", tuple(turns))
-                try:
-                    return self.grounder.prepare(item)
-                except ValueError as exc:
-                    if turns:  # most likely the context: drop the oldest turn, try again
-                        turns = turns[1:]
-                        continue
-                    raise ProblemError(400, detail=str(exc)) from None
-
+        prepare = functools.partial(
+            model_prepare, self.grounder.prepare, image, prompt, "vqa", tuple(history)
+        )
         return await anyio.to_thread.run_sync(prepare)
 
     async def run(
@@ -410,10 +417,10 @@ class GroundingService:
         """The one error mapping: 504 past the deadline, 500 (logged elsewhere) for a fault."""
         task = asyncio.ensure_future(future)
         try:
-            return await asyncio.wait_for(asyncio.shield(task), max(deadline - time.monotonic(), 0))
-        except TimeoutError:
-            timeout = self.settings.request_timeout_s
-            raise ProblemError(504, detail=f"no result within the deadline ({timeout} s)") from None
+            if not await first_of(task, self.clock, deadline):
+                timeout = self.settings.request_timeout_s
+                raise ProblemError(504, detail=f"no result within the deadline ({timeout} s)")
+            return task.result()
         except (ProblemError, asyncio.CancelledError):
             raise
         except GenerationError as exc:
@@ -433,7 +440,7 @@ class GroundingService:
             detection_from_prediction(p, ready.K, ready.width, ready.height, include)
             for p in result.predictions
         ]
-        total = time.monotonic() - started
+        total = self.clock() - started
         if self.metrics is not None:
             self.metrics.observe_stage("decode", ready.decode_s)
             self.metrics.observe_stage("preprocess", ready.preprocess_s)
@@ -464,10 +471,12 @@ class GroundingService:
         is_cancelled: Callable[[], bool] = lambda: False,
         request_id: str = "",
         on_text: OnText | None = None,
+        history: History = (),
     ) -> GroundResponse:
-        """The whole pipeline for one request; ``started`` (``time.monotonic``) starts its
-        deadline (default: now); a VQA answer's text deltas go to ``on_text`` as decoded."""
-        started = time.monotonic() if started is None else started
+        """The whole pipeline for one request; ``started`` (on ``self.clock``) starts its
+        deadline (default: now); a VQA answer's text deltas go to ``on_text`` as decoded;
+        ``history``: a conversation's earlier turns (the OpenAI endpoint's messages)."""
+        started = self.clock() if started is None else started
         deadline = started + self.settings.request_timeout_s
         self.check_text(params.prompt.text)
         if type(params) is not GroundParams:  # a GroundRequest: drop its copy of the image
@@ -477,7 +486,7 @@ class GroundingService:
         self.in_flight += 1
         try:
             return await self._ground(
-                params, image, started, deadline, is_cancelled, request_id, on_text
+                params, image, started, deadline, is_cancelled, request_id, on_text, history
             )
         finally:
             self.in_flight -= 1
@@ -491,10 +500,11 @@ class GroundingService:
         is_cancelled: Callable[[], bool],
         request_id: str,
         on_text: OnText | None,
+        history: History,
     ) -> GroundResponse:
         if not isinstance(image, SessionImage):
             image = await self.image_bytes(image)
-        ready = await self.prepare(params, image)
+        ready = await self.prepare(params, image, history)
         try:
             result = await self.run(
                 params,

@@ -24,6 +24,7 @@ from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
 from service.chat_engine import ChatMetrics
+from service.clock import Clock
 from service.errors import install_error_handlers
 from service.grounding import GroundingService
 from service.logs import install_log_redaction
@@ -43,8 +44,11 @@ logger = logging.getLogger(__name__)
 Hook = Callable[[FastAPI], Any]
 
 
-def create_app(settings: Settings | None = None, grounder: Grounder | None = None) -> FastAPI:
-    """The service app. ``grounder`` skips loading (tests inject a shared or fake one)."""
+def create_app(
+    settings: Settings | None = None, grounder: Grounder | None = None, clock: Clock | None = None
+) -> FastAPI:
+    """The service app. ``grounder`` skips loading (tests inject a shared or fake one);
+    ``clock`` (service/clock.py) times deadlines and idle sessions (tests move it by hand)."""
     settings = settings or Settings()
     app = FastAPI(
         title="LLMI3D grounding service",
@@ -55,6 +59,7 @@ def create_app(settings: Settings | None = None, grounder: Grounder | None = Non
     app.state.settings = settings
     app.state.metrics = Metrics()
     app.state.grounder = grounder
+    app.state.clock = clock or Clock()
     app.state.worker = None
     app.state.grounding = None  # service/grounding.py, once the model is loaded
     app.state.preprocess_pool = None  # service/preprocess.py, when preprocess_processes > 0
@@ -178,6 +183,7 @@ async def _load(app: FastAPI) -> None:
             state.metrics,
             engine_metrics=ChatMetrics(state.metrics.registry),
             pool=state.preprocess_pool,
+            clock=state.clock,
         )
         service = await anyio.to_thread.run_sync(start_service)
         state.grounding = service

@@ -158,3 +158,28 @@ class GroundBoxes(BaseModel):
     """The JSON object in the assistant message."""
 
     detections: list[dict[str, Any]]
+
+
+def answer_text(content: str) -> str:
+    """An assistant message without the boxes' JSON that ``assistant_content`` appends."""
+    head, _, tail = content.rpartition("\n")
+    if tail.startswith('{"detections"'):
+        return head.strip()
+    return content.strip()
+
+
+def conversation(messages: list[Message]) -> list[tuple[str, str | None]]:
+    """``(user text, assistant answer or None)`` turns, in order: consecutive user messages
+    join, an assistant message closes the turn (its boxes' JSON dropped), system / developer /
+    tool messages are skipped."""
+    turns: list[tuple[str, str | None]] = []
+    for message in messages:
+        text = "\n".join(t for t in message.texts() if t.strip()).strip()
+        if message.role == "user":
+            if turns and turns[-1][1] is None:  # another part of the same question
+                turns[-1] = (f"{turns[-1][0]}\n{text}".strip(), None)
+            else:
+                turns.append((text, None))
+        elif message.role == "assistant" and turns and turns[-1][1] is None:
+            turns[-1] = (turns[-1][0], answer_text(text))
+    return turns

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from service.batcher import Batcher, Outcome, Slot, WorkItem, shutting_down
+from service.clock import Clock
 from service.metrics import Metrics
 from service.settings import Settings
 
@@ -49,16 +50,20 @@ class Stepper(Protocol):
 class InferenceWorker:
     """Owns ``grounder`` on a dedicated thread; the event loop talks to it through futures."""
 
-    def __init__(self, grounder: Grounder, settings: Settings, metrics: Metrics) -> None:
+    def __init__(
+        self, grounder: Grounder, settings: Settings, metrics: Metrics, clock: Clock | None = None
+    ) -> None:
         self.grounder = grounder
         self.settings = settings
         self.metrics = metrics
+        self.clock = clock or Clock()
         self.batcher = Batcher(
             self._predict,
             max_batch_size=settings.max_batch_size,
             max_wait_s=settings.max_wait_s,
             max_queue=settings.max_queue,
             metrics=metrics,
+            clock=self.clock,
         )
         self._steppers: list[Stepper] = []
         self._stop = threading.Event()
@@ -121,7 +126,7 @@ class InferenceWorker:
     ) -> asyncio.Future[Outcome]:
         """Queue one prepared input; the future resolves with its ``Outcome`` or an error.
 
-        ``deadline`` is a ``time.monotonic()`` value. Without ``slot`` one is reserved here.
+        ``deadline`` is a value of ``self.clock``. Without ``slot`` one is reserved here.
         Must be called from the event loop that awaits the future.
         """
         loop = asyncio.get_running_loop()

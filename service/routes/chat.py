@@ -21,7 +21,9 @@ Server -> client: ``session.created`` (on connect), ``response.text.delta`` ``{d
 ``{status, answer, usage: {tokens, ttft_ms}}``, ``error`` ``{error: problem}`` with an RFC 9457
 body ``{type, title, status, detail, request_id}`` (the session stays open), ``pong``.
 
-Close codes: 1000 idle timeout, 1001 server shutting down, 1008 missing/invalid API key, 1009
+Close codes: 1000 idle timeout (``chat_idle_timeout_s`` / ``LLMI3D_CHAT_IDLE_TIMEOUT_S`` with no
+request frame and no running answer; pings do not count, and the session's image goes back to
+the pixel budget), 1001 server shutting down, 1008 missing/invalid API key, 1009
 frame over ``ws_max_message_bytes``, 1011 internal error, 1013 overloaded or model not ready.
 
 Decoding runs in ``service.chat_engine.ChatEngine`` (continuous batching across sessions) on the
@@ -35,7 +37,6 @@ import contextlib
 import json
 import logging
 import re
-import time
 import uuid
 from collections import deque
 from dataclasses import dataclass
@@ -47,6 +48,7 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 
 from service.auth import api_key_ok, presented_api_key
 from service.chat_engine import ChatMetrics, GenerationError, GenerationStream
+from service.clock import first_of
 from service.errors import ProblemError, from_validation_error, problem_json
 from service.grounding import GroundingService, SessionImage
 from service.schemas import (
@@ -132,6 +134,7 @@ class ChatHub:
         self.service: GroundingService = state.grounding
         self.grounder: Grounder = self.service.grounder
         self.engine = self.service.engine
+        self.clock = self.service.clock  # idle timeouts (tests move it by hand)
         self.metrics = self.engine.metrics or ChatMetrics()
         self.sessions: set[ChatSession] = set()
         self.closing = False
@@ -254,7 +257,10 @@ class ChatSession:
         self.image: SessionImage | None = None  # holds a pixel lease while kept
         self.history: deque[tuple[str, str]] = deque(maxlen=MAX_HISTORY_TURNS)
         self.running: dict[str, _Running] = {}
-        self.last_activity = time.monotonic()
+        # the idle timeout counts from the last frame that asked for work (not a ping) or the
+        # end of the last answer: pings alone cannot hold the session and its image forever
+        self.clock = hub.clock
+        self.last_work = self.clock()
         self._send_lock = asyncio.Lock()
         self._closed = False
 
@@ -344,22 +350,23 @@ class ChatSession:
 
     async def _receive(self) -> dict[str, Any] | None:
         """The next client message, or None once the session is over (idle, closed, gone)."""
-        while True:
-            idle_for = time.monotonic() - self.last_activity
-            timeout = self.settings.chat_idle_timeout_s - idle_for
-            try:
-                async with asyncio.timeout(max(timeout, 0.0)):
-                    message = await self.ws.receive()
-            except TimeoutError:
+        receive = asyncio.ensure_future(self.ws.receive())
+        idle_s = self.settings.chat_idle_timeout_s
+        try:
+            while not await first_of(receive, self.clock, self.last_work + idle_s):
                 if self.running:  # a streaming answer is activity too
-                    self.last_activity = time.monotonic()
+                    self.last_work = self.clock()
                     continue
-                await self.close(CLOSE_NORMAL, "idle timeout")
+                receive.cancel()
+                await self.close(CLOSE_NORMAL, f"idle timeout: no request for {idle_s:g} s")
                 return None
-            if message["type"] == "websocket.disconnect":
-                return None
-            self.last_activity = time.monotonic()
-            return message
+        finally:
+            if not receive.done():
+                receive.cancel()
+        message = receive.result()
+        if message["type"] == "websocket.disconnect":
+            return None
+        return message
 
     async def _on_message(self, message: dict[str, Any]) -> None:
         text, data = message.get("text"), message.get("bytes")
@@ -401,9 +408,11 @@ class ChatSession:
             raise FrameError(from_validation_error(exc, ("frame",)), request_id) from None
 
     async def _dispatch(self, frame: _Frame) -> None:
-        if isinstance(frame, Ping):
+        if isinstance(frame, Ping):  # answered, but not work: it does not reset the idle timer
             await self.send({"type": "pong", "request_id": frame.request_id})
-        elif isinstance(frame, SessionUpdate):
+            return
+        self.last_work = self.clock()
+        if isinstance(frame, SessionUpdate):
             await self._update(frame)
         elif isinstance(frame, RequestCancel):
             await self._cancel(frame.request_id)
@@ -538,7 +547,7 @@ class ChatSession:
     # ---- ground.request ----
 
     async def _ground(self, frame: GroundFrame, rid: str) -> None:
-        started = time.monotonic()
+        started = self.clock()
         params = GroundParams(
             camera=frame.camera, prompt=frame.prompt, task=frame.task, include=frame.include
         )
@@ -631,7 +640,7 @@ class ChatSession:
             logger.exception("chat request %s failed [session %s]", request_id, self.id)
             await self.send_error(ProblemError(500, detail="internal error"), request_id)
         finally:
-            self.last_activity = time.monotonic()
+            self.last_work = self.clock()
 
     async def _cancel(self, request_id: str) -> None:
         running = self.running.get(request_id)

@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import codecs
 import threading
-import time
 from collections.abc import Callable
 from typing import Annotated, Any
 
@@ -104,8 +103,7 @@ async def ground(request: Request, settings: SettingsDep) -> Response:
 
 
 async def _ground(request: Request, settings: Settings) -> Response:
-    started = time.monotonic()
-    ready_worker(request)
+    started = ready_worker(request).clock()
     service: GroundingService = request.app.state.grounding
     # The body first, under its own deadline; only then a queue slot (service.ground): a client
     # trickling its upload holds a connection, never a place in the queue.

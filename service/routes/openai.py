@@ -4,11 +4,14 @@ A transport over ``service.grounding.GroundingService`` like ``/ground``: the sa
 (``Authorization: Bearer``, which is what the ``openai`` client sends), the same limits, the same
 batcher and chat engine. The last user message's text is the question (``llmi3d.task = "vqa"``,
 the default) or the caption (``"ground"``); its ``image_url`` (a data URL) is the image, or the
-latest image of an earlier message. The answer is the assistant message: the answer text, then
-the grounded boxes as a JSON object; the full ``/ground`` response rides in the ``llmi3d``
-extension field. ``stream: true`` sends server-sent events: one chunk per decoded text delta,
-then the JSON, then a last chunk with ``finish_reason`` and ``llmi3d``, then ``data: [DONE]``.
-Errors are OpenAI's ``{"error": {message, type, param, code}}`` with the HTTP status /ground uses.
+latest image of an earlier user message; the earlier user / assistant turns are the
+conversation's history (as a chat session's, oldest dropped first when the context is full;
+system messages are accepted and not read: the model has no system prompt). The answer is
+the assistant message: the answer text, then the grounded boxes as a JSON object; the full
+``/ground`` response rides in the ``llmi3d`` extension field. ``stream: true`` sends
+server-sent events: one chunk per decoded text delta, then the JSON, then a last chunk with
+``finish_reason`` and ``llmi3d``, then ``data: [DONE]``. Errors are OpenAI's
+``{"error": {message, type, param, code}}`` with the HTTP status /ground uses.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from pydantic import ValidationError
 
 from service.auth import WWW_AUTHENTICATE, api_key_ok, presented_api_key
 from service.errors import ProblemError, from_validation_error, request_id_of
-from service.grounding import GroundingService
+from service.grounding import GroundingService, History
 from service.openai_protocol import (
     AssistantMessage,
     ChatCompletion,
@@ -39,6 +42,7 @@ from service.openai_protocol import (
     ModelList,
     Usage,
     assistant_content,
+    conversation,
     openai_error,
 )
 from service.protocol import GroundParams, GroundResponse, Prompt
@@ -83,14 +87,13 @@ async def models(request: Request) -> Response:
     response_model=ChatCompletion,
 )
 async def chat_completions(request: Request) -> Response:
-    started = time.monotonic()
     request_id = request_id_of(request.scope)
     try:
         _check_key(request)
-        ready_worker(request)
+        started = ready_worker(request).clock()
         service: GroundingService = request.app.state.grounding
         body = await _read(request, service)
-        params, image = _to_ground(body)
+        params, image, history = _to_ground(body)
     except ProblemError as problem:
         return _error_response(problem, request_id)
     completion_id = "chatcmpl-" + uuid.uuid4().hex
@@ -103,7 +106,12 @@ async def chat_completions(request: Request) -> Response:
         async def run() -> GroundResponse:
             try:
                 return await service.ground(
-                    params, image, started=started, request_id=request_id, on_text=on_text
+                    params,
+                    image,
+                    started=started,
+                    request_id=request_id,
+                    on_text=on_text,
+                    history=history,
                 )
             finally:
                 await queue.put(None)
@@ -120,7 +128,9 @@ async def chat_completions(request: Request) -> Response:
         events = _stream(service.name, task, queue, first, completion_id)
         return StreamingResponse(events, media_type="text/event-stream")
     try:
-        response = await service.ground(params, image, started=started, request_id=request_id)
+        response = await service.ground(
+            params, image, started=started, request_id=request_id, history=history
+        )
     except ProblemError as problem:
         return _error_response(problem, request_id)
     completion = ChatCompletion(
@@ -152,25 +162,26 @@ async def _read(request: Request, service: GroundingService) -> ChatCompletionRe
         raise from_validation_error(exc) from None
 
 
-def _to_ground(body: ChatCompletionRequest) -> tuple[GroundParams, str]:
-    """The grounding request inside a chat completion: last user text, latest image."""
-    users = [m for m in body.messages if m.role == "user"]
-    if not users:
+def _to_ground(body: ChatCompletionRequest) -> tuple[GroundParams, str, History]:
+    """The grounding request inside a chat completion: the last user message's text, the
+    latest image of any user message, and the earlier (user, assistant) turns as history."""
+    turns = conversation(body.messages)
+    if not turns:
         raise ProblemError(400, detail="messages need a user message")
-    text = "\n".join(t for t in users[-1].texts() if t.strip()).strip()
-    images = [url for m in body.messages for url in m.images()]
+    images = [url for m in body.messages if m.role == "user" for url in m.images()]
     if not images:
         raise ProblemError(400, detail="a user message needs an image_url part (a data URL)")
-    if not text:
-        raise ProblemError(400, detail="the last user message needs a text part")
+    text, last_answer = turns[-1]
+    if not text or last_answer is not None:
+        raise ProblemError(400, detail="the last message needs to be a user message with text")
     ext = body.llmi3d
     try:
         prompt = Prompt(text=text, box_2d=ext.box_2d, point_2d=ext.point_2d)
     except ValidationError as exc:
         raise from_validation_error(exc, ("body", "llmi3d")) from None
-    return GroundParams(
-        camera=ext.camera, prompt=prompt, task=ext.task, include=ext.include
-    ), images[-1]
+    history = tuple((q, a) for q, a in turns[:-1] if q and a is not None)
+    params = GroundParams(camera=ext.camera, prompt=prompt, task=ext.task, include=ext.include)
+    return params, images[-1], history
 
 
 def _usage(params: GroundParams, response: GroundResponse) -> Usage:

@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import base64
 import contextlib
 import socket
@@ -26,6 +27,7 @@ import httpx
 import uvicorn
 from fastapi import FastAPI
 
+from service.clock import Clock
 from service.main import create_app
 from service.server import DrainingServer, uvicorn_options
 from service.settings import Settings
@@ -50,6 +52,61 @@ def data_url(data: bytes, media: str = "image/png") -> str:
     return f"data:{media};base64,{base64.b64encode(data).decode()}"
 
 
+# ---- a clock the test moves ----------------------------------------------------------------
+
+
+class ManualClock(Clock):
+    """``service.clock.Clock`` that stands still until ``advance``: a deadline or an idle timeout
+    passes when the test says so, whatever the machine's speed. Thread-safe (the server's
+    event loop runs in another thread)."""
+
+    def __init__(self, start: float = 1000.0) -> None:
+        self._now = start
+        self._lock = threading.Lock()
+        self._timers: list[tuple[float, asyncio.AbstractEventLoop, asyncio.Future[None]]] = []
+
+    def __call__(self) -> float:
+        with self._lock:
+            return self._now
+
+    async def sleep_until(self, when: float) -> None:
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[None] = loop.create_future()
+        with self._lock:
+            if when <= self._now:
+                return
+            self._timers.append((when, loop, future))
+        await future
+
+    def advance(self, seconds: float) -> None:
+        with self._lock:
+            self._now += seconds
+            due = [timer for timer in self._timers if timer[0] <= self._now]
+            self._timers = [timer for timer in self._timers if timer[0] > self._now]
+        for _, loop, future in due:
+            loop.call_soon_threadsafe(_wake, future)
+
+    def waiting(self) -> int:
+        """Timers not yet due (e.g. requests waiting on their deadline)."""
+        with self._lock:
+            return sum(1 for _, _, future in self._timers if not future.done())
+
+
+def _wake(future: asyncio.Future[None]) -> None:
+    if not future.done():
+        future.set_result(None)
+
+
+def until(condition: Any, what: str, guard_s: float = 60.0) -> None:
+    """Wait for an event the test cannot be told of directly (a guard, not a time window:
+    the test's outcome never depends on how long it takes)."""
+    end = time.monotonic() + guard_s
+    while not condition():
+        if time.monotonic() > end:
+            raise AssertionError(f"never happened: {what}")
+        time.sleep(0.005)
+
+
 # ---- a real uvicorn server in a thread ---------------------------------------------------
 
 
@@ -59,6 +116,15 @@ class LiveServer:
     url: str
     server: uvicorn.Server
     thread: threading.Thread
+
+    @property
+    def ws_url(self) -> str:
+        return self.url.replace("http://", "ws://") + "/chat"
+
+    def call(self, coro: Any, timeout: float = 10.0) -> Any:
+        """Run a coroutine on the server's event loop (e.g. a shutdown hook)."""
+        loop = self.app.state.chat.loop
+        return asyncio.run_coroutine_threadsafe(coro, loop).result(timeout)
 
     def client(self, **kwargs: Any) -> httpx.Client:
         return httpx.Client(base_url=self.url, timeout=kwargs.pop("timeout", 60), **kwargs)
@@ -90,15 +156,26 @@ def free_port() -> int:
 
 @contextlib.contextmanager
 def serve(
-    settings: Settings | None = None, grounder: Any = None, log_level: str = "warning"
+    settings: Settings | None = None,
+    grounder: Any = None,
+    log_level: str = "warning",
+    clock: Clock | None = None,
+    **uvicorn_overrides: Any,
 ) -> Iterator[LiveServer]:
     """uvicorn as ``llmi3d serve`` runs it (service/server.py: limits, draining) on a free
-    loopback port in a thread; yields once /health/ready is 200."""
+    loopback port in a thread; yields once /health/ready is 200. The one live server of the
+    service tests: ``clock`` (a ``ManualClock``) times its deadlines and idle sessions,
+    ``uvicorn_overrides`` replace uvicorn options (e.g. ``ws_max_size``)."""
     settings = settings or tiny_settings()
-    app = create_app(settings, grounder=grounder)
+    app = create_app(settings, grounder=grounder, clock=clock)
     sock = _free_socket()
     port = sock.getsockname()[1]
-    options = {**uvicorn_options(settings), "log_level": log_level, "timeout_graceful_shutdown": 5}
+    options = {
+        **uvicorn_options(settings),
+        "log_level": log_level,
+        "timeout_graceful_shutdown": 5,
+        **uvicorn_overrides,
+    }
     server = DrainingServer(uvicorn.Config(app, lifespan="on", **options))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
@@ -188,16 +265,35 @@ def crafted_png(width: int, height: int, rows: int | None = None, colour_type: i
     )
 
 
-class SlowGrounder:
-    """Wraps a Grounder: ``ground`` sleeps ``delay`` s first and records the labels it ran;
-    with ``step_gate``, chat decoding steps wait until that file exists."""
+Gate = Path | threading.Event  # a file that appears (another process) or an event
 
-    def __init__(self, inner: Any, delay: float, step_gate: Path | None = None) -> None:
+
+def _wait(gate: Gate | None) -> None:
+    if isinstance(gate, threading.Event):
+        gate.wait()
+    while isinstance(gate, Path) and not gate.exists():
+        time.sleep(0.01)
+
+
+class SlowGrounder:
+    """Wraps a Grounder: ``ground`` sleeps ``delay`` s first (or, with ``ground_gate``, waits
+    until the gate opens) and records the labels it started (``entered``) and ran; with
+    ``step_gate``, chat decoding steps wait for their gate."""
+
+    def __init__(
+        self,
+        inner: Any,
+        delay: float = 0.0,
+        step_gate: Gate | None = None,
+        ground_gate: Gate | None = None,
+    ) -> None:
         self.inner = inner
         self.delay = delay
-        self.step_gate = step_gate  # decoding steps wait until this file exists
+        self.step_gate = step_gate
+        self.ground_gate = ground_gate
         self.name = inner.name
         self.config = inner.config
+        self.entered: list[str] = []  # labels of batches that reached ground(), gate or not
         self.ran: list[str] = []
         self.batches: list[int] = []
         self.lock = threading.Lock()
@@ -208,6 +304,9 @@ class SlowGrounder:
     def ground(self, batch: list[Any]) -> list[Any]:
         if batch and batch[0].label == "warm-up":
             return self.inner.ground(batch)
+        with self.lock:
+            self.entered.extend(item.label for item in batch)
+        _wait(self.ground_gate)
         time.sleep(self.delay)
         with self.lock:
             self.ran.extend(item.label for item in batch)
@@ -215,6 +314,5 @@ class SlowGrounder:
         return self.inner.ground(batch)
 
     def step(self, live: list[Any]) -> Any:
-        while self.step_gate is not None and not self.step_gate.exists():
-            time.sleep(0.01)
+        _wait(self.step_gate)
         return self.inner.step(live)

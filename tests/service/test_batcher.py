@@ -401,29 +401,39 @@ def test_queue_overflow_is_503_with_retry_after(kitti_png, tiny_grounder):
 
 
 def test_deadline_gives_504_and_the_expired_item_never_runs(kitti_png, tiny_grounder):
+    """On a clock the test moves: "first" is held in the model, "second" waits in the queue;
+    the deadline passes for both -> both 504, and the worker drops "second" unrun."""
     import httpx
-    from servicekit import assert_problem, data_url
+    from servicekit import ManualClock, SlowGrounder, assert_problem, data_url, serve, until
 
-    slow, server = _slow_server(tiny_grounder, 0.6, max_batch_size=1, request_timeout_s=0.4)
+    gate, clock = threading.Event(), ManualClock()
+    slow = SlowGrounder(tiny_grounder, ground_gate=gate)
+    settings = tiny_settings(max_batch_size=1, max_wait_ms=0, request_timeout_s=30)
     url = data_url(kitti_png)
-    with server as live:
+    with serve(settings, grounder=slow, clock=clock) as live:
 
         async def main() -> list[httpx.Response]:
             async with live.async_client() as client:
-                first = asyncio.create_task(
-                    client.post("/ground", json={"image": url, "prompt": {"text": "first"}})
-                )
-                await asyncio.sleep(0.1)
-                second = client.post("/ground", json={"image": url, "prompt": {"text": "second"}})
-                return list(await asyncio.gather(first, second))
+
+                def post(text: str) -> asyncio.Task[httpx.Response]:
+                    body = {"image": url, "prompt": {"text": text}}
+                    return asyncio.create_task(client.post("/ground", json=body))
+
+                first = post("first")
+                await asyncio.to_thread(until, lambda: slow.entered == ["first"], "first runs")
+                second = post("second")  # queued behind the held batch
+                await asyncio.to_thread(until, lambda: clock.waiting() == 2, "both wait")
+                clock.advance(31)  # past both deadlines
+                responses = list(await asyncio.gather(first, second))
+                gate.set()  # the model finishes "first"; the worker reaches "second"
+                return responses
 
         first, second = asyncio.run(main())
-        time.sleep(0.8)  # let the worker reach (and drop) the second item
-        dropped = live.metric("llmi3d_dropped_total", reason="deadline")
+    # the server has drained: every queued item was run or dropped
     assert_problem(first, 504)  # ran past its deadline
     assert_problem(second, 504)  # expired while queued
     assert slow.ran == ["first"]
-    assert dropped == 1
+    assert live.metric("llmi3d_dropped_total", reason="deadline") == 1
 
 
 def test_deadline_twin_fast_enough_is_200(kitti_png, tiny_grounder):

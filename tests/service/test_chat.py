@@ -15,8 +15,6 @@ import dataclasses
 import json
 import math
 import re
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -26,15 +24,12 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 import websockets
-from servicekit import KITTI_K, LiveServer, tiny_settings, wait_ready
-from servicekit import serve as servicekit_serve
+from servicekit import KITTI_K, LiveServer, ManualClock, serve, tiny_settings, until
 from websockets.exceptions import ConnectionClosed
 
 from model.inference import Box3DPrediction, Grounder, StepEvent
 from service.chat_engine import ChatEngine, ChatMetrics, GenerationError
-from service.main import create_app
 from service.schemas import Detection
 
 KITTI_CAMERA = KITTI_K
@@ -262,31 +257,39 @@ class SpyGrounder:
 
 
 @dataclass
-class Server:
-    app: Any
-    url: str  # ws://127.0.0.1:port/chat
-    grounder: SpyGrounder
-    live: LiveServer
+class ChatServer:
+    """``servicekit.serve``'s live server with the spy around its grounder."""
 
-    def call(self, coro: Any, timeout: float = 10.0) -> Any:
-        """Run a coroutine on the server's event loop (e.g. the shutdown hook)."""
-        loop = self.app.state.chat.loop
-        return asyncio.run_coroutine_threadsafe(coro, loop).result(timeout)
+    live: LiveServer
+    grounder: SpyGrounder
+
+    @property
+    def url(self) -> str:  # ws://127.0.0.1:port/chat
+        return self.live.ws_url
+
+    @property
+    def app(self) -> Any:
+        return self.live.app
 
 
 @contextlib.contextmanager
-def serve(grounder: Grounder, step_delay_s: float = 0.0, **overrides: Any) -> Iterator[Server]:
+def serve_chat(
+    grounder: Grounder,
+    step_delay_s: float = 0.0,
+    clock: ManualClock | None = None,
+    uvicorn_overrides: dict[str, Any] | None = None,
+    **overrides: Any,
+) -> Iterator[ChatServer]:
     spy = SpyGrounder(grounder, step_delay_s)
     settings = tiny_settings(**{"chat_max_new_tokens": MAX_NEW, **overrides})
-    with servicekit_serve(settings, grounder=spy) as live:
-        url = live.url.replace("http://", "ws://") + "/chat"
-        yield Server(live.app, url, spy, live)
+    with serve(settings, grounder=spy, clock=clock, **(uvicorn_overrides or {})) as live:
+        yield ChatServer(live, spy)
 
 
 @pytest.fixture(scope="module")
-def server(tiny_grounder: Grounder) -> Iterator[Server]:
+def chat_server(tiny_grounder: Grounder) -> Iterator[ChatServer]:
     # A small step delay makes the sessions' generations overlap in time on any machine.
-    with serve(tiny_grounder, step_delay_s=0.002) as running:
+    with serve_chat(tiny_grounder, step_delay_s=0.002) as running:
         yield running
 
 
@@ -337,9 +340,9 @@ def _metric(text: str, name: str) -> float:
     return float(match.group(1))
 
 
-def test_session_created_describes_the_model_and_limits(server: Server) -> None:
+def test_session_created_describes_the_model_and_limits(chat_server: ChatServer) -> None:
     async def main() -> None:
-        async with websockets.connect(server.url) as ws:
+        async with websockets.connect(chat_server.url) as ws:
             created = json.loads(await ws.recv())
         assert created["type"] == "session.created"
         assert created["session"]["model"] == "llmi3d-tiny"
@@ -350,10 +353,10 @@ def test_session_created_describes_the_model_and_limits(server: Server) -> None:
 
 
 def test_streamed_deltas_concatenate_to_the_answer_and_end_with_a_detection(
-    server: Server, kitti_url: str
+    chat_server: ChatServer, kitti_url: str
 ) -> None:
     async def main() -> list[dict[str, Any]]:
-        ws = await _session(server.url, kitti_url)
+        ws = await _session(chat_server.url, kitti_url)
         async with ws:
             return await _ask(ws, "which car is nearest?", "q1", include=["corners_2d"])
 
@@ -382,9 +385,9 @@ def test_streamed_deltas_concatenate_to_the_answer_and_end_with_a_detection(
     assert np.allclose((u, v), detection.center_2d, atol=1e-3)
 
 
-def test_chat_message_without_an_image_is_an_error_frame(server: Server) -> None:
+def test_chat_message_without_an_image_is_an_error_frame(chat_server: ChatServer) -> None:
     async def main() -> list[dict[str, Any]]:
-        async with await _connect(server.url) as ws:
+        async with await _connect(chat_server.url) as ws:
             return await _ask(ws, "what is this?", "q0")
 
     (error,) = asyncio.run(main())
@@ -392,9 +395,11 @@ def test_chat_message_without_an_image_is_an_error_frame(server: Server) -> None
     assert error["error"]["status"] == 400 and "session.update" in error["error"]["detail"]
 
 
-def test_history_of_earlier_turns_reaches_the_prompt(server: Server, kitti_url: str) -> None:
+def test_history_of_earlier_turns_reaches_the_prompt(
+    chat_server: ChatServer, kitti_url: str
+) -> None:
     async def main() -> str:
-        async with await _session(server.url, kitti_url) as ws:
+        async with await _session(chat_server.url, kitti_url) as ws:
             first = _of_type(await _ask(ws, "first question", "h1"), "response.done")[0]
             second = _of_type(await _ask(ws, "second question", "h2"), "response.done")[0]
             # A new image starts a new conversation: no history for the next question.
@@ -405,13 +410,13 @@ def test_history_of_earlier_turns_reaches_the_prompt(server: Server, kitti_url: 
         return first["answer"]
 
     first = asyncio.run(main())
-    seen = {item.text: item for item in server.grounder.prepared if item.task == "vqa"}
+    seen = {item.text: item for item in chat_server.grounder.prepared if item.task == "vqa"}
     assert seen["first question"].history == ()
     assert seen["second question"].history == (("first question", first),)
     assert seen["third question"].history == ()
     # The history changes what the model is fed: the second prompt's tokens hold the first turn.
-    prompt_one = server.grounder.prepare(seen["first question"]).token_ids
-    prompt_two = server.grounder.prepare(seen["second question"]).token_ids
+    prompt_one = chat_server.grounder.prepare(seen["first question"]).token_ids
+    prompt_two = chat_server.grounder.prepare(seen["second question"]).token_ids
     turn = f"USER: first question\nASSISTANT: {first}\n".encode()
     assert len(prompt_two) == len(prompt_one) + len(turn) + 1  # "second" is 1 byte longer
     assert bytes(int(t) for t in prompt_two if t < 256).find(turn) >= 0
@@ -427,7 +432,7 @@ async def _until_done_type(ws: Any, kind: str) -> dict[str, Any]:
 def test_history_is_trimmed_oldest_first_to_fit_the_context(
     tiny_grounder: Grounder, kitti_url: str
 ) -> None:
-    with serve(tiny_grounder, max_prompt_chars=2000) as srv:
+    with serve_chat(tiny_grounder, max_prompt_chars=2000) as srv:
         budget = tiny_grounder.config.prompt_budget
         long_question = "x" * 900  # two such turns plus a third question overflow the budget
 
@@ -451,7 +456,7 @@ def test_history_is_trimmed_oldest_first_to_fit_the_context(
 
 def test_cancel_stops_a_generation_mid_stream(tiny_grounder: Grounder, kitti_url: str) -> None:
     # A slow step (20 ms) and a large budget: the cancel lands long before the answer ends.
-    with serve(tiny_grounder, step_delay_s=0.02, chat_max_new_tokens=100) as srv:
+    with serve_chat(tiny_grounder, step_delay_s=0.02, chat_max_new_tokens=100) as srv:
 
         async def main() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
             async with await _session(srv.url, kitti_url) as ws:
@@ -472,9 +477,9 @@ def test_cancel_stops_a_generation_mid_stream(tiny_grounder: Grounder, kitti_url
     assert _of_type(after, "response.done")[0]["status"] == "completed"
 
 
-def test_cancel_of_an_unknown_request_is_an_error_frame(server: Server) -> None:
+def test_cancel_of_an_unknown_request_is_an_error_frame(chat_server: ChatServer) -> None:
     async def main() -> list[dict[str, Any]]:
-        async with await _connect(server.url) as ws:
+        async with await _connect(chat_server.url) as ws:
             await _send(ws, {"type": "request.cancel", "request_id": "nope"})
             return await _until_done(ws)
 
@@ -487,7 +492,7 @@ def _chat(request_id: str, text: str = "q", **fields: Any) -> str:
 
 
 def test_bad_frames_get_error_frames_and_the_session_goes_on(
-    server: Server, kitti_url: str
+    chat_server: ChatServer, kitti_url: str
 ) -> None:
     bad = [
         ("{not json", 400, None),
@@ -510,7 +515,7 @@ def test_bad_frames_get_error_frames_and_the_session_goes_on(
     ]
 
     async def main() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-        async with await _session(server.url, kitti_url) as ws:
+        async with await _session(chat_server.url, kitti_url) as ws:
             errors = []
             for text, _, _ in bad:
                 await ws.send(text)
@@ -529,9 +534,11 @@ def test_bad_frames_get_error_frames_and_the_session_goes_on(
     assert _of_type(frames, "response.done")[0]["status"] == "completed"
 
 
-def test_a_second_message_while_streaming_is_refused(server: Server, kitti_url: str) -> None:
+def test_a_second_message_while_streaming_is_refused(
+    chat_server: ChatServer, kitti_url: str
+) -> None:
     async def main() -> list[dict[str, Any]]:
-        async with await _session(server.url, kitti_url) as ws:
+        async with await _session(chat_server.url, kitti_url) as ws:
             await _send(ws, {"type": "chat.message", "text": "one", "request_id": "m1"})
             await _send(ws, {"type": "chat.message", "text": "two", "request_id": "m2"})
             frames = await _until_done(ws, "m2")
@@ -545,7 +552,7 @@ def test_a_second_message_while_streaming_is_refused(server: Server, kitti_url: 
 
 
 def test_concurrent_sessions_match_solo_answers_and_batch_their_steps(
-    server: Server, kitti_url: str
+    chat_server: ChatServer, kitti_url: str
 ) -> None:
     n = 8
     questions = [f"question number {i}?" for i in range(n)]
@@ -553,7 +560,7 @@ def test_concurrent_sessions_match_solo_answers_and_batch_their_steps(
 
     async def one(i: int, go: asyncio.Event | None = None) -> dict[str, Any]:
         extra = {"box_2d": boxes[i]} if boxes[i] else {}
-        async with await _session(server.url, kitti_url) as ws:
+        async with await _session(chat_server.url, kitti_url) as ws:
             if go is not None:
                 ready.append(i)
                 await go.wait()  # every session has its image: ask all at once
@@ -573,9 +580,9 @@ def test_concurrent_sessions_match_solo_answers_and_batch_their_steps(
         return await asyncio.gather(*tasks)
 
     solo = [asyncio.run(one(i)) for i in range(n)]
-    before = httpx.get(server.live.url + "/metrics").text
+    before = httpx.get(chat_server.live.url + "/metrics").text
     concurrent = asyncio.run(together())
-    after = httpx.get(server.live.url + "/metrics").text
+    after = httpx.get(chat_server.live.url + "/metrics").text
     for alone, batched in zip(solo, concurrent, strict=True):
         assert batched["done"]["answer"] == alone["done"]["answer"]
         a, b = alone["detection"], batched["detection"]
@@ -594,9 +601,11 @@ def test_concurrent_sessions_match_solo_answers_and_batch_their_steps(
     assert delta("llmi3d_chat_tokens_total") == tokens
 
 
-def test_ground_request_answers_with_a_detection_and_done(server: Server, kitti_url: str) -> None:
+def test_ground_request_answers_with_a_detection_and_done(
+    chat_server: ChatServer, kitti_url: str
+) -> None:
     async def main() -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
-        async with await _connect(server.url) as ws:
+        async with await _connect(chat_server.url) as ws:
             body = {"image": kitti_url, "camera": KITTI_CAMERA, "prompt": {"text": "the car"}}
             await _send(ws, {"type": "ground.request", "request_id": "g1", **body})
             with_image = await _until_done(ws, "g1")
@@ -614,9 +623,9 @@ def test_ground_request_answers_with_a_detection_and_done(server: Server, kitti_
     assert error["type"] == "error" and error["error"]["status"] == 400
 
 
-def test_ping_pong(server: Server) -> None:
+def test_ping_pong(chat_server: ChatServer) -> None:
     async def main() -> dict[str, Any]:
-        async with await _connect(server.url) as ws:
+        async with await _connect(chat_server.url) as ws:
             await _send(ws, {"type": "ping", "request_id": "p1"})
             return json.loads(await ws.recv())
 
@@ -635,7 +644,7 @@ async def _close_code(url: str, frames: list[str | bytes] = (), **kwargs: Any) -
 
 
 def test_auth_missing_or_wrong_key_closes_1008(tiny_grounder: Grounder) -> None:
-    with serve(tiny_grounder, api_keys=["s3cret"]) as srv:
+    with serve_chat(tiny_grounder, api_keys=["s3cret"]) as srv:
         assert asyncio.run(_close_code(srv.url))[0] == 1008
         assert asyncio.run(_close_code(srv.url + "?api_key=wrong"))[0] == 1008
         bad_header = {"Authorization": "Bearer wrong"}
@@ -654,7 +663,7 @@ def test_auth_missing_or_wrong_key_closes_1008(tiny_grounder: Grounder) -> None:
 
 def test_oversize_frame_closes_1009(tiny_grounder: Grounder) -> None:
     # uvicorn enforces the limit (ws_max_size = ws_max_message_bytes) and closes 1009 itself.
-    with serve(tiny_grounder, ws_max_message_bytes=4096) as srv:
+    with serve_chat(tiny_grounder, ws_max_message_bytes=4096) as srv:
         small = json.dumps({"type": "ping", "pad": "x" * 3000})  # under: an error frame
         code, _ = asyncio.run(_close_code(srv.url, [small, "x" * 5000]))
     assert code == 1009
@@ -662,44 +671,48 @@ def test_oversize_frame_closes_1009(tiny_grounder: Grounder) -> None:
 
 def test_oversize_frame_closes_1009_behind_a_laxer_transport(tiny_grounder: Grounder) -> None:
     # The route checks the limit too, for servers started with a larger ws_max_size.
-    app = create_app(tiny_settings(ws_max_message_bytes=4096), grounder=tiny_grounder)
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    config = uvicorn.Config(app, log_level="warning", ws_max_size=1 << 20)
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    try:
-        base = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        wait_ready(base)
-        url = base.replace("http://", "ws://") + "/chat"
+    laxer = {"ws_max_size": 1 << 20}
+    with serve_chat(tiny_grounder, ws_max_message_bytes=4096, uvicorn_overrides=laxer) as srv:
         small = json.dumps({"type": "ping", "pad": "x" * 3000})
-        code, reason = asyncio.run(_close_code(url, [small, "x" * 5000]))
-    finally:
-        server.should_exit = True
-        thread.join(15)
-        sock.close()
+        code, reason = asyncio.run(_close_code(srv.url, [small, "x" * 5000]))
     assert code == 1009 and "5000 bytes is over the limit of 4096" in reason
 
 
-def test_idle_session_closes_1000_and_activity_keeps_it_open(tiny_grounder: Grounder) -> None:
-    with serve(tiny_grounder, chat_idle_timeout_s=0.4) as srv:
-        code, reason = asyncio.run(_close_code(srv.url))
-        assert (code, reason) == (1000, "idle timeout")
+def test_pings_do_not_hold_an_idle_session_or_its_image(
+    tiny_grounder: Grounder, kitti_url: str
+) -> None:
+    """On a clock the test moves: requests reset the idle timer, pings do not; the idle close
+    is 1000 with a reason and gives the session's image back to the pixel budget."""
+    clock = ManualClock()
+    with serve_chat(tiny_grounder, clock=clock, chat_idle_timeout_s=100) as srv:
 
-        async def busy() -> int:
-            async with await _connect(srv.url) as ws:
-                for _ in range(6):  # 6 x 0.15 s: past the timeout, but never idle for it
-                    await asyncio.sleep(0.15)
-                    await _send(ws, {"type": "ping"})
-                    assert json.loads(await ws.recv())["type"] == "pong"
-                return 6
+        async def ping(ws: Any) -> None:
+            await _send(ws, {"type": "ping"})
+            assert json.loads(await ws.recv())["type"] == "pong"
 
-        assert asyncio.run(busy()) == 6
+        async def main() -> tuple[int | None, str | None, float]:
+            ws = await _session(srv.url, kitti_url)  # session.update: work, at t = 0
+            held = srv.live.metric("llmi3d_decoded_pixels")
+            clock.advance(60)
+            await _send(ws, {"type": "session.update", "camera": KITTI_CAMERA})  # work, t = 60
+            assert json.loads(await ws.recv())["type"] == "session.updated"
+            clock.advance(60)  # t = 120: 60 s since the last request, open
+            await ping(ws)
+            clock.advance(30)  # t = 150: 90 s since the last request, the pings do not count
+            await ping(ws)
+            clock.advance(20)  # t = 170: 110 s since the last request -> closed
+            with contextlib.suppress(ConnectionClosed):
+                await asyncio.wait_for(ws.recv(), 30)
+            return ws.close_code, ws.close_reason, held
+
+        code, reason, held = asyncio.run(main())
+        until(lambda: srv.live.metric("llmi3d_decoded_pixels") == 0, "image released")
+    assert held == 1242 * 375  # the session held its image in the budget
+    assert code == 1000 and reason == "idle timeout: no request for 100 s"
 
 
 def test_too_many_sessions_close_1013(tiny_grounder: Grounder) -> None:
-    with serve(tiny_grounder, chat_max_sessions=1) as srv:
+    with serve_chat(tiny_grounder, chat_max_sessions=1) as srv:
 
         async def main() -> tuple[int, str]:
             async with await _connect(srv.url):
@@ -717,14 +730,14 @@ def test_too_many_sessions_close_1013(tiny_grounder: Grounder) -> None:
 
 
 def test_shutdown_hook_closes_sessions_1001(tiny_grounder: Grounder, kitti_url: str) -> None:
-    with serve(tiny_grounder, step_delay_s=0.02, chat_max_new_tokens=100) as srv:
+    with serve_chat(tiny_grounder, step_delay_s=0.02, chat_max_new_tokens=100) as srv:
 
         async def main() -> tuple[list[dict[str, Any]], int | None, int]:
             ws = await _session(srv.url, kitti_url)
             await _send(ws, {"type": "chat.message", "text": "long answer", "request_id": "z"})
             await _until_done_type(ws, "response.text.delta")
             await asyncio.get_running_loop().run_in_executor(
-                None, srv.call, srv.app.state.chat.close_all()
+                None, srv.live.call, srv.app.state.chat.close_all()
             )
             frames = []
             with contextlib.suppress(ConnectionClosed):
@@ -740,24 +753,26 @@ def test_shutdown_hook_closes_sessions_1001(tiny_grounder: Grounder, kitti_url: 
     assert srv.app.state.chat.engine.active == 0  # the running generation was cancelled
 
 
-def test_not_ready_closes_1013_and_ready_again_serves(server: Server) -> None:
+def test_not_ready_closes_1013_and_ready_again_serves(chat_server: ChatServer) -> None:
     async def pong() -> str:
-        async with await _connect(server.url) as ws:
+        async with await _connect(chat_server.url) as ws:
             await _send(ws, {"type": "ping"})
             return json.loads(await ws.recv())["type"]
 
-    server.app.state.ready = False  # what the lifespan sets while loading
+    chat_server.app.state.ready = False  # what the lifespan sets while loading
     try:
-        code, reason = asyncio.run(_close_code(server.url))
+        code, reason = asyncio.run(_close_code(chat_server.url))
     finally:
-        server.app.state.ready = True
+        chat_server.app.state.ready = True
     assert code == 1013 and "not ready" in reason
     assert asyncio.run(pong()) == "pong"
 
 
-def test_a_ground_request_uses_the_cameras_ground_plane(server: Server, kitti_url: str) -> None:
+def test_a_ground_request_uses_the_cameras_ground_plane(
+    chat_server: ChatServer, kitti_url: str
+) -> None:
     async def ask(camera: dict[str, Any], request_id: str) -> dict[str, Any]:
-        async with await _connect(server.url) as ws:
+        async with await _connect(chat_server.url) as ws:
             body = {"image": kitti_url, "camera": camera, "prompt": {"text": "the car"}}
             await _send(ws, {"type": "ground.request", "request_id": request_id, **body})
             (detection,) = _of_type(await _until_done(ws, request_id), "response.detection")
