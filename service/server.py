@@ -12,7 +12,7 @@ any header size or count and waits forever for a head that never ends. ``Limited
 ``max_connections`` is uvicorn's ``limit_concurrency`` (past it: 503 problem+json with
 Retry-After). ``DrainingServer`` turns readiness off and drains WebSocket chats (running answers
 end with ``response.done``, then close 1001) *before* uvicorn closes its listeners and fails
-WebSockets with 1012.
+WebSockets with 1012; with ``--workers N`` every worker process is one (``DrainingMultiprocess``).
 
     run_server("service.main:create_app", settings, factory=True)   # what `llmi3d serve` does
 """
@@ -30,6 +30,8 @@ from typing import Any
 import httptools
 import uvicorn
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+from uvicorn.supervisors import multiprocess as uvicorn_multiprocess
+from uvicorn.supervisors.multiprocess import Multiprocess, Process
 
 from service.settings import Settings
 
@@ -210,15 +212,43 @@ def uvicorn_options(settings: Settings) -> dict[str, Any]:
     }
 
 
-def run_server(app: Any, settings: Settings, **options: Any) -> None:
-    """``uvicorn.run`` with ``uvicorn_options(settings)`` (``options`` override them).
+class DrainingProcess(Process):
+    """uvicorn's worker process running a ``DrainingServer`` (it is pickled into the child,
+    which imports this module to run it)."""
 
-    One worker runs a ``DrainingServer``; several are uvicorn's own supervisor (each worker then
-    drains its chats in the lifespan shutdown, after uvicorn's 1012).
+    @property
+    def server(self) -> uvicorn.Server:
+        if self._server is None:
+            self._server = DrainingServer(config=self.config)
+        return self._server
+
+
+class DrainingMultiprocess(Multiprocess):
+    """uvicorn's supervisor whose workers are ``DrainingProcess``es: on SIGTERM it sends each
+    worker SIGTERM, and each drains like a single server (readiness off, chats end with
+    ``response.done`` then 1001, accepted requests finish) before the supervisor exits."""
+
+    def run(self) -> None:
+        # the supervisor makes its workers through this module's global (start and restarts)
+        original = uvicorn_multiprocess.Process
+        uvicorn_multiprocess.Process = DrainingProcess  # type: ignore[misc]
+        try:
+            super().run()
+        finally:
+            uvicorn_multiprocess.Process = original  # type: ignore[misc]
+
+
+def run_server(app: Any, settings: Settings, **options: Any) -> None:
+    """``uvicorn.run`` with ``uvicorn_options(settings)`` (``options`` override them): one
+    ``DrainingServer``, or with ``workers`` > 1 (``app`` an import string) a supervisor of
+    as many draining worker processes.
     """
     merged = {**uvicorn_options(settings), **options}
     if merged.get("workers", 1) > 1:
-        uvicorn.run(app, **merged)
+        if not isinstance(app, str):
+            raise ValueError("several workers need the app as an import string")
+        config = uvicorn.Config(app, **merged)
+        DrainingMultiprocess(config, sockets=[config.bind_socket()]).run()
         return
     server = DrainingServer(uvicorn.Config(app, **merged))
     server.run()

@@ -1,7 +1,8 @@
 """Graceful shutdown (DESIGN section 6): SIGTERM -> accepted requests finish -> exit 0.
 
-The servers here are real processes: ``slow_server.py`` (``uvicorn.run`` with a slowed tiny
-model, so requests are still queued and running when SIGTERM lands) and ``llmi3d serve``.
+The servers here are real processes: ``slow_server.py`` (``run_uvicorn`` with a gated tiny
+model: requests stay queued and running until the test has sent SIGTERM and opens the gate;
+one process or several workers) and ``llmi3d serve``. No step waits for a time window.
 """
 
 from __future__ import annotations
@@ -11,7 +12,6 @@ import contextlib
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -22,15 +22,9 @@ from typing import Any
 import httpx
 import pytest
 import websockets
-from servicekit import REPO, data_url, metric_samples, wait_ready
+from servicekit import REPO, data_url, free_port, until, wait_ready
 
 HERE = Path(__file__).resolve().parent
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def start(args: list[str], port: int) -> subprocess.Popen[str]:
@@ -50,13 +44,17 @@ def start(args: list[str], port: int) -> subprocess.Popen[str]:
     raise AssertionError(proc.communicate()[0][-3000:])
 
 
-def post_all(url: str, image: str, n: int) -> tuple[list[threading.Thread], list[object]]:
+def post_all(
+    url: str, image: str, n: int, first: int = 0
+) -> tuple[list[threading.Thread], list[object]]:
+    """``n`` requests with texts ``r<first>`` ... in threads; results in order."""
     results: list[object] = [None] * n
 
     def one(i: int) -> None:
+        text = f"r{first + i}"
         try:
             with httpx.Client(timeout=60) as client:
-                r = client.post(f"{url}/ground", json={"image": image, "prompt": {"text": f"r{i}"}})
+                r = client.post(f"{url}/ground", json={"image": image, "prompt": {"text": text}})
                 results[i] = (r.status_code, r.json().get("detections", [{}])[0].get("label"))
         except Exception as exc:  # recorded, asserted below
             results[i] = exc
@@ -67,38 +65,45 @@ def post_all(url: str, image: str, n: int) -> tuple[list[threading.Thread], list
     return threads, results
 
 
-def wait_inflight(url: str, n: int, timeout: float = 30) -> None:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        text = httpx.get(f"{url}/metrics", timeout=5).text
-        if metric_samples(text, "llmi3d_inflight_requests").get("", 0) >= n:
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"{n} requests never got in flight")
+def prepared(trace: Path) -> dict[str, int]:
+    """``{prompt text: worker pid}`` of the requests the server's model has prepared."""
+    names = [name.split("-", 1) for name in os.listdir(trace) if not name.startswith("ready-")]
+    return {text: int(pid) for pid, text in names}
+
+
+def ready_workers(trace: Path) -> int:
+    return sum(1 for name in os.listdir(trace) if name.startswith("ready-"))
+
+
+def until_not_ready(url: str) -> int | None:
+    """Poll readiness until it is off: 503, or None once the listener is closed."""
+    while True:
+        try:
+            status = httpx.get(f"{url}/health/ready", timeout=10).status_code
+        except httpx.TransportError:
+            return None
+        if status != 200:
+            return status
+
+
+def slow_server(port: int, gate: Path, trace: Path, *extra: str) -> list[str]:
+    script = [sys.executable, str(HERE / "slow_server.py"), "--port", str(port)]
+    return [*script, "--ground-gate", str(gate), "--trace-dir", str(trace), *extra]
 
 
 @pytest.mark.slow
-def test_sigterm_loses_no_accepted_request(kitti_png):
+def test_sigterm_loses_no_accepted_request(kitti_png, tmp_path):
     port, n = free_port(), 6
     url = f"http://127.0.0.1:{port}"
-    cmd = [
-        sys.executable,
-        str(HERE / "slow_server.py"),
-        "--port",
-        str(port),
-        "--delay",
-        "0.3",
-        "--max-batch-size",
-        "2",
-    ]
-    proc = start(cmd, port)
+    gate, trace = tmp_path / "gate", tmp_path / "trace"
+    trace.mkdir()
+    proc = start(slow_server(port, gate, trace, "--max-batch-size", "2"), port)
     try:
         threads, results = post_all(url, data_url(kitti_png), n)
-        wait_inflight(url, n)  # all n accepted: read, queued or running (>= 0.9 s of work)
+        until(lambda: len(prepared(trace)) == n, "every request accepted and prepared")
         proc.send_signal(signal.SIGTERM)
-        time.sleep(0.2)
-        with pytest.raises(httpx.TransportError):  # intake is closed while draining
-            httpx.get(f"{url}/health/ready", timeout=2)
+        until_not_ready(url)  # intake is closed while draining: 503, then no listener
+        gate.touch()  # the model runs what was accepted
         for t in threads:
             t.join(60)
         output = proc.communicate(timeout=60)[0]
@@ -108,6 +113,81 @@ def test_sigterm_loses_no_accepted_request(kitti_png):
     assert results == [(200, f"r{i}") for i in range(n)], (results, output[-3000:])
     assert proc.returncode == 0, output[-3000:]
     assert "Traceback" not in output, output[-3000:]
+
+
+@pytest.mark.slow
+def test_sigterm_drains_every_worker(kitti_png, tmp_path):
+    """``--workers 2``: both worker processes hold accepted requests and mid-answer chats when
+    SIGTERM reaches the supervisor; every request gets its 200 and every chat its
+    ``response.done`` "completed", then 1001 (before: uvicorn's plain workers closed the chats
+    with 1012 at once)."""
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    gate, trace = tmp_path / "gate", tmp_path / "trace"
+    trace.mkdir()
+    extra = ["--workers", "2", "--max-batch-size", "1", "--step-gate", str(tmp_path / "gate")]
+    proc = start(slow_server(port, gate, trace, *extra), port)
+    image, chat_image = data_url(kitti_png), data_url(_tiny_png())
+
+    def held_by(prefix: str) -> set[int]:
+        return {pid for text, pid in prepared(trace).items() if text.startswith(prefix)}
+
+    async def run() -> tuple[list[httpx.Response], list[tuple[list[str], int | None]]]:
+        posts: list[asyncio.Task[httpx.Response]] = []
+        chats: list[Any] = []
+        limits = httpx.Limits(max_keepalive_connections=0)  # a connection per request
+        async with httpx.AsyncClient(base_url=url, timeout=60, limits=limits) as client:
+            # connections land on either worker: open more until both hold both kinds
+            while (len(held_by("r")) < 2 or len(held_by("c")) < 2) and len(posts) < 48:
+                for _ in range(2):
+                    body = {"image": image, "prompt": {"text": f"r{len(posts)}"}}
+                    posts.append(asyncio.create_task(client.post("/ground", json=body)))
+                    chats.append(await open_chat(port, chat_image, f"c{len(chats)}"))
+                n = len(posts) + len(chats)
+                await asyncio.to_thread(until, lambda n=n: len(prepared(trace)) == n, "prepared")
+            proc.send_signal(signal.SIGTERM)
+            await asyncio.to_thread(until_not_ready, url)
+            gate.touch()  # the held batches and chat steps run
+            ends = await asyncio.gather(*(chat_to_the_end(chat) for chat in chats))
+            return list(await asyncio.gather(*posts)), ends
+
+    try:
+        until(lambda: ready_workers(trace) == 2, "both workers ready")
+        responses, ends = asyncio.run(run())
+        output = proc.communicate(timeout=90)[0]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert len(held_by("r")) == len(held_by("c")) == 2, output[-3000:]
+    assert [r.status_code for r in responses] == [200] * len(responses), output[-3000:]
+    labels = [r.json()["detections"][0]["label"] for r in responses]
+    assert labels == [f"r{i}" for i in range(len(responses))]
+    for kinds, code in ends:
+        assert kinds[-1] == "completed" and code == 1001, (kinds, code, output[-3000:])
+    assert proc.returncode == 0, output[-3000:]
+    assert "Traceback" not in output, output[-3000:]
+
+
+async def open_chat(port: int, image: str, text: str) -> Any:
+    """A chat session whose question is in (its answer may be held by the step gate)."""
+    chat = await websockets.connect(f"ws://127.0.0.1:{port}/chat", max_size=None)
+    await chat.recv()  # session.created
+    await chat.send(json.dumps({"type": "session.update", "image": image}))
+    await chat.recv()
+    await chat.send(json.dumps({"type": "chat.message", "request_id": "1", "text": text}))
+    await chat.send(json.dumps({"type": "ping"}))  # frames are handled in order: once
+    assert json.loads(await chat.recv())["type"] == "pong"  # pong, the question is in
+    return chat
+
+
+async def chat_to_the_end(chat: Any) -> tuple[list[str], int | None]:
+    """The frame types (a done frame as its status) up to the close, and the close code."""
+    kinds = []
+    with contextlib.suppress(websockets.ConnectionClosed):
+        async for text in chat:
+            frame = json.loads(text)
+            kinds.append(frame["type"] if frame["type"] != "response.done" else frame["status"])
+    return kinds, chat.close_code
 
 
 @pytest.mark.slow
@@ -158,33 +238,15 @@ def test_sigterm_lets_streaming_chats_finish_then_closes_1001(tmp_path):
     proc = start([*cmd, "--step-gate", str(gate)], port)
     image = data_url(_tiny_png())
 
-    async def session(i: int) -> Any:
-        chat = await websockets.connect(f"ws://127.0.0.1:{port}/chat", max_size=None)
-        await chat.recv()  # session.created
-        await chat.send(json.dumps({"type": "session.update", "image": image}))
-        await chat.recv()
-        await chat.send(json.dumps({"type": "chat.message", "request_id": "1", "text": f"q{i}"}))
-        await chat.send(json.dumps({"type": "ping"}))  # frames are handled in order: once
-        assert json.loads(await chat.recv())["type"] == "pong"  # pong, the question is in
-        return chat
-
-    async def to_the_end(chat: Any) -> tuple[list[str], int | None]:
-        kinds = []
-        with contextlib.suppress(websockets.ConnectionClosed):
-            async for text in chat:
-                frame = json.loads(text)
-                kinds.append(frame["type"] if frame["type"] != "response.done" else frame["status"])
-        return kinds, chat.close_code
-
     async def run() -> tuple[int, list[tuple[list[str], int | None]]]:
-        chats = [await session(i) for i in range(n)]
+        chats = [await open_chat(port, image, f"q{i}") for i in range(n)]
         proc.send_signal(signal.SIGTERM)
         async with httpx.AsyncClient() as client:  # the drain waits for the gated answers
             ready = await client.get(f"{url}/health/ready", timeout=10)
             while ready.status_code == 200:
                 ready = await client.get(f"{url}/health/ready", timeout=10)
         gate.touch()
-        ends = await asyncio.gather(*(to_the_end(chat) for chat in chats))
+        ends = await asyncio.gather(*(chat_to_the_end(chat) for chat in chats))
         return ready.status_code, ends
 
     try:
