@@ -276,9 +276,10 @@ def _wait(gate: Gate | None) -> None:
 
 
 class SlowGrounder:
-    """Wraps a Grounder: ``ground`` sleeps ``delay`` s first (or, with ``ground_gate``, waits
-    until the gate opens) and records the labels it started (``entered``) and ran; with
-    ``step_gate``, chat decoding steps wait for their gate."""
+    """Wraps a Grounder: records what ``prepare`` saw (``prepared``); ``ground`` sleeps
+    ``delay`` s first (or, with ``ground_gate``, waits until the gate opens) and records the
+    labels it started (``entered``) and ran; chat decoding steps sleep ``step_delay`` s or
+    wait for ``step_gate``."""
 
     def __init__(
         self,
@@ -286,11 +287,14 @@ class SlowGrounder:
         delay: float = 0.0,
         step_gate: Gate | None = None,
         ground_gate: Gate | None = None,
+        step_delay: float = 0.0,
     ) -> None:
         self.inner = inner
         self.delay = delay
         self.step_gate = step_gate
         self.ground_gate = ground_gate
+        self.step_delay = step_delay
+        self.prepared: list[Any] = []  # the GroundingInput of every prepare call
         self.name = inner.name
         self.config = inner.config
         self.entered: list[str] = []  # labels of batches that reached ground(), gate or not
@@ -300,6 +304,10 @@ class SlowGrounder:
 
     def __getattr__(self, name: str) -> Any:  # tokenizer, device, answer, ...: the inner one's
         return getattr(self.inner, name)
+
+    def prepare(self, item: Any) -> Any:
+        self.prepared.append(item)
+        return self.inner.prepare(item)
 
     def ground(self, batch: list[Any]) -> list[Any]:
         if batch and batch[0].label == "warm-up":
@@ -315,4 +323,5 @@ class SlowGrounder:
 
     def step(self, live: list[Any]) -> Any:
         _wait(self.step_gate)
+        time.sleep(self.step_delay)
         return self.inner.step(live)

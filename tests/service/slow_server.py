@@ -41,7 +41,7 @@ class TracingGrounder(SlowGrounder):
         self.trace_dir = trace_dir
 
     def prepare(self, item: Any) -> Any:
-        prepared = self.inner.prepare(item)
+        prepared = super().prepare(item)
         if self.trace_dir is not None and item.text != "warm-up":
             (self.trace_dir / f"{os.getpid()}-{item.text}").touch()
         return prepared

@@ -15,7 +15,6 @@ import dataclasses
 import json
 import math
 import re
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -25,7 +24,7 @@ import httpx
 import numpy as np
 import pytest
 import websockets
-from servicekit import KITTI_K, LiveServer, ManualClock, serve, tiny_settings, until
+from servicekit import KITTI_K, LiveServer, ManualClock, SlowGrounder, serve, tiny_settings, until
 from websockets.exceptions import ConnectionClosed
 
 from model.inference import Box3DPrediction, Grounder, StepEvent
@@ -235,33 +234,12 @@ def test_engine_token_cap_feeds_pos_so_the_answer_keeps_its_box() -> None:
 # =============================================================================================
 
 
-class SpyGrounder:
-    """The real tiny Grounder, recording what `prepare` sees and optionally slowing `step`."""
-
-    def __init__(self, grounder: Grounder, step_delay_s: float = 0.0) -> None:
-        self._grounder = grounder
-        self.step_delay_s = step_delay_s
-        self.prepared: list[Any] = []  # GroundingInput per prepare call
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._grounder, name)
-
-    def prepare(self, item: Any) -> Any:
-        self.prepared.append(item)
-        return self._grounder.prepare(item)
-
-    def step(self, live: list[Any]) -> list[StepEvent]:
-        if self.step_delay_s:
-            time.sleep(self.step_delay_s)
-        return self._grounder.step(live)
-
-
 @dataclass
 class ChatServer:
     """``servicekit.serve``'s live server with the spy around its grounder."""
 
     live: LiveServer
-    grounder: SpyGrounder
+    grounder: SlowGrounder  # records what prepare saw
 
     @property
     def url(self) -> str:  # ws://127.0.0.1:port/chat
@@ -280,7 +258,7 @@ def serve_chat(
     uvicorn_overrides: dict[str, Any] | None = None,
     **overrides: Any,
 ) -> Iterator[ChatServer]:
-    spy = SpyGrounder(grounder, step_delay_s)
+    spy = SlowGrounder(grounder, step_delay=step_delay_s)
     settings = tiny_settings(**{"chat_max_new_tokens": MAX_NEW, **overrides})
     with serve(settings, grounder=spy, clock=clock, **(uvicorn_overrides or {})) as live:
         yield ChatServer(live, spy)

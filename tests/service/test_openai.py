@@ -10,16 +10,19 @@ from typing import Any
 import httpx
 import openai
 import pytest
-from servicekit import KITTI_K, LiveServer, serve, tiny_settings
+from servicekit import KITTI_K, LiveServer, SlowGrounder, serve, tiny_settings
 
 KEY = "sk-test-key-0001"
 
 
 @pytest.fixture(scope="module")
-def server(tiny_grounder) -> Iterator[LiveServer]:
-    with serve(
-        tiny_settings(api_keys=[KEY], chat_max_new_tokens=8), grounder=tiny_grounder
-    ) as live:
+def spy(tiny_grounder) -> SlowGrounder:
+    return SlowGrounder(tiny_grounder)  # records what the model was asked
+
+
+@pytest.fixture(scope="module")
+def server(spy) -> Iterator[LiveServer]:
+    with serve(tiny_settings(api_keys=[KEY], chat_max_new_tokens=8), grounder=spy) as live:
         yield live
 
 
@@ -99,6 +102,45 @@ def test_streaming_sends_deltas_then_the_box(client, kitti_url):
     answer = extension["answer"] or ""
     assert text.startswith(answer)
     assert all(c.id == chunks[0].id for c in chunks)
+
+
+@pytest.mark.parametrize("stream", [False, True])
+def test_earlier_turns_are_the_conversation_and_any_user_turn_has_the_image(
+    client, spy, kitti_url, stream
+):
+    """system / user (image) / assistant / user: the last user text is the question, the
+    first turn and the assistant's answer (its boxes' JSON dropped) are the history, the
+    image comes from the first user turn; the system message is not read."""
+    first = client.chat.completions.create(model="llmi3d-tiny", messages=_messages(kitti_url))
+    reply = first.choices[0].message.content
+    answer = first.model_extra["llmi3d"]["answer"]
+    conversation = [
+        *_messages(kitti_url, "how far is the car?"),
+        {"role": "assistant", "content": reply},
+        {"role": "user", "content": "and how wide is it?"},
+    ]
+    asked = len(spy.prepared)
+    completion = client.chat.completions.create(
+        model="llmi3d-tiny", messages=conversation, stream=stream
+    )
+    if stream:
+        last = list(completion)[-1]
+        assert last.choices[0].finish_reason == "stop"
+        extension = last.model_extra["llmi3d"]
+    else:
+        extension = completion.model_extra["llmi3d"]
+    assert extension["image"] == {"width": 1242, "height": 375}  # the first turn's image
+    (item,) = spy.prepared[asked:]
+    assert item.text == "and how wide is it?"
+    assert item.history == (("how far is the car?", answer),)
+    assert item.image.shape == (375, 1242, 3)
+
+
+def test_a_conversation_that_ends_with_the_assistant_is_refused(client, kitti_url):
+    messages = [*_messages(kitti_url), {"role": "assistant", "content": "12 m"}]
+    with pytest.raises(openai.BadRequestError) as info:
+        client.chat.completions.create(model="llmi3d-tiny", messages=messages)
+    assert "last message" in info.value.body["message"]
 
 
 def test_wrong_key_is_an_openai_401(server, kitti_url):
