@@ -106,9 +106,9 @@ def _openapi(app: FastAPI) -> dict[str, Any]:
             title=app.title, version=app.version, summary=app.summary, routes=app.routes
         )
         # /ground reads its body itself (JSON or multipart): publish the models it accepts.
-        schema.setdefault("components", {}).setdefault("schemas", {}).update(
-            ground.openapi_schemas()
-        )
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components.update(ground.openapi_schemas())
+        components.update(openai.request_schemas())
         app.openapi_schema = schema
     return app.openapi_schema
 

@@ -67,10 +67,11 @@ _REQUEST_BODY = {
 }
 
 
-def openapi_schemas() -> dict[str, Any]:
-    """Component schemas for the hand-read request body (merged into the app's OpenAPI)."""
+def openapi_schemas(*models: type[BaseModel]) -> dict[str, Any]:
+    """Component schemas of hand-read request bodies (merged into the app's OpenAPI); by
+    default /ground's."""
     schemas: dict[str, Any] = {}
-    for model in (GroundRequest, GroundParams):
+    for model in models or (GroundRequest, GroundParams):
         schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(schema.pop("$defs", {}))
         schemas[model.__name__] = schema

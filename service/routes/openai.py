@@ -22,6 +22,7 @@ import json
 import time
 import uuid
 from collections.abc import AsyncIterator
+from typing import Any
 
 from fastapi import APIRouter, Request, Response
 from fastapi.responses import JSONResponse, StreamingResponse
@@ -46,9 +47,14 @@ from service.openai_protocol import (
     openai_error,
 )
 from service.protocol import GroundParams, GroundResponse, Prompt
-from service.routes.ground import ready_worker, text_of
+from service.routes.ground import openapi_schemas, ready_worker, text_of
 
 router = APIRouter(prefix="/v1", tags=["openai"])
+
+
+def request_schemas() -> dict[str, Any]:
+    """The hand-read request body's component schemas (merged into the app's OpenAPI)."""
+    return openapi_schemas(ChatCompletionRequest)
 
 
 def _error_response(problem: ProblemError, request_id: str) -> JSONResponse:
@@ -85,6 +91,16 @@ async def models(request: Request) -> Response:
     "/chat/completions",
     summary="Chat completion with a grounded 3D box (OpenAI shape)",
     response_model=ChatCompletion,
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {
+                "application/json": {
+                    "schema": {"$ref": "#/components/schemas/ChatCompletionRequest"}
+                }
+            },
+        }
+    },
 )
 async def chat_completions(request: Request) -> Response:
     request_id = request_id_of(request.scope)
