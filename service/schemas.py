@@ -182,11 +182,12 @@ def detection_from_prediction(
     values = (center, size, R, torch.tensor((*pred.center_2d, pred.depth), dtype=torch.float64))
     if not all(bool(torch.isfinite(v).all()) for v in values):
         raise ProblemError(422, detail="the predicted box is not finite for these intrinsics")
-    corners = geometry.box_corners(center, size, R)  # (8, 3)
     bbox = _finite_or_none(geometry.bbox_2d_from_box(center, size, R, Kt, width, height))  # (4,)
     quaternion = geometry.matrix_to_quaternion(R)  # (4,) w, x, y, z
     length, box_height, box_width = size.tolist()
     extra: dict[str, Any] = {}
+    if include:  # the corners only when asked for: most requests are spared one box_corners
+        corners = geometry.box_corners(center, size, R)  # (8, 3)
     if "corners_3d" in include:
         extra["corners_3d"] = corners.tolist()
     if "corners_2d" in include:
