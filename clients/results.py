@@ -1,14 +1,15 @@
 """Typed grounding results for the clients, on top of the service's response models.
 
-The SDK ships in the same package as the service, so a response is parsed into the very
-pydantic models `service/schemas.py` declares (`GroundResponse`, `Detection`, ...); this
-module adds what a client wants on top (DESIGN §3 conventions throughout):
+A response is parsed into the torch-free wire models of `service/protocol.py`
+(`GroundResponse`, `Detection`, ...); this module adds what a client wants on top (DESIGN §3
+conventions throughout):
 
 - `GroundingResult`: `.detections`, `.K`, `.corners_2d` / `.corners_3d` (numpy, per detection),
   `.to_omni3d()` (Omni3D-style dict: `center_cam`, `dimensions = [W, H, L]`, `R_cam`,
   `bbox3D_cam`, `bbox2D_proj`, `category_name`), `.draw(image)`.
-- `detection_corners_3d` / `project_points`: the corner order of DESIGN §3 in numpy, used
-  when a response was asked without `include=["corners_3d"]`.
+- `detection_corners_3d` / `detection_corners_2d`: the corners the server computed (the
+  SDK asks for them by default; the box geometry lives server-side only), `project_points`
+  for drawing clipped edges.
 """
 
 from __future__ import annotations
@@ -20,21 +21,6 @@ import numpy as np
 
 from clients.images import ColorOrder
 from service.protocol import CameraOut, Detection, GroundResponse
-
-# Corner signs in local (x, y, z) = (length, height, width) order, v0..v7 (DESIGN §3).
-CORNER_SIGNS = np.array(
-    [
-        [-1, -1, -1],
-        [+1, -1, -1],
-        [+1, +1, -1],
-        [-1, +1, -1],
-        [-1, -1, +1],
-        [+1, -1, +1],
-        [+1, +1, +1],
-        [-1, +1, +1],
-    ],
-    dtype=np.float64,
-)  # (8, 3)
 
 
 def camera_matrix(camera: CameraOut | Sequence[Sequence[float]] | np.ndarray) -> np.ndarray:
@@ -50,12 +36,6 @@ def camera_matrix(camera: CameraOut | Sequence[Sequence[float]] | np.ndarray) ->
     return K
 
 
-def box_corners(center: np.ndarray, size_lhw: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """Corners (8, 3) of a box: ``corner = R · (signs · size / 2) + center``."""
-    local = CORNER_SIGNS * (np.asarray(size_lhw, dtype=np.float64) / 2.0)  # (8, 3)
-    return local @ np.asarray(rotation, dtype=np.float64).T + np.asarray(center)  # (8, 3)
-
-
 def project_points(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Pinhole projection ``(N, 3) → (N, 2)``: ``u = fx·X/Z + cx``, ``v = fy·Y/Z + cy``."""
     points = np.asarray(points, dtype=np.float64)
@@ -65,25 +45,27 @@ def project_points(points: np.ndarray, K: np.ndarray) -> np.ndarray:
     return homogeneous[:, :2] / homogeneous[:, 2:3]  # (N, 2)
 
 
+def _missing(field: str) -> ValueError:
+    return ValueError(
+        f"the response has no {field}: ask with include=['corners_2d', 'corners_3d'] (the "
+        "SDK's default); the box geometry is the server's"
+    )
+
+
 def detection_corners_3d(detection: Detection) -> np.ndarray:
-    """The detection's corners (8, 3) in the camera frame: from the response or its box."""
-    if detection.corners_3d is not None:
-        return np.asarray(detection.corners_3d, dtype=np.float64)
-    box = detection.box_3d
-    size = np.array([box.size.length, box.size.height, box.size.width])  # (3,) = (L, H, W)
-    return box_corners(np.asarray(box.center), size, np.asarray(box.rotation.matrix))
+    """The detection's corners (8, 3) in the camera frame, as the server computed them."""
+    if detection.corners_3d is None:
+        raise _missing("corners_3d")
+    return np.asarray(detection.corners_3d, dtype=np.float64)
 
 
-def detection_corners_2d(detection: Detection, K: np.ndarray) -> np.ndarray:
-    """The detection's projected corners (8, 2) in pixels; NaN rows for corners at or behind
-    the camera plane (``Z <= 0``), which have no projection."""
-    if detection.corners_2d is not None:
-        nan = (float("nan"), float("nan"))
-        return np.array([nan if p is None else p for p in detection.corners_2d], dtype=np.float64)
-    corners_3d = detection_corners_3d(detection)  # (8, 3)
-    uv = project_points(corners_3d, K)  # (8, 2)
-    uv[corners_3d[:, 2] <= 0] = np.nan
-    return uv
+def detection_corners_2d(detection: Detection) -> np.ndarray:
+    """The detection's projected corners (8, 2) in pixels, as the server computed them; NaN
+    rows for corners at or behind the camera plane, which have no projection."""
+    if detection.corners_2d is None:
+        raise _missing("corners_2d")
+    nan = (float("nan"), float("nan"))
+    return np.array([nan if p is None else p for p in detection.corners_2d], dtype=np.float64)
 
 
 def detection_to_omni3d(detection: Detection, K: np.ndarray) -> dict[str, Any]:
@@ -149,8 +131,7 @@ class GroundingResult:
     def corners_2d(self) -> list[np.ndarray]:
         """Per detection, the projected corners (8, 2) in pixels (NaN rows for corners that
         are not in front of the camera)."""
-        K = self.K
-        return [detection_corners_2d(d, K) for d in self.response.detections]
+        return [detection_corners_2d(d) for d in self.response.detections]
 
     def to_dict(self) -> dict[str, Any]:
         """The response as JSON-ready data, exactly as the server sent it."""

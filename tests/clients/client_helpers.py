@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 
-from service.schemas import Box3D, Detection, GroundResponse, Rotation, Size3D
+from model.inference import Box3DPrediction
+from service.schemas import Detection, GroundResponse, detection_from_prediction
 
 
 def yaw_rotation(ry: float) -> tuple[tuple[float, float, float], ...]:
@@ -22,25 +23,15 @@ def make_detection(
     label: str = "car",
     K: list[list[float]] | None = None,
 ) -> Detection:
-    """A response detection without corners (the clients compute them from the box)."""
+    """A response detection as the server sends it with ``include=["corners_2d",
+    "corners_3d"]`` (the SDK's default): the geometry is the server's own."""
     fx, cx = (K[0][0], K[0][2]) if K else (700.0, 320.0)
     fy, cy = (K[1][1], K[1][2]) if K else (700.0, 240.0)
     x, y, z = center
     center_2d = (fx * x / z + cx, fy * y / z + cy) if z > 0 else (cx, cy)
-    length, height, width = size_lhw
-    return Detection(
-        label=label,
-        center_2d=center_2d,
-        depth=z,
-        box_3d=Box3D(
-            center=center,
-            size=Size3D(length=length, width=width, height=height),
-            rotation=Rotation(
-                matrix=yaw_rotation(ry), quaternion_wxyz=(math.cos(ry / 2), 0, math.sin(ry / 2), 0)
-            ),
-        ),
-        bbox_2d=None,
-    )
+    box = Box3DPrediction(label, center_2d, z, center, size_lhw, yaw_rotation(ry))
+    matrix = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return detection_from_prediction(box, matrix, 640, 480, {"corners_2d", "corners_3d"})
 
 
 def kitti_detections(frame) -> list[Detection]:

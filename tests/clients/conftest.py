@@ -8,17 +8,10 @@ responses live in ``client_helpers.py``.
 from __future__ import annotations
 
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import pytest
 
-from tests.service.servicekit import serve, tiny_settings
-
-
-@dataclass
-class LiveServer:
-    url: str
-    api_key: str
+from tests.service.servicekit import LiveServer, serve, tiny_settings
 
 
 @pytest.fixture(scope="session")
@@ -29,4 +22,5 @@ def live_server() -> Iterator[LiveServer]:
     api_key = "test-key-123"
     settings = tiny_settings(api_keys=[api_key], max_wait_ms=1.0)
     with serve(settings, grounder=Grounder.from_pretrained("tiny")) as live:
-        yield LiveServer(live.url, api_key)
+        live.api_key = api_key
+        yield live

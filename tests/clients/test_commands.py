@@ -7,19 +7,13 @@ from __future__ import annotations
 
 import io
 import json
-import socket
 
 import numpy as np
 import pytest
 
 from clients.cli import main
 from clients.images import to_rgb_array
-
-
-def _closed_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
+from tests.service.servicekit import free_port
 
 
 def test_ground_in_process_writes_overlay_and_json(kitti_frame, tmp_path, capsys):
@@ -116,7 +110,7 @@ def test_ground_help_has_examples(capsys):
 
 
 def test_ground_unreachable_url_exits_3(kitti_frame, capsys):
-    url = f"http://127.0.0.1:{_closed_port()}"
+    url = f"http://127.0.0.1:{free_port()}"
     assert main(["ground", str(kitti_frame.image_path), "--text", "x", "--url", url]) == 3
     assert "could not reach" in capsys.readouterr().err
 
@@ -147,7 +141,7 @@ def test_chat_errors(live_server, kitti_frame, capsys, monkeypatch):
     argv = ["chat", str(kitti_frame.image_path)]
     assert main([*argv, "--url", live_server.url, "--api-key", "wrong"]) == 1
     assert "401" in capsys.readouterr().err
-    assert main([*argv, "--url", f"http://127.0.0.1:{_closed_port()}"]) == 3
+    assert main([*argv, "--url", f"http://127.0.0.1:{free_port()}"]) == 3
     assert main([*argv, "--url", "ftp://x"]) == 2
     assert main([*argv, "--url", live_server.url, "--fov", "60", "--fx", "1"]) == 2
 

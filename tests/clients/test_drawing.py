@@ -9,7 +9,7 @@ from client_helpers import kitti_detections, make_detection
 from clients import drawing
 from clients.drawing import EDGES, PALETTE, clip_segment_near, draw, visible_faces
 from clients.images import to_rgb_array
-from clients.results import box_corners, detection_corners_3d, project_points
+from clients.results import detection_corners_2d, detection_corners_3d, project_points
 
 K = np.array([[700.0, 0.0, 320.0], [0.0, 700.0, 240.0], [0.0, 0.0, 1.0]])
 
@@ -31,11 +31,22 @@ def test_corners_reproduce_kitti_2d_boxes(kitti_frame):
         np.testing.assert_allclose([x1, y1, x2, y2], [bx, by, bx + bw, by + bh], atol=0.5)
 
 
-def test_box_corners_follow_the_design_order():
-    corners = box_corners(np.zeros(3), np.array([4.0, 2.0, 1.0]), np.eye(3))  # L, H, W
-    np.testing.assert_allclose(corners[0], [-2.0, -1.0, -0.5])  # v0 = (-, -, -)
-    np.testing.assert_allclose(corners[6], [2.0, 1.0, 0.5])  # v6 = (+, +, +)
-    np.testing.assert_allclose(corners[3], [-2.0, 1.0, -0.5])  # v3 = (-, +, -)
+def test_the_servers_corners_follow_the_design_order():
+    detection = make_detection((0.0, 0.0, 10.0), (4.0, 2.0, 1.0))  # L, H, W
+    corners = detection_corners_3d(detection)
+    local = corners - np.array([0.0, 0.0, 10.0])
+    np.testing.assert_allclose(local[0], [-2.0, -1.0, -0.5])  # v0 = (-, -, -)
+    np.testing.assert_allclose(local[6], [2.0, 1.0, 0.5])  # v6 = (+, +, +)
+    np.testing.assert_allclose(local[3], [-2.0, 1.0, -0.5])  # v3 = (-, +, -)
+    np.testing.assert_allclose(detection_corners_2d(detection), project_points(corners, K))
+
+
+def test_a_response_without_corners_says_how_to_ask_for_them():
+    detection = make_detection((0.0, 0.0, 10.0), (4.0, 2.0, 1.0))
+    bare = detection.model_copy(update={"corners_3d": None, "corners_2d": None})
+    for corners in (detection_corners_3d, detection_corners_2d):
+        with pytest.raises(ValueError, match="include="):
+            corners(bare)
 
 
 def test_project_points_rejects_bad_shape():

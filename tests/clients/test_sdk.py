@@ -38,8 +38,9 @@ from clients import (
 from clients.chat import chat_url
 from clients.errors import parse_retry_after
 from clients.images import encode_image, to_rgb_array
-from clients.results import box_corners, project_points
+from clients.results import project_points
 from service.schemas import GroundResponse
+from tests.service.servicekit import free_port
 
 IMAGE = np.full((48, 64, 3), 127, dtype=np.uint8)  # (H, W, 3)
 OK_BODY = response_body([make_detection((1.0, 0.5, 12.0), (4.0, 1.5, 1.8), 0.2)])
@@ -382,17 +383,11 @@ def test_live_ground_multipart_and_json(live_server, kitti_frame):
             assert len(result.detections) >= 1
             detection = result.detections[0]
             assert detection.corners_2d is not None and detection.corners_3d is not None
-            # the server's projections agree with the client's own geometry
-            box = detection.box_3d
-            mine = box_corners(
-                np.array(box.center),
-                np.array([box.size.length, box.size.height, box.size.width]),
-                np.array(box.rotation.matrix),
-            )
-            np.testing.assert_allclose(mine, np.array(detection.corners_3d), atol=1e-6)
+            # the server's 2D corners are its 3D corners through the K it reports
+            corners = result.corners_3d[0]  # (8, 3)
             if all(detection.corners_in_front):
                 np.testing.assert_allclose(
-                    project_points(mine, K), result.corners_2d[0], rtol=1e-6, atol=1e-4
+                    project_points(corners, K), result.corners_2d[0], rtol=1e-6, atol=1e-4
                 )
             overlay = result.draw(kitti_frame.image_path)
             assert overlay.shape == kitti_frame.image.shape
@@ -421,9 +416,7 @@ def test_live_async_and_unreachable(live_server, kitti_frame):
 
     result = asyncio.run(run())
     assert result.response.camera.source == "default_fov" and result.detections
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        port = sock.getsockname()[1]  # closed again: nothing listens there
+    port = free_port()  # nothing listens there
     waits: list[float] = []
     client = GroundingClient(f"http://127.0.0.1:{port}", max_retries=1, sleep=waits.append)
     with client, pytest.raises(ConnectionFailed):
@@ -509,9 +502,7 @@ def test_live_chat_errors(live_server, kitti_frame):
     asyncio.run(misuse())
 
     async def unreachable() -> None:
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
+        port = free_port()  # nothing listens there
         async with ChatSession(f"http://127.0.0.1:{port}", open_timeout=2):
             pass
 

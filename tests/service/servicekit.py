@@ -116,6 +116,7 @@ class LiveServer:
     url: str
     server: uvicorn.Server
     thread: threading.Thread
+    api_key: str | None = None  # the key its settings hold, for tests that pass one
 
     @property
     def ws_url(self) -> str:

@@ -21,7 +21,15 @@ import httpx
 import numpy as np
 import pytest
 import websockets
-from servicekit import asgi_client, assert_problem, crafted_png, data_url, serve, tiny_settings
+from servicekit import (
+    asgi_client,
+    assert_problem,
+    crafted_png,
+    data_url,
+    serve,
+    tiny_settings,
+    until,
+)
 
 from service.errors import ProblemError
 from service.fetch import FETCH_FAILED, fetch_image, public_address
@@ -158,7 +166,8 @@ def test_normal_requests_pass_the_limits(limited):
 def test_connections_over_the_cap_get_503(limited):
     idle = [_connect(limited.url) for _ in range(6)]
     try:
-        time.sleep(0.05)  # let the server accept them
+        connections = limited.server.server_state.connections
+        until(lambda: len(connections) >= 6, "the server holds the idle connections")
         with _connect(limited.url) as sock:
             sock.sendall(b"GET /health/live HTTP/1.1\r\nHost: x\r\n\r\n")
             status, headers, body = _read_response(sock)
