@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import threading
 import time
 from typing import Any
@@ -370,34 +371,36 @@ def test_64_simultaneous_requests_are_batched_and_each_gets_its_own_answer(
     assert len({tuple(r.json()["detections"][0]["box_3d"]["center"]) for r in responses}) > 1
 
 
-def _slow_server(tiny_grounder, delay: float, **settings: Any):
-    from servicekit import SlowGrounder, serve
-
-    slow = SlowGrounder(tiny_grounder, delay)
-    return slow, serve(tiny_settings(**settings), grounder=slow)
-
-
 def test_queue_overflow_is_503_with_retry_after(kitti_png, tiny_grounder):
+    """One request held in the model, seven more: two fit the queue (max_queue=2), five get
+    503 + Retry-After at once and never reach the model."""
     import httpx
-    from servicekit import assert_problem, data_url
+    from servicekit import SlowGrounder, assert_problem, data_url, serve, until
 
-    slow, server = _slow_server(tiny_grounder, 0.4, max_batch_size=1, max_queue=2)
+    gate = threading.Event()
+    slow = SlowGrounder(tiny_grounder, ground_gate=gate)
     body = {"image": data_url(kitti_png), "prompt": {"text": "car"}}
-    with server as live:
+    settings = tiny_settings(max_batch_size=1, max_queue=2, max_wait_ms=0)
+    with serve(settings, grounder=slow) as live:
 
         async def main() -> list[httpx.Response]:
             async with live.async_client() as client:
-                return await asyncio.gather(*[client.post("/ground", json=body) for _ in range(8)])
+                first = asyncio.create_task(client.post("/ground", json=body))
+                await asyncio.to_thread(until, lambda: len(slow.entered) == 1, "one runs")
+                rest = [asyncio.create_task(client.post("/ground", json=body)) for _ in range(7)]
+                while sum(task.done() for task in rest) < 5:  # refused while the model is held
+                    await asyncio.sleep(0.01)
+                gate.set()
+                return list(await asyncio.gather(first, *rest))
 
         responses = asyncio.run(main())
     statuses = sorted(r.status_code for r in responses)
-    assert set(statuses) == {200, 503}, statuses
-    assert statuses.count(200) >= 2
+    assert statuses == [200] * 3 + [503] * 5
     for r in responses:
         if r.status_code == 503:
             assert_problem(r, 503)
             assert int(r.headers["retry-after"]) >= 1
-    assert len(slow.ran) == statuses.count(200)  # refused requests never reached the model
+    assert len(slow.ran) == 3  # refused requests never reached the model
 
 
 def test_deadline_gives_504_and_the_expired_item_never_runs(kitti_png, tiny_grounder):
@@ -436,39 +439,50 @@ def test_deadline_gives_504_and_the_expired_item_never_runs(kitti_png, tiny_grou
     assert live.metric("llmi3d_dropped_total", reason="deadline") == 1
 
 
-def test_deadline_twin_fast_enough_is_200(kitti_png, tiny_grounder):
-    from servicekit import data_url
+def test_deadline_twin_before_the_deadline_is_200(kitti_png, tiny_grounder):
+    from servicekit import ManualClock, SlowGrounder, data_url, serve
 
-    slow, server = _slow_server(tiny_grounder, 0.05, request_timeout_s=5)
-    with server as live, live.client() as client:
+    slow = SlowGrounder(tiny_grounder)
+    settings = tiny_settings(request_timeout_s=5)
+    with serve(settings, grounder=slow, clock=ManualClock()) as live, live.client() as client:
         r = client.post("/ground", json={"image": data_url(kitti_png), "prompt": {"text": "quick"}})
-    assert r.status_code == 200
+    assert r.status_code == 200  # the clock never reached the deadline
     assert slow.ran == ["quick"]
 
 
 def test_disconnected_client_is_dropped_before_running(kitti_png, tiny_grounder):
+    """ "busy" is held in the model; "gone" waits in the queue, then its client hangs up; once
+    the model is free the worker drops "gone" unrun. Each step waits for the one before."""
     import httpx
-    from servicekit import data_url
+    from servicekit import SlowGrounder, data_url, serve, until
 
-    slow, server = _slow_server(tiny_grounder, 0.6, max_batch_size=1)
+    gate = threading.Event()
+    slow = SlowGrounder(tiny_grounder, ground_gate=gate)
     url = data_url(kitti_png)
-    with server as live:
+    settings = tiny_settings(max_batch_size=1, max_wait_ms=0)
+    with serve(settings, grounder=slow) as live:
+        connections = live.server.server_state.connections
 
         async def main() -> int:
-            async with live.async_client() as client, live.async_client(timeout=0.25) as impatient:
-                busy = asyncio.create_task(
-                    client.post("/ground", json={"image": url, "prompt": {"text": "busy"}})
-                )
-                await asyncio.sleep(0.1)
-                with contextlib.suppress(httpx.TimeoutException):  # hangs up while queued
-                    await impatient.post("/ground", json={"image": url, "prompt": {"text": "gone"}})
+            async with live.async_client() as client:
+
+                def post(text: str) -> asyncio.Task[httpx.Response]:
+                    body = {"image": url, "prompt": {"text": text}}
+                    return asyncio.create_task(client.post("/ground", json=body))
+
+                busy = post("busy")
+                await asyncio.to_thread(until, lambda: slow.entered == ["busy"], "busy runs")
+                gone = post("gone")
+                depth = functools.partial(live.metric, "llmi3d_queue_depth")
+                await asyncio.to_thread(until, lambda: depth() == 1, "gone is queued")
+                gone.cancel()  # the client hangs up while its request waits
+                with contextlib.suppress(asyncio.CancelledError):
+                    await gone
+                await asyncio.to_thread(until, lambda: len(connections) == 1, "its socket closed")
+                gate.set()
                 return (await busy).status_code
 
         assert asyncio.run(main()) == 200
-        end = time.monotonic() + 5
-        while (
-            live.metric("llmi3d_dropped_total", reason="cancelled") < 1 and time.monotonic() < end
-        ):
-            time.sleep(0.05)
-        assert live.metric("llmi3d_dropped_total", reason="cancelled") == 1
-    assert slow.ran == ["busy"]  # the departed client's item never reached the model
+    # the server has drained: the departed client's item was dropped, never run
+    assert live.metric("llmi3d_dropped_total", reason="cancelled") == 1
+    assert slow.ran == ["busy"]
