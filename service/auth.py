@@ -55,10 +55,12 @@ def unauthorized() -> ProblemError:
     )
 
 
-def require_api_key(
+async def require_api_key(
     connection: HTTPConnection, settings: Annotated[Settings, Depends(get_settings)]
 ) -> None:
-    """Dependency for HTTP routes: 401 problem + ``WWW-Authenticate`` without a valid key."""
+    """Dependency for HTTP routes: 401 problem + ``WWW-Authenticate`` without a valid key.
+    ``async`` although it never awaits: FastAPI runs a plain ``def`` in its thread pool, a
+    thread hop per request for a dictionary lookup."""
     if not api_key_ok(presented_api_key(connection), settings):
         raise unauthorized()
 

@@ -123,6 +123,7 @@ class Settings(BaseSettings):
         return self.max_wait_ms / 1000.0
 
 
-def get_settings(connection: HTTPConnection) -> Settings:
-    """FastAPI dependency (HTTP and WebSocket): the settings the running app was built with."""
+async def get_settings(connection: HTTPConnection) -> Settings:
+    """FastAPI dependency (HTTP and WebSocket): the settings the running app was built with
+    (``async``: no thread-pool hop per request)."""
     return connection.app.state.settings
