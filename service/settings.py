@@ -67,6 +67,8 @@ class Settings(BaseSettings):
     metrics_require_key: bool = True  # /metrics needs a key too when keys are configured
 
     # --- WebSocket /chat (DESIGN section 5) ---
+    # no request frame (pings do not count) and no running answer for this long: close 1000,
+    # the session's image goes back to the pixel budget
     chat_idle_timeout_s: float = Field(300.0, gt=0)
     chat_max_sessions: int = Field(64, ge=1)
     chat_max_new_tokens: int = Field(64, ge=1)
@@ -94,6 +96,7 @@ class Settings(BaseSettings):
         "image_url_timeout_s",
         "body_timeout_s",
         "header_timeout_s",
+        "chat_idle_timeout_s",
     )
     @classmethod
     def _finite(cls, value: float) -> float:

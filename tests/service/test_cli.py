@@ -62,3 +62,14 @@ def test_env_model_is_kept_without_a_flag(environ):
 def test_run_refuses_an_invalid_setting_before_starting(environ, caplog):
     assert cli.run(parse("--max-batch-size", "0")) == 2
     assert "max_batch_size" in caplog.text
+
+
+def test_the_chat_idle_timeout_comes_from_the_environment_and_is_finite(environ):
+    from pydantic import ValidationError
+
+    from service.settings import Settings
+
+    environ["LLMI3D_CHAT_IDLE_TIMEOUT_S"] = "42"
+    assert cli.export_settings(parse()).chat_idle_timeout_s == 42
+    with pytest.raises(ValidationError, match="finite"):
+        Settings(chat_idle_timeout_s=float("inf"))  # session.created could not say it in JSON
