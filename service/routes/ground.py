@@ -14,7 +14,6 @@ from __future__ import annotations
 import asyncio
 import codecs
 import threading
-import time
 from collections.abc import Callable
 from typing import Annotated, Any
 
@@ -68,10 +67,11 @@ _REQUEST_BODY = {
 }
 
 
-def openapi_schemas() -> dict[str, Any]:
-    """Component schemas for the hand-read request body (merged into the app's OpenAPI)."""
+def openapi_schemas(*models: type[BaseModel]) -> dict[str, Any]:
+    """Component schemas of hand-read request bodies (merged into the app's OpenAPI); by
+    default /ground's."""
     schemas: dict[str, Any] = {}
-    for model in (GroundRequest, GroundParams):
+    for model in models or (GroundRequest, GroundParams):
         schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
         schemas.update(schema.pop("$defs", {}))
         schemas[model.__name__] = schema
@@ -104,8 +104,7 @@ async def ground(request: Request, settings: SettingsDep) -> Response:
 
 
 async def _ground(request: Request, settings: Settings) -> Response:
-    started = time.monotonic()
-    ready_worker(request)
+    started = ready_worker(request).clock()
     service: GroundingService = request.app.state.grounding
     # The body first, under its own deadline; only then a queue slot (service.ground): a client
     # trickling its upload holds a connection, never a place in the queue.
