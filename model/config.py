@@ -119,6 +119,10 @@ class LLMI3DConfig:
     # attention blends two objects into a box between them); k > 0 keeps only the (2k+1)² cells
     # around the attention's peak, renormalised, so the box is the peak object's.
     dense_window: int = 0
+    # Inference: a box prompt restricts the 3D Query's read-out to the cells of the spatial map
+    # inside the prompt box (its attention is masked outside), so the heads read the prompted
+    # object (issue 14). No weight changes; `Grounder.reconfigure(query_region=...)`.
+    query_region: bool = False
     # The dense heads see where each cell looks and the whole scene: the camera ray of the cell
     # centre ((u - cx) / fx, (v - cy) / fy on the canvas) and the map's mean feature (the
     # horizon, the ground) beside the local features. Ground contact against the horizon is a
@@ -251,6 +255,8 @@ class LLMI3DConfig:
             raise ValueError(f"rotation must be one of {ROTATION_MODES}, got {self.rotation!r}")
         if self.dense_assign not in ("center", "box"):
             raise ValueError(f"dense_assign must be 'center' or 'box', got {self.dense_assign!r}")
+        if not isinstance(self.query_region, bool):
+            raise ValueError(f"query_region must be a bool, got {self.query_region!r}")
         if isinstance(self.dense_window, bool) or not isinstance(self.dense_window, int):
             raise ValueError(f"dense_window must be an int, got {self.dense_window!r}")
         if self.dense_window < 0:

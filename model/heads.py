@@ -76,6 +76,22 @@ def reads_depth_map(config: LLMI3DConfig) -> bool:
     )
 
 
+def restrict_to_region(logits: Tensor, grid: Tensor, region: Tensor, h: int, w: int) -> Tensor:
+    """Attention logits (B, h·w) masked outside each row's box: region (B, 4) normalised
+    (x1, y1, x2, y2) on the canvas (NaN rows: unrestricted). A cell counts when it overlaps
+    the box (its centre less than half a cell outside); a box smaller than a cell keeps the
+    cell nearest its centre. grid (h·w, 2): the cell centres (`QueryReadout.grid`)."""
+    r = region.to(grid.dtype)
+    half = torch.tensor([0.5 / w, 0.5 / h], dtype=grid.dtype, device=grid.device)
+    lo, hi = r[:, None, :2] - half, r[:, None, 2:] + half  # (B, 1, 2)
+    inside = ((grid[None] > lo) & (grid[None] < hi)).all(-1)  # (B, hw): cells overlapping it
+    centre = (r[:, :2] + r[:, 2:]) / 2  # (B, 2)
+    nearest = ((grid[None] - centre[:, None]) ** 2).sum(-1).argmin(-1)  # (B,)
+    inside[torch.arange(len(r), device=r.device), nearest] = True
+    inside |= torch.isnan(r).any(-1, keepdim=True)
+    return logits.masked_fill(~inside, torch.finfo(logits.dtype).min)
+
+
 class QueryReadout(nn.Module):
     """F_3D looks back at the spatial map (our addition; `config.query_readout`).
 
@@ -99,9 +115,12 @@ class QueryReadout(nn.Module):
         xs = (torch.arange(w, device=like.device, dtype=like.dtype) + 0.5) / w  # (w,)
         return torch.stack(torch.meshgrid(xs, ys, indexing="xy"), dim=-1).reshape(-1, 2)
 
-    def attend(self, f_3d: Tensor, spatial: Tensor) -> tuple[Tensor, Tensor]:
-        """f_3d (B, n_embd), spatial (B, C, h, w) → (attention logits (B, h·w), attended
-        features (B, dim))."""
+    def attend(
+        self, f_3d: Tensor, spatial: Tensor, region: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """f_3d (B, n_embd), spatial (B, C, h, w), region (B, 4) or None → (attention logits
+        (B, h·w), attended features (B, dim)); with `region` the logits outside each row's
+        box are masked (`restrict_to_region`)."""
         h, w = spatial.shape[-2:]
         grid = self.grid(h, w, spatial)  # (hw, 2)
         angles = grid[..., None] * self.freqs.to(grid.dtype)  # (hw, 2, F)
@@ -111,16 +130,23 @@ class QueryReadout(nn.Module):
         k = self.k(cells) + pos  # (B, hw, dim)
         q = self.q(f_3d)  # (B, dim)
         logits = (k @ q[..., None])[..., 0] / math.sqrt(self.dim)  # (B, hw)
+        if region is not None:
+            logits = restrict_to_region(logits, grid, region, h, w)
         attended = (torch.softmax(logits, dim=-1)[:, None] @ (self.v(cells) + pos))[:, 0]
         return logits, attended  # (B, hw), (B, dim)
 
     def forward(
-        self, f_3d: Tensor, spatial: Tensor, depth_map: Tensor | None
+        self,
+        f_3d: Tensor,
+        spatial: Tensor,
+        depth_map: Tensor | None,
+        region: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor | None]:
-        """f_3d (B, n_embd), spatial (B, C, h, w), depth_map (B, 1, h, w) or None →
-        (uv (B, 2), attended (B, dim), log virtual depth under the attention (B, 1) or None)."""
+        """f_3d (B, n_embd), spatial (B, C, h, w), depth_map (B, 1, h, w) or None, region
+        (B, 4) or None → (uv (B, 2), attended (B, dim), log virtual depth under the attention
+        (B, 1) or None)."""
         h, w = spatial.shape[-2:]
-        logits, attended = self.attend(f_3d, spatial)
+        logits, attended = self.attend(f_3d, spatial, region)
         attn = torch.softmax(logits, dim=-1)  # (B, hw)
         uv = attn @ self.grid(h, w, spatial)  # (B, 2)
         depth = None
@@ -282,11 +308,13 @@ class BoxHeads(nn.Module):
         depth_map: Tensor | None = None,
         dense: Mapping[str, Tensor] | None = None,
         K: Tensor | None = None,
+        region: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """f_3d (B, n_embd); with the readout also spatial (B, C, h, w) and M_depth
         (B, 1, h, w); `dense` the rows' `dense_maps` if already computed; K (B, 3, 3) the HR
-        canvas intrinsics (config.dense_context) → {key: (B, dim)} head-space values."""
-        return self.predict(f_3d, spatial, depth_map, dense, K)[0]
+        canvas intrinsics (config.dense_context); `region` (B, 4) prompt boxes to read inside
+        (`restrict_to_region`) → {key: (B, dim)} head-space values."""
+        return self.predict(f_3d, spatial, depth_map, dense, K, region)[0]
 
     def predict(
         self,
@@ -295,6 +323,7 @@ class BoxHeads(nn.Module):
         depth_map: Tensor | None = None,
         dense: Mapping[str, Tensor] | None = None,
         K: Tensor | None = None,
+        region: Tensor | None = None,
     ) -> tuple[dict[str, Tensor], Tensor | None]:
         """`forward` plus the readout's attention logits (B, h·w) (dense heads only, else None)."""
         if self.readout is None:
@@ -304,14 +333,15 @@ class BoxHeads(nn.Module):
         if self.dense is not None:
             if dense is None:
                 dense = self.dense_maps(spatial, depth_map, K)
-            logits, attended = self.readout.attend(f_3d, spatial)
+            logits, attended = self.readout.attend(f_3d, spatial, region)
             h, w = spatial.shape[-2:]
             attn = torch.softmax(logits, dim=-1).to(f_3d.dtype)
             attn = peak_window(attn, h, w, self.config.dense_window)
             base = dense_readout(dense, attn, self.readout.grid(h, w, attn))
             feats = torch.cat([f_3d, attended.to(f_3d.dtype)], dim=-1)
             return {key: base[key] + mlp(feats) for key, mlp in self.heads.items()}, logits
-        uv, attended, log_dv = self.readout(f_3d, spatial, depth_map if self.read_depth else None)
+        depth = depth_map if self.read_depth else None
+        uv, attended, log_dv = self.readout(f_3d, spatial, depth, region)
         feats = torch.cat([f_3d, attended.to(f_3d.dtype)], dim=-1)  # (B, n_embd + dim)
         out = {key: mlp(feats) for key, mlp in self.heads.items()}
         if "uv" in out:

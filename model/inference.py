@@ -61,7 +61,7 @@ from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_po
 logger = logging.getLogger(__name__)
 
 # Config fields that change no weight and may differ from the card at inference time.
-INFERENCE_SETTINGS = ("dense_window",)
+INFERENCE_SETTINGS = ("dense_window", "query_region")
 # Box prompts (`Grounder._fit_boxes`, model/box_fit.py), chosen on the synthetic selection
 # seeds: the heads' own box is trusted when its projection overlaps the prompt box at least
 # TRUST_IOU, their depth then weighs with log-sigma SIGMA_DEPTH_TRUSTED against the box; a fit

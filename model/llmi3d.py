@@ -59,6 +59,8 @@ class Batch:
     lengths: Tensor  # (B,) long, real tokens per row
     query_index: Tensor  # (B,) long, index of <query> (-1: none)
     K: Tensor  # (B, 3, 3) float64, intrinsics of the HR canvas
+    # (B, 4) a box prompt on the HR canvas, normalised to [0, 1] (x1, y1, x2, y2); NaN: none
+    prompt_box: Tensor | None = None
     head_targets: dict[str, Tensor] | None = None  # {key: (B, dim)} head space
     box_mask: Tensor | None = None  # (B,) bool, rows with a box target
     depth_target: Tensor | None = None  # (B, 1, h, w) log virtual depth
@@ -82,6 +84,18 @@ class Batch:
             return value
 
         return Batch(**{f.name: move(getattr(self, f.name)) for f in fields(self)})
+
+
+def _canvas_boxes(items: Sequence[PreparedInput], side: int) -> Tensor:
+    """(B, 4) float: each item's user box prompt on the HR canvas, in [0, 1]; NaN rows for
+    items without one (captions, points, and boxes the 2D detector found)."""
+    out = torch.full((len(items), 4), float("nan"))
+    for b, it in enumerate(items):
+        if it.box_2d is not None and not it.detected:
+            sx, sy, px, py = it.letterbox
+            x1, y1, x2, y2 = it.box_2d
+            out[b] = torch.tensor([sx * x1 + px, sy * y1 + py, sx * x2 + px, sy * y2 + py]) / side
+    return out
 
 
 class LLMI3D(nn.Module):
@@ -197,6 +211,7 @@ class LLMI3D(nn.Module):
             lengths=lengths.to(device),
             query_index=query_index.to(device),
             K=torch.from_numpy(np.stack([it.K for it in items]).astype(np.float64)).to(device),
+            prompt_box=_canvas_boxes(items, self.config.hr_size).to(device),
         )
         if all(it.targets is not None for it in items):
             self._collate_targets(batch, items, T)
@@ -266,7 +281,8 @@ class LLMI3D(nn.Module):
         hidden, _ = self.decoder(x, batch.positions, batch.key_mask)  # (B, T, C)
         rows = torch.arange(batch.batch_size, device=hidden.device)
         f_3d = hidden[rows, batch.query_index.clamp(min=0)]  # (B, C)
-        heads = self.heads(f_3d, spatial, m_depth, K=batch.K)
+        region = batch.prompt_box if self.config.query_region else None
+        heads = self.heads(f_3d, spatial, m_depth, K=batch.K, region=region)
         out: dict[str, Any] = {"heads": heads, "depth_map": m_depth, "hidden": hidden}
         if with_logits:
             out["logits"] = self.decoder.logits(hidden)  # (B, T, V)

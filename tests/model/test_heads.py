@@ -252,3 +252,25 @@ def test_rotation_loss_treats_a_box_and_its_half_turn_as_the_same() -> None:
     off = geometry.matrix_to_rotation_6d(geometry.euler_to_matrix(yaw + 0.5, yaw * 0, yaw * 0))
     assert float(head_l1("rotation", off, target, config)) > 0.05
     torch.testing.assert_close(head_l1("size", pred, target, config), (pred - target).abs().mean())
+
+
+def test_the_read_out_restricted_to_a_prompt_box_keeps_only_its_cells() -> None:
+    from model.heads import QueryReadout, restrict_to_region
+
+    h, w = 4, 8
+    grid = QueryReadout.grid(None, h, w, torch.zeros(1))  # type: ignore[arg-type]
+    logits = torch.randn(3, h * w)
+    region = torch.tensor(
+        [
+            [0.0, 0.0, 0.5, 0.5],  # the top-left quarter: 4 × 2 cells
+            [0.30, 0.30, 0.31, 0.31],  # smaller than a cell: the nearest cell alone
+            [float("nan")] * 4,  # no box prompt: unrestricted
+        ]
+    )
+    out = restrict_to_region(logits, grid, region, h, w)
+    kept = out > torch.finfo(out.dtype).min
+    inside = (grid[:, 0] < 0.5) & (grid[:, 1] < 0.5)
+    assert kept[0].tolist() == inside.tolist() and int(kept[0].sum()) == 8
+    assert int(kept[1].sum()) == 1
+    assert torch.allclose(grid[kept[1]][0], torch.tensor([0.3125, 0.375]))
+    assert torch.equal(out[2], logits[2]) and torch.equal(out[0][kept[0]], logits[0][kept[0]])
