@@ -520,3 +520,31 @@ def test_a_caption_of_an_unseen_category_gets_the_table_size(grounder: Grounder)
     seen = GroundingInput(image(375, 1242, 0), intrinsics(1242, 375, 721.5), "the chair")
     (pred,) = grounder.ground([grounder.prepare(seen)])
     assert not np.allclose(pred.size, (0.59, 0.83, 0.55))  # a trained category: the heads'
+
+
+def test_a_box_prompt_reaches_the_read_out_on_the_canvas(grounder: Grounder) -> None:
+    """collate carries a user's box prompt to the heads in canvas coordinates (NaN for a
+    caption), and `query_region` changes the box prompt's read-out but not the caption's."""
+    import dataclasses
+
+    K = intrinsics(640, 480, 500.0)
+    boxed = grounder.prepare(
+        GroundingInput(image(480, 640, 1), K, "the chair", box_2d=(0, 0, 320, 240))
+    )
+    caption = grounder.prepare(GroundingInput(image(480, 640, 1), K, "the chair"))
+    detected = dataclasses.replace(boxed, detected=True)
+    batch = grounder.model.collate([boxed, caption, detected])
+    sx, sy, px, py = boxed.letterbox
+    side = grounder.config.hr_size
+    expected = torch.tensor([px, py, 320 * sx + px, 240 * sy + py]) / side
+    torch.testing.assert_close(batch.prompt_box[0].float(), expected.float())
+    assert torch.isnan(batch.prompt_box[1:]).all()
+    assert grounder.config.query_readout  # tiny reads the map with the 3D Query
+    before = grounder.model(batch)["heads"]
+    grounder.reconfigure(query_region=True)
+    try:
+        after = grounder.model(batch)["heads"]
+    finally:
+        grounder.reconfigure(query_region=False)
+    assert any(not torch.allclose(before[k][0], after[k][0]) for k in before)
+    assert all(torch.allclose(before[k][1:], after[k][1:]) for k in before)
