@@ -8,6 +8,9 @@
 #   TORCH_WHEEL_DIR  a folder in the build context holding the torch wheel; when set it is used
 #                    instead of TORCH_INDEX_URL (torch's own dependencies still come from the index)
 #   PIP_INDEX_URL    the package index (or a mirror) for everything else
+#   DETECTOR_DIR     a folder in the build context holding the 2D detector's TFLite file (what
+#                    `make setup` unpacks into .venv/npm/objectron/); without it the image grounds
+#                    captions and points without a 2D box, and says so in its log
 ARG BASE_IMAGE=python:3.11-slim
 
 # ---- build: a virtual environment with torch, the dependencies and the package ----
@@ -15,6 +18,7 @@ FROM ${BASE_IMAGE} AS build
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ARG TORCH_WHEEL_DIR=
 ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG DETECTOR_DIR=
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
@@ -38,6 +42,12 @@ COPY pyproject.toml README.md ./
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print(*p['dependencies'], *p['optional-dependencies']['server'], sep='\n')" > /tmp/requirements.txt \
     && pip install --no-cache-dir -r /tmp/requirements.txt
 
+# The 2D detector for caption and point prompts (model/detector.py checks its SHA-256 on load).
+# Without DETECTOR_DIR the COPY brings a stand-in and the folder stays empty.
+COPY ${DETECTOR_DIR:-pyproject.toml} /tmp/detector/
+RUN mkdir -p /opt/llmi3d/detector \
+    && if [ -n "$DETECTOR_DIR" ]; then cp /tmp/detector/*.tflite /opt/llmi3d/detector/; fi
+
 COPY model ./model
 COPY service ./service
 COPY clients ./clients
@@ -53,7 +63,8 @@ RUN pip install --no-cache-dir --no-deps . \
 FROM ${BASE_IMAGE} AS runtime
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
-    PATH=/opt/llmi3d/bin:$PATH
+    PATH=/opt/llmi3d/bin:$PATH \
+    LLMI3D_DETECTOR_PATH=/opt/llmi3d/detector/object_detection_ssd_mobilenetv2_oidv4_fp16.tflite
 RUN groupadd --gid 10001 llmi3d \
     && useradd --create-home --uid 10001 --gid 10001 --shell /usr/sbin/nologin llmi3d
 COPY --from=build /opt/llmi3d /opt/llmi3d

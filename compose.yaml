@@ -1,6 +1,7 @@
 # docker compose up --build   ->   http://127.0.0.1:8000/ (demo), /docs (API), /metrics
-# Air-gapped / no Docker Hub: BASE_IMAGE, TORCH_INDEX_URL, TORCH_WHEEL_DIR, PIP_INDEX_URL from the
-# environment become the Dockerfile's build args (docs/DEPLOY.md).
+# Air-gapped / no Docker Hub: BASE_IMAGE, TORCH_INDEX_URL, TORCH_WHEEL_DIR, PIP_INDEX_URL (and
+# DETECTOR_DIR, the 2D detector's folder) from the environment become the Dockerfile's build args
+# (docs/DEPLOY.md).
 services:
   llmi3d:
     build:
@@ -10,6 +11,7 @@ services:
         TORCH_INDEX_URL: ${TORCH_INDEX_URL:-https://download.pytorch.org/whl/cpu}
         TORCH_WHEEL_DIR: ${TORCH_WHEEL_DIR:-}
         PIP_INDEX_URL: ${PIP_INDEX_URL:-https://pypi.org/simple}
+        DETECTOR_DIR: ${DETECTOR_DIR:-}
     image: ${LLMI3D_IMAGE:-llmi3d:latest}
     ports:
       - "127.0.0.1:${LLMI3D_HOST_PORT:-8000}:8000"

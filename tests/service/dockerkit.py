@@ -27,6 +27,7 @@ LOCK = Path("/tmp/llmi3d-docker-test.lock")
 BASE_TAG = "llmi3d-base:bookworm"  # deploy/docker/debian-base.sh's default
 IMAGE_TAG = "llmi3d:docker-test"
 WHEEL_DIR = ".docker-wheels"  # in the build context; .gitignore'd, not .dockerignore'd
+DETECTOR_DIR = ".docker-detector"  # the same, for the 2D detector's TFLite file
 SINGLE_STAGE_BYTES = 1.85e9  # the single-stage image of issue 16, before the multi-stage build
 
 
@@ -120,12 +121,29 @@ def local_torch_wheel_dir() -> str | None:
     return WHEEL_DIR if wheels else None
 
 
+def local_detector_dir() -> str | None:
+    """The 2D detector's TFLite file that `make setup` unpacked, copied into the build context
+    (``DETECTOR_DIR``); None when there is none (the image then runs without it)."""
+    from model.detector import default_path
+
+    source = default_path()
+    if source is None or not source.is_file():
+        return None
+    target = REPO / DETECTOR_DIR
+    target.mkdir(exist_ok=True)
+    shutil.copy2(source, target / source.name)
+    return DETECTOR_DIR
+
+
 def build_image(log_dir: Path) -> str:
     """Build the Dockerfile as ``IMAGE_TAG``; the layers are cached between runs."""
     args = ["--build-arg", f"BASE_IMAGE={base_image()}"]
     wheel_dir = local_torch_wheel_dir()
     if wheel_dir is not None:
         args += ["--build-arg", f"TORCH_WHEEL_DIR={wheel_dir}"]
+    detector_dir = local_detector_dir()
+    if detector_dir is not None:
+        args += ["--build-arg", f"DETECTOR_DIR={detector_dir}"]
     previous = docker("image", "inspect", "--format", "{{.Id}}", IMAGE_TAG, check=False)
     started = time.monotonic()
     result = subprocess.run(

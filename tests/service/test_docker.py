@@ -117,7 +117,13 @@ def test_compose_passes_every_build_arg_with_the_dockerfile_default():
     assert build["context"] == "."
     defaults = {name: f"${{{name}:-{value}}}" for name, value in dockerfile_build_args().items()}
     assert build["args"] == defaults
-    assert set(defaults) == {"BASE_IMAGE", "TORCH_INDEX_URL", "TORCH_WHEEL_DIR", "PIP_INDEX_URL"}
+    assert set(defaults) == {
+        "BASE_IMAGE",
+        "TORCH_INDEX_URL",
+        "TORCH_WHEEL_DIR",
+        "PIP_INDEX_URL",
+        "DETECTOR_DIR",
+    }
 
 
 def test_compose_check_catches_a_typo(tmp_path):
@@ -205,6 +211,12 @@ def test_container_runs_unprivileged_on_a_read_only_root(container: str) -> None
 
 
 @pytest.mark.docker
+def test_the_image_carries_the_2d_detector(container: str) -> None:
+    """Captions and points get the detector's box in the image as with `make serve`."""
+    load = "from model.detector import load_detector; assert load_detector() is not None"
+    dockerkit.docker("exec", container, "python", "-c", load)
+
+
 def test_ground_the_kitti_frame_through_the_mapped_port(url: str, kitti_png: bytes) -> None:
     ready = httpx.get(f"{url}/health/ready", timeout=10)
     assert ready.json() == {"status": "ready", "model": "llmi3d-default"}  # the model inside
