@@ -55,6 +55,8 @@ class SameConv2d(nn.Conv2d):
         ):
             total = max((math.ceil(size / s) - 1) * s + k - size, 0)
             pads += [total // 2, total - total // 2]  # (left, right), then (top, bottom)
+        if len(set(pads)) == 1:  # symmetric: the convolution pads itself, no padded copy
+            return F.conv2d(x, self.weight, self.bias, self.stride, pads[0], 1, self.groups)
         return F.conv2d(F.pad(x, pads), self.weight, self.bias, self.stride, 0, 1, self.groups)
 
 

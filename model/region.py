@@ -220,7 +220,10 @@ class RegionModel(nn.Module):
         if flip:
             x = torch.cat([x, x.flip(-1)])
             nums = torch.cat([nums, nums * MIRROR_NUMBERS.to(device)])
-        features = self.features(self.backbone.trunk(x)[1])  # (B, 1280, 4, 4)
+        # channels-last: the depthwise convolutions run ~1.5x faster on CPU (bench/model_forward)
+        self.backbone.to(memory_format=torch.channels_last)
+        x = x.contiguous(memory_format=torch.channels_last)
+        features = self.features(self.backbone.trunk(x)[1]).contiguous()  # (B, 1280, 4, 4)
         logits, log_residual = self.head(features, nums)
         probs = logits.double().softmax(-1).cpu()
         log_residual = log_residual.double().cpu()

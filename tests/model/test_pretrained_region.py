@@ -295,3 +295,16 @@ def test_mirror_averaging_is_mirror_symmetric(lite0) -> None:
     plain = model.estimate(crops, numbers, [None] * 3, flip=False).alpha
     d = np.remainder(plain - a, math.pi)
     assert np.minimum(d, math.pi - d).max() > 1e-3  # the mirror does change the reading
+
+
+def test_same_padding_without_a_padded_copy_matches_the_padded_convolution() -> None:
+    import torch.nn.functional as F
+
+    torch.manual_seed(0)
+    for kernel, stride, size in [(3, 1, 9), (5, 1, 8), (3, 2, 8), (3, 2, 9), (1, 1, 4)]:
+        conv = SameConv2d(4, 6, kernel, stride=stride, bias=False)
+        x = torch.rand(2, 4, size, size)
+        total = max((math.ceil(size / stride) - 1) * stride + kernel - size, 0)
+        pads = [total // 2, total - total // 2] * 2
+        padded = F.conv2d(F.pad(x, pads), conv.weight, None, conv.stride)
+        torch.testing.assert_close(conv(x), padded)
