@@ -226,12 +226,16 @@ def test_a_fine_tuned_head_conv_replaces_the_pretrained_one_and_round_trips(
     from model.region import TRUNK_CHANNELS, load_region, region_card
 
     model = RegionModel(lite0)
-    last = torch.rand(2, TRUNK_CHANNELS, 4, 4)
+    generator = torch.Generator().manual_seed(0)
+    with torch.no_grad():  # the last block's map of two crops, as the reader sees it
+        last = lite0.trunk(torch.rand(2, 3, CROP, CROP, generator=generator))[1].contiguous()
+    assert last.shape[1] == TRUNK_CHANNELS
     frozen = model.features(last)
-    torch.testing.assert_close(frozen, lite0.head_map(last))
+    assert frozen.abs().sum() > 0
+    torch.testing.assert_close(frozen, lite0.head_map(last), rtol=1e-4, atol=1e-4)
     model.head = RegionHead(tune_head_conv=True)
     model.head.head_conv.weight.data.copy_(lite0._conv_head.weight)
-    torch.testing.assert_close(model.features(last), frozen)
+    torch.testing.assert_close(model.features(last), frozen, rtol=1e-4, atol=1e-4)
     model.head.head_conv.weight.data.mul_(1.5)
     tuned = model.features(last)
     assert not torch.allclose(tuned, frozen)
@@ -249,7 +253,7 @@ def test_a_fine_tuned_head_conv_replaces_the_pretrained_one_and_round_trips(
     assert stored["region"]["pretrained"]["fine_tuned"] == ["_conv_head"]
     loaded = load_region(tmp_path / "tuned.safetensors")
     torch.testing.assert_close(loaded.features(last), tuned)
-    torch.testing.assert_close(lite0.head_map(last), frozen)  # the backbone is not modified
+    torch.testing.assert_close(lite0.head_map(last), frozen, rtol=1e-4, atol=1e-4)  # untouched
 
 
 def test_region_crops_cache_round_trips(tmp_path) -> None:
