@@ -48,7 +48,6 @@ def start_serve(root: Path, name: str, plan: argparse.Namespace, log_dir: Path) 
     env = {
         **{k: v for k, v in os.environ.items() if not k.startswith("LLMI3D_")},
         "PYTHONPATH": str(root),  # this tree or the archived revision, ahead of the install
-        "LLMI3D_PREPROCESS_PROCESSES": str(plan.preprocess_processes),
         "LLMI3D_MODEL": plan.model,
         "LLMI3D_THREADS": "1",
         "LLMI3D_MAX_BATCH_SIZE": str(plan.batch),
@@ -57,6 +56,8 @@ def start_serve(root: Path, name: str, plan: argparse.Namespace, log_dir: Path) 
         "LLMI3D_REQUEST_TIMEOUT_S": "300",
         "LLMI3D_LOG_LEVEL": "warning",
     }
+    if plan.preprocess_processes >= 0:  # else each revision's own default
+        env["LLMI3D_PREPROCESS_PROCESSES"] = str(plan.preprocess_processes)
     command = [
         sys.executable, "-c", "import sys; from clients.cli import main; sys.exit(main())",
         "serve", "--host", "127.0.0.1", "--port", str(port),
@@ -73,7 +74,9 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--max-wait-ms", type=float, default=5.0)
-    parser.add_argument("--preprocess-processes", type=int, default=1)
+    parser.add_argument(
+        "--preprocess-processes", type=int, default=1, help="-1: each revision's own default"
+    )
     parser.add_argument("--out", type=Path, default=batching.RESULTS / "ab_ground.json")
     plan = parser.parse_args()
     body = batching.ground_body(batching.kitti_jpeg())

@@ -30,6 +30,8 @@ _HELP = {
     "port": "TCP port",
     "workers": "uvicorn processes, each with its own model and batcher",
     "api_keys": "comma-separated API keys; empty = no auth",
+    "preprocess_processes": "processes that decode + prepare /ground images; 0 = threads, "
+    "-1 = one per core of each worker (at most 4), 0 on one core",
 }
 
 

@@ -1,8 +1,10 @@
-"""Optional process pool for request preprocessing (image decode, visual prompt, letterbox,
-tokenize), so that this per-request CPU work does not share the inference process's GIL.
+"""The process pool for request preprocessing (image decode, 2D detection of a caption or
+point prompt, visual prompt, letterbox, tokenize), so that this per-request CPU work does not
+share the inference process's GIL.
 
-Off by default (``preprocess_processes = 0``: the event loop's thread pool does it). With
-``N > 0`` each of N spawned processes holds the model's config and tokenizer (never its weights)
+On by default on a machine with more than one core (``preprocess_processes = -1``: one process
+per core of each worker, at most 4; ``0``: the event loop's thread pool does it). With ``N > 0``
+each of N spawned processes holds the model's config and tokenizer (never its weights)
 and, when the model has one, its own copy of the 2D detector for caption and point prompts
 (model/detector.py, loaded from the same file), and runs `service.grounding.prepare_request`
 (the caller takes its pixel lease). Only our own objects cross the process boundary: request
@@ -27,6 +29,15 @@ def _initialise(
 ) -> None:
     global _prepare
     from pathlib import Path
+
+    import cv2
+    import torch
+
+    # One thread per process: the pool is the parallelism. Left at their defaults (a thread per
+    # core each), torch's and OpenCV's thread pools spin on the cores the model and the other
+    # preparing processes need.
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
 
     from model.config import LLMI3DConfig
     from model.detector import Detector

@@ -8,6 +8,7 @@ line overrides the environment. Tests pass ``create_app(settings=Settings(...))`
 from __future__ import annotations
 
 import math
+import os
 from typing import Annotated, Literal
 
 from fastapi.requests import HTTPConnection
@@ -16,6 +17,7 @@ from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 # Base64 makes 3 bytes into 4 characters; a JSON body also carries the prompt, camera and keys.
 BODY_SLACK_BYTES = 64 * 1024
+MAX_DEFAULT_PREPROCESS = 4  # derived preprocessing processes (~300 MB each), at most
 
 
 class Settings(BaseSettings):
@@ -34,7 +36,8 @@ class Settings(BaseSettings):
     threads: int = Field(0, ge=0)  # torch intra-op threads of the worker; 0 = torch default
     # /ground decode + prepare in N spawned processes (0 = the event loop's thread pool): frees
     # the inference process's GIL at the cost of ~300 MB per process (service/preprocess.py).
-    preprocess_processes: int = Field(0, ge=0, le=64)
+    # -1 = derived: the cores per uvicorn worker, at most 4, and none on a one-core machine.
+    preprocess_processes: int = Field(-1, ge=-1, le=64)
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
 
     # --- batcher (DESIGN section 6) ---
@@ -111,6 +114,8 @@ class Settings(BaseSettings):
                 f"max_pixels_in_flight ({self.max_pixels_in_flight}) must be at least "
                 f"max_image_pixels ({self.max_image_pixels})"
             )
+        if self.preprocess_processes == -1:
+            object.__setattr__(self, "preprocess_processes", default_preprocess_processes(self))
         if self.ws_max_message_bytes == 0:
             # frozen model: derived fields are set once here, through object.__setattr__
             object.__setattr__(self, "ws_max_message_bytes", self.max_body_bytes)
@@ -124,6 +129,19 @@ class Settings(BaseSettings):
     @property
     def max_wait_s(self) -> float:
         return self.max_wait_ms / 1000.0
+
+
+def default_preprocess_processes(settings: Settings, cores: int | None = None) -> int:
+    """Preprocessing processes when none are configured: on a machine with more than one core,
+    one per core of each uvicorn worker (at least 1, at most ``MAX_DEFAULT_PREPROCESS``), so a
+    request's decode and 2D detection run beside the model's forward pass instead of under its
+    GIL; 0 (the thread pool) on one core, where another process only adds pickling."""
+    if cores is None:
+        affinity = getattr(os, "sched_getaffinity", None)  # the cores this process may run on
+        cores = len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+    if cores < 2:
+        return 0
+    return min(MAX_DEFAULT_PREPROCESS, max(1, cores // settings.workers))
 
 
 async def get_settings(connection: HTTPConnection) -> Settings:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -12,6 +13,10 @@ import pytest
 import torch
 
 from tests.shared_data import shared_data_dir
+
+# Servers under test prepare in their thread pool unless a test asks for processes: a derived
+# preprocessing pool (service/settings.py) would spawn processes for every app a test starts.
+os.environ.setdefault("LLMI3D_PREPROCESS_PROCESSES", "0")
 
 
 @dataclass(frozen=True)

@@ -9,6 +9,7 @@ import pytest
 from servicekit import serve, tiny_settings
 
 from service.errors import ProblemError
+from service.settings import Settings, default_preprocess_processes
 
 BODY = {
     "camera": {"fx": 721.54, "fy": 721.54, "cx": 609.56, "cy": 172.85},
@@ -86,3 +87,40 @@ def test_a_pool_process_prepares_with_the_serving_models_detector(
     assert item.detected and item.box_2d is not None
     preprocess._initialise(tiny.config.to_dict(), tiny.tokenizer.to_dict())
     assert not preprocess.prepare_in_pool(GroundingInput(rgb, K, "the car")).detected
+
+
+@pytest.mark.parametrize(
+    ("cores", "workers", "expected"),
+    [(1, 1, 0), (2, 1, 2), (2, 2, 1), (3, 2, 1), (8, 1, 4), (64, 4, 4)],
+)
+def test_derived_pool_size_follows_the_cores_per_worker(
+    cores: int, workers: int, expected: int
+) -> None:
+    settings = Settings(preprocess_processes=0, workers=workers)
+    assert default_preprocess_processes(settings, cores) == expected
+
+
+def test_unset_pool_size_is_derived_and_a_set_one_kept() -> None:
+    derived = Settings(preprocess_processes=-1)
+    assert derived.preprocess_processes == default_preprocess_processes(derived)
+    assert Settings(preprocess_processes=0).preprocess_processes == 0
+    assert Settings(preprocess_processes=3).preprocess_processes == 3
+
+
+def _thread_counts() -> tuple[int, int]:
+    import cv2
+    import torch
+
+    return torch.get_num_threads(), cv2.getNumThreads()
+
+
+@pytest.mark.slow
+def test_pool_processes_prepare_on_one_thread(tiny_grounder) -> None:
+    from service.preprocess import start_pool
+
+    config, tokenizer = tiny_grounder.config.to_dict(), tiny_grounder.tokenizer.to_dict()
+    pool = start_pool(1, config, tokenizer)
+    try:
+        assert pool.submit(_thread_counts).result(timeout=60) == (1, 1)
+    finally:
+        pool.shutdown()
