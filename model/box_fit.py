@@ -42,6 +42,14 @@ class BoxFit:
     rotation: Tensor  # (B, 3, 3)
     box_iou: Tensor  # (B,) 2D IoU of the fitted box's projected extent with the prompt box
 
+    def scatter(self, rows: Tensor, part: BoxFit) -> BoxFit:
+        """These fits with rows `rows` (R,) replaced by `part`'s (R of them)."""
+        return BoxFit(
+            center=self.center.index_copy(0, rows, part.center),
+            rotation=self.rotation.index_copy(0, rows, part.rotation),
+            box_iou=self.box_iou.index_copy(0, rows, part.box_iou),
+        )
+
     def where(self, mask: Tensor, other: BoxFit) -> BoxFit:
         """`other`'s fits where `mask` (B,) is True, these elsewhere."""
         return BoxFit(
@@ -202,13 +210,12 @@ def fit_box(
     lam = torch.full((B,), 1e-2, dtype=dtype)
     steps = torch.tensor([1.0, 1.0, 1e-3, 1e-4], dtype=dtype)  # finite-difference steps
     eye = torch.eye(4, dtype=dtype)
+    # The four finite differences as one batch of 4B rows (parameter j's rows at j·B ...).
+    args4 = tuple(t.repeat(4, *([1] * (t.ndim - 1))) if isinstance(t, Tensor) else t for t in args)
+    offsets = (steps[:, None] * eye).repeat_interleave(B, dim=0)  # (4B, 4)
     for _ in range(iterations):
-        J = (
-            torch.stack(
-                [(_residuals(p + steps[j] * eye[j], *args) - r) / steps[j] for j in range(4)], -1
-            )
-            * free
-        )  # (B, 6, 4)
+        r4 = _residuals(p.repeat(4, 1) + offsets, *args4).view(4, B, -1)  # (4, B, 6)
+        J = ((r4 - r) / steps[:, None, None]).permute(1, 2, 0) * free  # (B, 6, 4)
         JtJ = J.transpose(1, 2) @ J  # (B, 4, 4)
         g = (J.transpose(1, 2) @ r[..., None])[..., 0]  # (B, 4)
         damp = lam[:, None, None] * (torch.diag_embed(JtJ.diagonal(dim1=1, dim2=2)) + 1e-9 * eye)

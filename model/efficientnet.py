@@ -129,6 +129,29 @@ class EfficientNetLite(nn.Module):
                 mid = x  # (B, 112, H/16, W/16)
         return mid, x
 
+    @torch.no_grad()
+    def fold_batch_norms(self) -> EfficientNetLite:
+        """For inference: fold every trunk BatchNorm (stem and blocks) into the convolution
+        before it (w' = w·γ/σ, b' = β − μ·γ/σ, σ = √(var + eps)), leaving the same function
+        with one op less per layer. The head convolution and its BN stay (the region reader
+        may replace that convolution). Returns self; its state dict then has other keys."""
+        pairs = [(self, "_conv_stem", "_bn0")]
+        for block in self._blocks:
+            if block.expand != 1:
+                pairs.append((block, "_expand_conv", "_bn0"))
+            pairs += [(block, "_depthwise_conv", "_bn1"), (block, "_project_conv", "_bn2")]
+        for owner, conv_name, bn_name in pairs:
+            conv, bn = getattr(owner, conv_name), getattr(owner, bn_name)
+            if isinstance(bn, nn.Identity):
+                continue
+            scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+            conv.weight.mul_(scale.view(-1, 1, 1, 1))
+            bias = bn.bias - bn.running_mean * scale
+            conv.bias = nn.Parameter(bias if conv.bias is None else conv.bias * scale + bias)
+            conv.bias.requires_grad_(conv.weight.requires_grad)
+            setattr(owner, bn_name, nn.Identity())
+        return self
+
     def head_map(self, x: Tensor) -> Tensor:
         """The last block's map (B, 320, h, w) → the head map (B, 1280, h, w)."""
         return F.relu6(self._bn1(self._conv_head(x)))

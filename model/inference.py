@@ -763,9 +763,15 @@ class Grounder:
         # width is fitted as tightly as the rest, the yaw free of the model.
         off = fits.box_iou < MIN_PROMPT_IOU
         if bool(off.any()):
-            tight = fit_box(
-                size, box, K, alpha, image_size=wh, up=up, sigma_yaw=math.inf, sigma_width=SIGMA_BOX
+            rows = off.nonzero()[:, 0]  # refit only those (each row's fit is independent)
+            part = fit_box(
+                *(t[rows] for t in (size, box, K, alpha)),
+                image_size=wh[rows],
+                up=up[rows],
+                sigma_yaw=math.inf,
+                sigma_width=SIGMA_BOX,
             )
+            tight = fits.where(off, fits.scatter(rows, part))
             fits = fits.where(off & (tight.box_iou > fits.box_iou), tight)
         out = []
         for i, (item, pred) in enumerate(zip(items, predictions, strict=True)):

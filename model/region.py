@@ -59,6 +59,7 @@ N_BOX_NUMBERS = 9  # 5 box numbers + 3 log prior sizes + 1 "prior known" flag
 # How the yaw is read at inference (chosen on synthetic validation crops, bench/region_decode.py).
 FLIP_AVERAGE = True
 PEAK_DECODE = True
+BACKBONE_CHUNK = 16  # crops per backbone call (the fastest per crop on one CPU thread)
 # A left-right mirror of the image negates the box centre's x (the first box number).
 MIRROR_NUMBERS = torch.tensor([-1.0] + [1.0] * (N_BOX_NUMBERS - 1))
 SIZE_RESIDUAL_GAIN = 0.95  # the size head must cut the prior's held-out log-size error by 5 %
@@ -220,10 +221,12 @@ class RegionModel(nn.Module):
         if flip:
             x = torch.cat([x, x.flip(-1)])
             nums = torch.cat([nums, nums * MIRROR_NUMBERS.to(device)])
-        # channels-last: the depthwise convolutions run ~1.5x faster on CPU (bench/model_forward)
+        # channels-last: the depthwise convolutions run ~1.3x faster on CPU; chunks of
+        # BACKBONE_CHUNK crops: larger batches run slower per crop (cache).
         self.backbone.to(memory_format=torch.channels_last)
         x = x.contiguous(memory_format=torch.channels_last)
-        features = self.features(self.backbone.trunk(x)[1]).contiguous()  # (B, 1280, 4, 4)
+        last = torch.cat([self.backbone.trunk(c)[1] for c in x.split(BACKBONE_CHUNK)])
+        features = self.features(last).contiguous()  # (B, 1280, 4, 4)
         logits, log_residual = self.head(features, nums)
         probs = logits.double().softmax(-1).cpu()
         log_residual = log_residual.double().cpu()
@@ -273,7 +276,7 @@ def load_region(path: str | Path) -> RegionModel:
     useful = metrics.get("val_log_size_l1", math.inf) < SIZE_RESIDUAL_GAIN * metrics.get(
         "val_log_size_l1_prior_only", 0.0
     )
-    model = RegionModel(size_residual=bool(useful))
+    model = RegionModel(load_pretrained().fold_batch_norms(), size_residual=bool(useful))
     model.head = RegionHead(tune_head_conv="head_conv.weight" in state)
     model.head.load_state_dict(state, strict=True)
     model.eval()

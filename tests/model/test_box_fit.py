@@ -83,3 +83,19 @@ def test_box_iou_2d() -> None:
     a = torch.tensor([[0.0, 0, 2, 2]])
     assert float(box_iou_2d(a, torch.tensor([[1.0, 0, 3, 2]]))) == pytest.approx(1 / 3)
     assert float(box_iou_2d(a, torch.tensor([[5.0, 5, 6, 6]]))) == 0.0
+
+
+def test_a_fit_of_some_rows_equals_those_rows_of_the_whole_fit() -> None:
+    """Each row's fit is independent (its own damping), so the grounder may refit a subset."""
+    from model.box_fit import fit_box
+
+    K = torch.tensor([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1.0]]).expand(3, 3, 3)
+    size = torch.tensor([[3.9, 1.5, 1.6], [0.9, 1.7, 0.7], [5.1, 2.2, 1.9]])
+    box = torch.tensor([[500.0, 160, 640, 230], [700, 150, 730, 220], [100, 150, 300, 260]])
+    alpha = torch.tensor([1.5, 0.3, 2.0])
+    whole = fit_box(size, box, K, alpha)
+    rows = torch.tensor([0, 2])
+    part = fit_box(size[rows], box[rows], K[rows], alpha[rows])
+    merged = whole.scatter(rows, part)
+    torch.testing.assert_close(merged.center, whole.center)
+    torch.testing.assert_close(merged.rotation, whole.rotation)

@@ -312,3 +312,14 @@ def test_same_padding_without_a_padded_copy_matches_the_padded_convolution() -> 
         pads = [total // 2, total - total // 2] * 2
         padded = F.conv2d(F.pad(x, pads), conv.weight, None, conv.stride)
         torch.testing.assert_close(conv(x), padded)
+
+
+def test_folding_the_batch_norms_keeps_the_trunk_function() -> None:
+    folded = load_pretrained().fold_batch_norms()
+    plain = load_pretrained()
+    x = torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    with torch.no_grad():
+        for a, b in zip(plain.trunk(x), folded.trunk(x), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded._blocks.modules())
+    assert isinstance(folded._bn1, torch.nn.BatchNorm2d)  # the head's BN stays
