@@ -24,10 +24,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.checkpoint import CHECKPOINT_DIR
 from model.config import LLMI3DConfig
 from model.inference import Grounder, GroundingInput
 from model.llmi3d import LLMI3D
-from model.region import RegionModel
+from model.region import load_region
 
 PAPER_TRAINABLE = ("lora", "encoder_fusion", "projector", "heads", "query")
 
@@ -116,7 +117,7 @@ def main() -> None:
         if name == "default":
             # Box prompts through the pretrained region reader (model/region.py) and the box fit:
             # what the shipped default runs for every box prompt its heads do not explain.
-            grounder.region = RegionModel().eval()
+            grounder.region = load_region(CHECKPOINT_DIR / "default_region.safetensors")
             for batch in (1, 16):
                 prepared = [grounder.prepare(x) for x in inputs(batch, box=True)]
                 wall, cpu = median_time(lambda g=grounder, p=prepared: g.ground(p), args.repeats)
