@@ -15,6 +15,7 @@ shown) for a model fault, 503 when the queue, the generation slots or the pixel 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import time
@@ -26,7 +27,7 @@ from typing import TYPE_CHECKING, Any
 import anyio
 import numpy as np
 
-from service.batcher import Outcome
+from service.batcher import Outcome, Slot
 from service.chat_engine import ChatEngine, GenerationError
 from service.clock import Clock, first_of
 from service.errors import ProblemError
@@ -363,12 +364,14 @@ class GroundingService:
         is_cancelled: Callable[[], bool] = lambda: False,
         request_id: str = "",
         on_text: OnText | None = None,
+        slot: Slot | None = None,
     ) -> Result:
-        """The model's answer for a prepared request: the batcher (ground) or the engine (vqa,
-        its text deltas to ``on_text`` as they are decoded)."""
+        """The model's answer for a prepared request: the batcher (ground; in ``slot`` when
+        one was reserved before preparing) or the engine (vqa, its text deltas to ``on_text``
+        as they are decoded)."""
         if params.task == "vqa":
             return await self._generate(ready.prepared, deadline, is_cancelled, on_text)
-        slot = self.worker.check_capacity()
+        slot = slot or self.worker.check_capacity()
         future = self.worker.submit_ground(
             ready.prepared, deadline, is_cancelled, slot=slot, request_id=request_id
         )
@@ -504,20 +507,26 @@ class GroundingService:
     ) -> GroundResponse:
         if not isinstance(image, SessionImage):
             image = await self.image_bytes(image)
-        ready = await self.prepare(params, image, history)
-        try:
-            result = await self.run(
-                params,
-                ready,
-                deadline=deadline,
-                is_cancelled=is_cancelled,
-                request_id=request_id,
-                on_text=on_text,
-            )
-            return self.response(params, ready, result, started)
-        finally:
-            if ready.lease is not None:
-                ready.lease.release()
+        # The queue slot is reserved once the body is in and before decoding (DESIGN 6): a
+        # full queue answers 503 without spending a decode and a detector pass on it, and the
+        # batcher sees requests being prepared. The slot is released if preparing fails.
+        slot = self.worker.check_capacity() if params.task != "vqa" else None
+        with slot or contextlib.nullcontext():
+            ready = await self.prepare(params, image, history)
+            try:
+                result = await self.run(
+                    params,
+                    ready,
+                    deadline=deadline,
+                    is_cancelled=is_cancelled,
+                    request_id=request_id,
+                    on_text=on_text,
+                    slot=slot,
+                )
+                return self.response(params, ready, result, started)
+            finally:
+                if ready.lease is not None:
+                    ready.lease.release()
 
 
 def load_grounder(model: str) -> Grounder:

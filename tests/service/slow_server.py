@@ -66,6 +66,8 @@ def settings_of(args: argparse.Namespace) -> Settings:
         max_batch_size=args.max_batch_size,
         drain_timeout_s=args.drain_timeout_s,
         workers=args.workers,
+        # prepare in this process, on the tracing grounder (a pool would prepare on its own)
+        preprocess_processes=0,
     )
 
 

@@ -373,7 +373,7 @@ def test_64_simultaneous_requests_are_batched_and_each_gets_its_own_answer(
 
 def test_queue_overflow_is_503_with_retry_after(kitti_png, tiny_grounder):
     """One request held in the model, seven more: two fit the queue (max_queue=2), five get
-    503 + Retry-After at once and never reach the model."""
+    503 + Retry-After at once, before they are decoded, and never reach the model."""
     import httpx
     from servicekit import SlowGrounder, assert_problem, data_url, serve, until
 
@@ -382,6 +382,7 @@ def test_queue_overflow_is_503_with_retry_after(kitti_png, tiny_grounder):
     body = {"image": data_url(kitti_png), "prompt": {"text": "car"}}
     settings = tiny_settings(max_batch_size=1, max_queue=2, max_wait_ms=0)
     with serve(settings, grounder=slow) as live:
+        warm_up = len(slow.prepared)  # what the server prepared before any request
 
         async def main() -> list[httpx.Response]:
             async with live.async_client() as client:
@@ -401,6 +402,7 @@ def test_queue_overflow_is_503_with_retry_after(kitti_png, tiny_grounder):
             assert_problem(r, 503)
             assert int(r.headers["retry-after"]) >= 1
     assert len(slow.ran) == 3  # refused requests never reached the model
+    assert len(slow.prepared) - warm_up == 3  # nor were they decoded and prepared (DESIGN 6)
 
 
 def test_deadline_gives_504_and_the_expired_item_never_runs(kitti_png, tiny_grounder):
