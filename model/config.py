@@ -451,6 +451,7 @@ def default() -> LLMI3DConfig:
         dense_heads=True,
         dense_assign="box",
         dense_window=1,
+        query_region=True,
     )
 
 
