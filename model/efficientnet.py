@@ -152,9 +152,10 @@ class EfficientNetLite(nn.Module):
             setattr(owner, bn_name, nn.Identity())
         return self
 
-    def head_map(self, x: Tensor) -> Tensor:
-        """The last block's map (B, 320, h, w) → the head map (B, 1280, h, w)."""
-        return F.relu6(self._bn1(self._conv_head(x)))
+    def head_map(self, x: Tensor, conv: nn.Module | None = None) -> Tensor:
+        """The last block's map (B, 320, h, w) → the head map (B, 1280, h, w), through `conv`
+        instead of the pretrained head convolution when given (a fine-tuned copy)."""
+        return F.relu6(self._bn1((self._conv_head if conv is None else conv)(x)))
 
     def forward_features(self, rgb: Tensor) -> tuple[Tensor, Tensor]:
         """(B, 3, H, W) RGB in [0, 1] → (stride-16 map (B, 112, H/16, W/16),

@@ -190,7 +190,9 @@ class RegionModel(nn.Module):
         self, backbone: EfficientNetLite | None = None, size_residual: bool = True
     ) -> None:
         super().__init__()
-        self.backbone = backbone if backbone is not None else load_pretrained()
+        # channels-last: its depthwise convolutions run ~1.3x faster on CPU (set once here)
+        backbone = backbone if backbone is not None else load_pretrained()
+        self.backbone = backbone.to(memory_format=torch.channels_last)
         self.head = RegionHead()
         # False: sizes are the table's category means (the head's residual is not applied).
         self.size_residual = size_residual
@@ -198,9 +200,7 @@ class RegionModel(nn.Module):
     def features(self, last: Tensor) -> Tensor:
         """The backbone's last-block map (B, 320, g, g) → the head map (B, 1280, g, g), through
         the head's fine-tuned head convolution where it has one."""
-        if self.head.head_conv is None:
-            return self.backbone.head_map(last)
-        return F.relu6(self.backbone._bn1(self.head.head_conv(last)))
+        return self.backbone.head_map(last, conv=self.head.head_conv)
 
     @torch.inference_mode()
     def estimate(
@@ -221,9 +221,7 @@ class RegionModel(nn.Module):
         if flip:
             x = torch.cat([x, x.flip(-1)])
             nums = torch.cat([nums, nums * MIRROR_NUMBERS.to(device)])
-        # channels-last: the depthwise convolutions run ~1.3x faster on CPU; chunks of
-        # BACKBONE_CHUNK crops: larger batches run slower per crop (cache).
-        self.backbone.to(memory_format=torch.channels_last)
+        # chunks of BACKBONE_CHUNK crops: larger batches run slower per crop (cache)
         x = x.contiguous(memory_format=torch.channels_last)
         last = torch.cat([self.backbone.trunk(c)[1] for c in x.split(BACKBONE_CHUNK)])
         features = self.features(last).contiguous()  # (B, 1280, 4, 4)
@@ -255,6 +253,20 @@ def region_card(tune_head_conv: bool = False) -> dict[str, object]:
         "crop": CROP,
         "context": CONTEXT,
         "bins": BINS,
+    }
+
+
+def region_checkpoint_card(
+    training: dict[str, object], metrics: dict[str, float], tune_head_conv: bool = False
+) -> dict[str, object]:
+    """The model card a region reader checkpoint is saved with (`save_checkpoint`)."""
+    return {
+        "config": {"name": "region"},
+        "config_name": "region",
+        "tokenizer": {},
+        "training": training,
+        "metrics": metrics,
+        "region": region_card(tune_head_conv),
     }
 
 
@@ -430,8 +442,7 @@ def synthetic_region_samples(
             numbers = box_numbers(box, scene.K, prior)
             if rng.uniform() < 0.5:  # mirror: the image flips left-right, α → −α
                 crop = crop[:, ::-1].copy()
-                numbers = numbers.copy()
-                numbers[0] = -numbers[0]
+                numbers = numbers * MIRROR_NUMBERS.numpy()
                 alpha = -alpha
             crop = _randomise(crop, rng)
             residual = np.log(np.asarray(obj.size) / np.asarray(prior))
@@ -632,21 +643,15 @@ def main(argv: list[str] | None = None) -> int:
     )
     median, mean = yaw_error_deg(model, val_aug)
     metrics |= {"val_augmented_yaw_median_deg": median, "val_augmented_yaw_mean_deg": mean}
-    card = {
-        "config": {"name": "region"},
-        "config_name": "region",
-        "tokenizer": {},
-        "training": {
-            "data": f"synthetic:{args.seed}:{args.scenes} scenes (crops of visible objects)",
-            "photos": [f"{PHOTO_PACKAGE}/data/{f}" for f in PHOTO_FILES] if photos else [],
-            "truncation": args.truncation,
-            "epochs": args.epochs,
-            "lr": args.lr,
-            "val": f"synthetic:2000000:{args.val_scenes} scenes",
-        },
-        "metrics": metrics,
-        "region": region_card(args.tune_head_conv),
+    training = {
+        "data": f"synthetic:{args.seed}:{args.scenes} scenes (crops of visible objects)",
+        "photos": [f"{PHOTO_PACKAGE}/data/{f}" for f in PHOTO_FILES] if photos else [],
+        "truncation": args.truncation,
+        "epochs": args.epochs,
+        "lr": args.lr,
+        "val": f"synthetic:2000000:{args.val_scenes} scenes",
     }
+    card = region_checkpoint_card(training, metrics, args.tune_head_conv)
     save_checkpoint(args.out, model.head, card)
     sys.stdout.write(f"{metrics}\n")
     return 0

@@ -7,18 +7,11 @@ from pathlib import Path
 
 from bench import region_decode
 from model.checkpoint import save_checkpoint
-from model.region import RegionHead, region_card
+from model.region import RegionHead, region_checkpoint_card
 
 
 def test_region_decode_writes_the_four_readouts_per_crop_set(tmp_path: Path) -> None:
-    card = {
-        "config": {"name": "region"},
-        "config_name": "region",
-        "tokenizer": {},
-        "training": {},
-        "metrics": {},
-        "region": region_card(),
-    }
+    card = region_checkpoint_card({}, {})
     save_checkpoint(tmp_path / "r", RegionHead(), card)
     out = tmp_path / "decode.json"
     region_decode.main(

@@ -150,17 +150,10 @@ def test_real_loader_refuses_other_formats(tmp_path: Path) -> None:
 
 def test_a_region_checkpoint_stores_only_the_head_and_names_its_backbone(tmp_path, lite0) -> None:
     from model.checkpoint import read_model_card, save_checkpoint
-    from model.region import load_region, region_card
+    from model.region import load_region, region_card, region_checkpoint_card
 
     head = RegionHead()
-    card = {
-        "config": {"name": "region"},
-        "config_name": "region",
-        "tokenizer": {},
-        "training": {},
-        "metrics": {},
-        "region": region_card(),
-    }
+    card = region_checkpoint_card({}, {})
     save_checkpoint(tmp_path / "region", head, card)
     stored = read_model_card(tmp_path / "region")
     assert stored["num_parameters"] == sum(p.numel() for p in head.parameters())  # no backbone
@@ -223,7 +216,7 @@ def test_a_fine_tuned_head_conv_replaces_the_pretrained_one_and_round_trips(
     tmp_path, lite0
 ) -> None:
     from model.checkpoint import read_model_card, save_checkpoint
-    from model.region import TRUNK_CHANNELS, load_region, region_card
+    from model.region import TRUNK_CHANNELS, load_region, region_checkpoint_card
 
     model = RegionModel(lite0)
     generator = torch.Generator().manual_seed(0)
@@ -239,14 +232,7 @@ def test_a_fine_tuned_head_conv_replaces_the_pretrained_one_and_round_trips(
     model.head.head_conv.weight.data.mul_(1.5)
     tuned = model.features(last)
     assert not torch.allclose(tuned, frozen)
-    card = {
-        "config": {"name": "region"},
-        "config_name": "region",
-        "tokenizer": {},
-        "training": {},
-        "metrics": {},
-        "region": region_card(tune_head_conv=True),
-    }
+    card = region_checkpoint_card({}, {}, tune_head_conv=True)
     save_checkpoint(tmp_path / "tuned", model.head, card)
     stored = read_model_card(tmp_path / "tuned")
     assert stored["region"]["pretrained"]["frozen"] is False
