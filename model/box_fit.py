@@ -205,27 +205,36 @@ def fit_box(
     image_size = None if image_size is None else image_size.to(dtype)
     tilt = align_y(up.to(dtype)) if up is not None else torch.eye(3, dtype=dtype).expand(B, 3, 3)
     args = (size, box, K, log_z, alpha, w_depth, w_yaw, image_size, tilt, sigma_width)
-    r = _residuals(p, *args)
-    cost = (r**2).sum(1)
-    lam = torch.full((B,), 1e-2, dtype=dtype)
     steps = torch.tensor([1.0, 1.0, 1e-3, 1e-4], dtype=dtype)  # finite-difference steps
     eye = torch.eye(4, dtype=dtype)
-    # The four finite differences as one batch of 4B rows (parameter j's rows at j·B ...).
-    args4 = tuple(t.repeat(4, *([1] * (t.ndim - 1))) if isinstance(t, Tensor) else t for t in args)
-    offsets = (steps[:, None] * eye).repeat_interleave(B, dim=0)  # (4B, 4)
+    # One residual call of 5B rows per iteration: rows 0..B-1 at the trial parameters, then
+    # parameter j's finite difference at rows (j+1)·B ..., the Jacobian the next iteration
+    # needs if the trial is accepted (the op count, not the arithmetic, is a small fit's cost).
+    args5 = tuple(t.repeat(5, *([1] * (t.ndim - 1))) if isinstance(t, Tensor) else t for t in args)
+    offsets = torch.cat(
+        [torch.zeros(B, 4, dtype=dtype), (steps[:, None] * eye).repeat_interleave(B, dim=0)]
+    )
+
+    def evaluate(q: Tensor) -> tuple[Tensor, Tensor]:
+        """Residuals (B, 6) at `q` and their Jacobian (B, 6, 4)."""
+        r5 = _residuals(q.repeat(5, 1) + offsets, *args5).view(5, B, -1)  # (5, B, 6)
+        return r5[0], ((r5[1:] - r5[0]) / steps[:, None, None]).permute(1, 2, 0) * free
+
+    r, J = evaluate(p)
+    cost = (r**2).sum(1)
+    lam = torch.full((B,), 1e-2, dtype=dtype)
     for _ in range(iterations):
-        r4 = _residuals(p.repeat(4, 1) + offsets, *args4).view(4, B, -1)  # (4, B, 6)
-        J = ((r4 - r) / steps[:, None, None]).permute(1, 2, 0) * free  # (B, 6, 4)
         JtJ = J.transpose(1, 2) @ J  # (B, 4, 4)
         g = (J.transpose(1, 2) @ r[..., None])[..., 0]  # (B, 4)
         damp = lam[:, None, None] * (torch.diag_embed(JtJ.diagonal(dim1=1, dim2=2)) + 1e-9 * eye)
         delta = -torch.linalg.solve(JtJ + damp + (1 - free).diag(), g) * free  # (B, 4)
         p_new = p + delta
-        r_new = _residuals(p_new, *args)
+        r_new, J_new = evaluate(p_new)
         cost_new = (r_new**2).sum(1)
         better = cost_new < cost
         p = torch.where(better[:, None], p_new, p)
         r = torch.where(better[:, None], r_new, r)
+        J = torch.where(better[:, None, None], J_new, J)
         cost = torch.where(better, cost_new, cost)
         lam = torch.where(better, lam / 3, lam * 4).clamp(1e-7, 1e7)
     center, rotation = _pose(p, K, tilt)

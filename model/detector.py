@@ -39,12 +39,14 @@ import argparse
 import logging
 import math
 import os
+import queue
 import re
 import sys
-import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -246,13 +248,23 @@ def default_path() -> Path | None:
 
 
 class Detector:
-    """The Objectron SSD-MobileNetV2 (Open Images V4) on CPU; `detect` is thread-safe."""
+    """The Objectron SSD-MobileNetV2 (Open Images V4) on CPU; `detect` is thread-safe.
+
+    `parallel` > 1 keeps that many interpreters (one thread each) and reads one image's
+    windows on that many threads at once (the interpreter releases the GIL while it runs), so
+    one request's passes use a machine's idle cores; the boxes are the same as with 1."""
 
     def __init__(
-        self, path: Path, min_score: float = min(MIN_SCORE.values()), num_threads: int = 1
+        self,
+        path: Path,
+        min_score: float = min(MIN_SCORE.values()),
+        num_threads: int = 1,
+        parallel: int = 1,
     ) -> None:
         from ai_edge_litert.interpreter import Interpreter
 
+        if parallel < 1:
+            raise ValueError(f"parallel must be >= 1, got {parallel}")
         digest = sha256_file(path)
         if digest != MODEL_SHA256:
             raise ValueError(
@@ -261,15 +273,26 @@ class Detector:
             )
         self.path = path
         self.min_score = min_score
-        self._interpreter = Interpreter(model_path=str(path), num_threads=num_threads)
-        self._interpreter.allocate_tensors()
-        (inp,) = self._interpreter.get_input_details()
-        boxes, classes = self._interpreter.get_output_details()
+        self.parallel = parallel
+        interpreters = [
+            Interpreter(model_path=str(path), num_threads=num_threads) for _ in range(parallel)
+        ]
+        for interpreter in interpreters:
+            interpreter.allocate_tensors()
+        (inp,) = interpreters[0].get_input_details()
+        boxes, classes = interpreters[0].get_output_details()
         if tuple(inp["shape"]) != (1, INPUT_SIDE, INPUT_SIDE, 3):
             raise ValueError(f"{path}: input shape {inp['shape']}, expected (1, 300, 300, 3)")
         self._input, self._boxes, self._classes = inp["index"], boxes["index"], classes["index"]
         self._anchors = ssd_anchors()
-        self._lock = threading.Lock()
+        # The interpreters not in use: a pass takes one and puts it back (an interpreter runs
+        # one pass at a time).
+        self._free: queue.SimpleQueue[Any] = queue.SimpleQueue()
+        for interpreter in interpreters:
+            self._free.put(interpreter)
+        self._threads = (
+            ThreadPoolExecutor(parallel, thread_name_prefix="detector") if parallel > 1 else None
+        )
 
     def _read(
         self, image: np.ndarray, window: tuple[int, int, int, int]
@@ -285,11 +308,14 @@ class Detector:
             interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR,
         )
         tensor = pixels.astype(np.float32)[None] / 127.5 - 1.0  # (1, 300, 300, 3) in [-1, 1]
-        with self._lock:
-            self._interpreter.set_tensor(self._input, tensor)
-            self._interpreter.invoke()
-            raw = self._interpreter.get_tensor(self._boxes)[0]  # (1917, 4)
-            logits = self._interpreter.get_tensor(self._classes)[0]  # (1917, 24)
+        interpreter = self._free.get()
+        try:
+            interpreter.set_tensor(self._input, tensor)
+            interpreter.invoke()
+            raw = interpreter.get_tensor(self._boxes)[0]  # (1917, 4)
+            logits = interpreter.get_tensor(self._classes)[0]  # (1917, 24)
+        finally:
+            self._free.put(interpreter)
         classes, scores = best_class(logits)
         keep = scores >= self.min_score
         boxes = decode_boxes(raw[keep], self._anchors[keep]) * (w, h, w, h) + (x, y, x, y)
@@ -301,7 +327,11 @@ class Detector:
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
         height, width = image.shape[:2]
-        passes = [self._read(image, window) for window in tiles(width, height)]
+        windows = tiles(width, height)
+        if self._threads is None or len(windows) == 1:
+            passes = [self._read(image, window) for window in windows]
+        else:  # in order: the merge below is the same as one thread's
+            passes = list(self._threads.map(lambda window: self._read(image, window), windows))
         boxes, classes, scores = (np.concatenate(parts) for parts in zip(*passes, strict=True))
         boxes = np.clip(boxes, 0, (width, height, width, height))
         seen = np.all(boxes[:, 2:] - boxes[:, :2] >= 1.0, axis=1)  # (N,) at least a pixel inside
@@ -347,9 +377,10 @@ def _detection(box: np.ndarray, label_index: int, score: float) -> Detection:
     )
 
 
-def load_detector(path: Path | None = None) -> Detector | None:
-    """The detector at `path` (default: `default_path()`), or None with one log line saying why
-    (then captions and points are grounded without a 2D box, as before)."""
+def load_detector(path: Path | None = None, parallel: int = 1) -> Detector | None:
+    """The detector at `path` (default: `default_path()`) reading `parallel` windows at once
+    (`Detector`), or None with one log line saying why (then captions and points are grounded
+    without a 2D box, as before)."""
     path = path or default_path()
     if path is None:
         logger.info("2D detector off (%s is empty): captions and points get no 2D box", ENV_PATH)
@@ -365,7 +396,7 @@ def load_detector(path: Path | None = None) -> Detector | None:
         )
         return None
     try:
-        return Detector(path)
+        return Detector(path, parallel=parallel)
     except (ValueError, ImportError, RuntimeError) as err:
         logger.warning("2D detector not loaded (%s): captions and points get no 2D box", err)
         return None

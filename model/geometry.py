@@ -104,6 +104,8 @@ def _check(t: Tensor, name: str, trailing: tuple[int, ...], layout: str) -> None
 
 
 def _batch(*shapes: torch.Size, names: str) -> torch.Size:
+    if shapes and all(s == shapes[0] for s in shapes[1:]):  # the common case: no broadcasting
+        return shapes[0]
     try:
         return torch.broadcast_shapes(*shapes)
     except RuntimeError as err:

@@ -669,7 +669,8 @@ class Grounder:
             heads = self.model(b)["heads"]
             boxes = self._decode(heads, b.K)
         predictions = [self._prediction(item, boxes, i, item.label) for i, item in enumerate(batch)]
-        return self.use_prompt_geometry(batch, predictions)
+        with torch.inference_mode():  # float64 geometry: no autocast
+            return self.use_prompt_geometry(batch, predictions)
 
     def use_prompt_geometry(
         self, batch: list[PreparedInput], predictions: list[Box3DPrediction]

@@ -175,6 +175,7 @@ async def _load(app: FastAPI) -> None:
                 grounder.config.to_dict(),
                 grounder.tokenizer.to_dict(),
                 None if grounder.detector is None else str(grounder.detector.path),
+                settings.detector_threads,
             )
             state.preprocess_pool = await anyio.to_thread.run_sync(start)
         start_service = functools.partial(

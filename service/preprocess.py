@@ -6,9 +6,11 @@ On by default on a machine with more than one core (``preprocess_processes = -1`
 per core of each worker, at most 4; ``0``: the event loop's thread pool does it). With ``N > 0``
 each of N spawned processes holds the model's config and tokenizer (never its weights)
 and, when the model has one, its own copy of the 2D detector for caption and point prompts
-(model/detector.py, loaded from the same file), and runs `service.grounding.prepare_request`
-(the caller takes its pixel lease). Only our own objects cross the process boundary: request
-parameters, image bytes, prepared arrays, and `ProblemError`s.
+(model/detector.py, loaded from the same file, reading ``detector_threads`` windows of an image
+at once: a lone request's passes use the cores the other processes leave idle), and runs
+`service.grounding.prepare_request` (the caller takes its pixel lease). Only our own objects
+cross the process boundary: request parameters, image bytes, prepared arrays, and
+`ProblemError`s.
 """
 
 from __future__ import annotations
@@ -25,7 +27,10 @@ _prepare: Any = None  # in a pool process: GroundingInput -> PreparedInput
 
 
 def _initialise(
-    config: dict[str, Any], tokenizer: dict[str, Any], detector: str | None = None
+    config: dict[str, Any],
+    tokenizer: dict[str, Any],
+    detector: str | None = None,
+    detector_threads: int = 1,
 ) -> None:
     global _prepare
     from pathlib import Path
@@ -48,7 +53,7 @@ def _initialise(
         prepare_input,
         config=LLMI3DConfig.from_dict(config),
         tokenizer=tokenizer_from_dict(tokenizer),
-        detector=None if detector is None else Detector(Path(detector)),
+        detector=None if detector is None else Detector(Path(detector), parallel=detector_threads),
     )
 
 
@@ -69,13 +74,15 @@ def start_pool(
     config: dict[str, Any],
     tokenizer: dict[str, Any],
     detector: str | None = None,
+    detector_threads: int = 1,
 ) -> ProcessPoolExecutor:
-    """`detector`: the path of the serving model's 2D detector file, if it has one."""
+    """`detector`: the path of the serving model's 2D detector file, if it has one, read with
+    `detector_threads` windows at once in each process."""
     pool = ProcessPoolExecutor(
         max_workers=processes,
         mp_context=multiprocessing.get_context("spawn"),  # no fork of a process with threads
         initializer=_initialise,
-        initargs=(config, tokenizer, detector),
+        initargs=(config, tokenizer, detector, detector_threads),
     )
     # Start the processes now (imports take seconds), not on the first request.
     for future in [pool.submit(int, 0) for _ in range(processes)]:

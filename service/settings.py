@@ -38,6 +38,10 @@ class Settings(BaseSettings):
     # the inference process's GIL at the cost of ~300 MB per process (service/preprocess.py).
     # -1 = derived: the cores per uvicorn worker, at most 4, and none on a one-core machine.
     preprocess_processes: int = Field(-1, ge=-1, le=64)
+    # Windows of one image the 2D detector of each preprocessing process reads at once (one
+    # interpreter thread each; model/detector.py), so a lone request's passes use idle cores.
+    # -1 = derived: the cores per uvicorn worker, at most 4.
+    detector_threads: int = Field(-1, ge=-1, le=16)
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
 
     # --- batcher (DESIGN section 6) ---
@@ -116,6 +120,10 @@ class Settings(BaseSettings):
             )
         if self.preprocess_processes == -1:
             object.__setattr__(self, "preprocess_processes", default_preprocess_processes(self))
+        if self.detector_threads == -1:
+            object.__setattr__(self, "detector_threads", cores_per_worker(self))
+        elif self.detector_threads == 0:
+            raise ValueError("detector_threads must be -1 (derived) or at least 1")
         if self.ws_max_message_bytes == 0:
             # frozen model: derived fields are set once here, through object.__setattr__
             object.__setattr__(self, "ws_max_message_bytes", self.max_body_bytes)
@@ -131,17 +139,26 @@ class Settings(BaseSettings):
         return self.max_wait_ms / 1000.0
 
 
+def machine_cores() -> int:
+    """The cores this process may run on."""
+    affinity = getattr(os, "sched_getaffinity", None)
+    return len(affinity(0)) if affinity is not None else os.cpu_count() or 1
+
+
+def cores_per_worker(settings: Settings, cores: int | None = None) -> int:
+    """``cores`` (default: ``machine_cores()``) shared among the uvicorn workers: at least 1,
+    at most ``MAX_DEFAULT_PREPROCESS``."""
+    cores = machine_cores() if cores is None else cores
+    return min(MAX_DEFAULT_PREPROCESS, max(1, cores // settings.workers))
+
+
 def default_preprocess_processes(settings: Settings, cores: int | None = None) -> int:
     """Preprocessing processes when none are configured: on a machine with more than one core,
-    one per core of each uvicorn worker (at least 1, at most ``MAX_DEFAULT_PREPROCESS``), so a
-    request's decode and 2D detection run beside the model's forward pass instead of under its
-    GIL; 0 (the thread pool) on one core, where another process only adds pickling."""
-    if cores is None:
-        affinity = getattr(os, "sched_getaffinity", None)  # the cores this process may run on
-        cores = len(affinity(0)) if affinity is not None else os.cpu_count() or 1
-    if cores < 2:
-        return 0
-    return min(MAX_DEFAULT_PREPROCESS, max(1, cores // settings.workers))
+    one per core of each uvicorn worker (``cores_per_worker``), so a request's decode and 2D
+    detection run beside the model's forward pass instead of under its GIL; 0 (the thread
+    pool) on one core, where another process only adds pickling."""
+    cores = machine_cores() if cores is None else cores
+    return cores_per_worker(settings, cores) if cores >= 2 else 0
 
 
 async def get_settings(connection: HTTPConnection) -> Settings:

@@ -196,6 +196,37 @@ def test_the_detector_finds_the_cars_of_a_real_kitti_frame(detector: Detector) -
         assert iou(box.box, car) >= 0.7, (box, car)
 
 
+def test_parallel_reads_give_the_same_detections_on_several_threads(
+    detector: Detector, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`parallel=3`: the seven windows of a KITTI frame are read on the detector's own threads
+    (more than one of them), the merged detections are those of one thread, and callers on
+    several threads at once share the interpreters without mixing their images."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    rgb, _ = kitti_cars()
+    flat = np.full_like(rgb, 128)
+    expected = detector.detect(rgb)
+    parallel = Detector(detector.path, parallel=3)
+    readers: set[str] = set()
+    read = Detector._read
+
+    def recording(self: Detector, image: np.ndarray, window: tuple) -> tuple:
+        readers.add(threading.current_thread().name)
+        return read(self, image, window)
+
+    monkeypatch.setattr(Detector, "_read", recording)
+    assert parallel.detect(rgb) == expected
+    assert len(readers) > 1 and all(name.startswith("detector") for name in readers)
+    with ThreadPoolExecutor(4) as callers:
+        images = [rgb, flat] * 4
+        found = list(callers.map(parallel.detect, images))
+    assert found == [expected, []] * 4
+    with pytest.raises(ValueError, match="parallel"):
+        Detector(detector.path, parallel=0)
+
+
 def test_the_detector_finds_nothing_in_a_flat_image(detector: Detector) -> None:
     assert detector.detect(np.full((200, 300, 3), 128, np.uint8)) == []
     with pytest.raises(ValueError, match="uint8"):

@@ -6,10 +6,11 @@ import pickle
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 from servicekit import serve, tiny_settings
 
 from service.errors import ProblemError
-from service.settings import Settings, default_preprocess_processes
+from service.settings import Settings, cores_per_worker, default_preprocess_processes
 
 BODY = {
     "camera": {"fx": 721.54, "fy": 721.54, "cx": 609.56, "cy": 172.85},
@@ -107,20 +108,35 @@ def test_unset_pool_size_is_derived_and_a_set_one_kept() -> None:
     assert Settings(preprocess_processes=3).preprocess_processes == 3
 
 
-def _thread_counts() -> tuple[int, int]:
+def test_detector_threads_are_the_cores_per_worker_unless_set() -> None:
+    derived = Settings(detector_threads=-1, workers=1)
+    assert derived.detector_threads == cores_per_worker(derived) >= 1
+    assert cores_per_worker(Settings(workers=2), cores=8) == 4
+    assert Settings(detector_threads=3).detector_threads == 3
+    with pytest.raises(ValidationError, match="detector_threads"):
+        Settings(detector_threads=0)
+
+
+def _thread_counts() -> tuple[int, int, int]:
     import cv2
     import torch
 
-    return torch.get_num_threads(), cv2.getNumThreads()
+    from service import preprocess
+
+    detector = preprocess._prepare.keywords["detector"]
+    return torch.get_num_threads(), cv2.getNumThreads(), detector.parallel
 
 
 @pytest.mark.slow
-def test_pool_processes_prepare_on_one_thread(tiny_grounder) -> None:
+def test_pool_processes_prepare_on_one_thread_and_detect_on_detector_threads(
+    tiny_grounder,
+) -> None:
+    from model.detector import default_path
     from service.preprocess import start_pool
 
     config, tokenizer = tiny_grounder.config.to_dict(), tiny_grounder.tokenizer.to_dict()
-    pool = start_pool(1, config, tokenizer)
+    pool = start_pool(1, config, tokenizer, str(default_path()), 2)
     try:
-        assert pool.submit(_thread_counts).result(timeout=60) == (1, 1)
+        assert pool.submit(_thread_counts).result(timeout=60) == (1, 1, 2)
     finally:
         pool.shutdown()
