@@ -125,6 +125,12 @@ def main() -> int:
             for c in plan.concurrency
         }
 
+    def p50_ratio(a: str, b: str) -> dict[str, float]:
+        return {
+            str(c): round(table[a][str(c)]["p50_ms"] / table[b][str(c)]["p50_ms"], 3)
+            for c in plan.concurrency
+        }
+
     result = {
         "plan": {**vars(plan), "out": str(plan.out)},
         "machine": {"cpus": os.cpu_count(), "load_average": os.getloadavg()},
@@ -132,9 +138,12 @@ def main() -> int:
         "throughput_new_over_base": ratio("new", "base"),
         "throughput_new_over_litserve": ratio("new", "litserve"),
         "throughput_base_over_litserve": ratio("base", "litserve"),
+        "p50_new_over_litserve": p50_ratio("new", "litserve"),
+        "p50_new_over_base": p50_ratio("new", "base"),
     }
     plan.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(json.dumps({k: v for k, v in result.items() if k.startswith("throughput")}, indent=2))
+    ratios = {k: v for k, v in result.items() if k.startswith(("throughput", "p50"))}
+    print(json.dumps(ratios, indent=2))
     return 0
 
 
