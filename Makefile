@@ -31,10 +31,12 @@ serve: setup
 	$(BIN)/llmi3d serve
 
 # The docker tests build and run the image (minutes): `make docker-test`, and .ci/run.
+# Everything .ci/run runs: the Docker tests too (they report as skipped, with why, where there is
+# no Docker daemon to use; `make docker-deps` installs one, as root).
 test: setup
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
-	$(BIN)/python -m pytest -q -m "not docker"
+	$(BIN)/python -m pytest -q -rs
 
 # Inner loop: everything but the slow, browser and Docker tests (`make test` runs all of them).
 test-fast: setup
