@@ -583,12 +583,15 @@ class Grounder:
         device: str = "cpu",
         num_threads: int | None = None,
         dtype: str | torch.dtype | None = None,
+        detector_threads: int = 1,
     ) -> Grounder:
         """A registry name (`tiny`, `small`: seeded random init; a name with a shipped checkpoint
         `model/checkpoints/<name>.safetensors`: its weights), a path to a .safetensors file, or
         a LLaVA-1.5 folder (served as `llmi3d-7b` built from it, model/loaders).
 
-        The model is put in eval mode with LoRA merged, ready to serve.
+        The model is put in eval mode with LoRA merged, ready to serve. A model with a region
+        reader also gets the 2D detector, reading `detector_threads` windows of an image at once
+        (`model.detector.Detector`).
         """
         from model.loaders.build import build_model, config_for_folder
         from model.loaders.llava import is_llava_folder
@@ -628,7 +631,7 @@ class Grounder:
         grounder = cls(model, name=name, device=device, num_threads=num_threads, dtype=storage)
         if region is not None:
             grounder.region = load_region(region).to(grounder.device)
-            grounder.detector = load_detector()
+            grounder.detector = load_detector(parallel=detector_threads)
         return grounder
 
     # ------------------------------------------------------------------------- preparation

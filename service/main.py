@@ -162,6 +162,7 @@ async def _load(app: FastAPI) -> None:
                 settings.model,
                 device=settings.device,
                 dtype=settings.dtype,
+                detector_threads=settings.detector_threads,
             )
             state.grounder = await anyio.to_thread.run_sync(load)
         grounder = state.grounder

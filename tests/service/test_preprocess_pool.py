@@ -140,3 +140,19 @@ def test_pool_processes_prepare_on_one_thread_and_detect_on_detector_threads(
         assert pool.submit(_thread_counts).result(timeout=60) == (1, 1, 2)
     finally:
         pool.shutdown()
+
+
+@pytest.mark.slow
+def test_the_servers_own_detector_reads_on_detector_threads(kitti_url: str) -> None:
+    """A lone request prepares in the serving process (no pickling round trip): the detector
+    it uses there is loaded with `detector_threads` too, and a caption gets its box."""
+    from servicekit import KITTI_K
+
+    settings = tiny_settings(model="default", detector_threads=2, preprocess_processes=0)
+    with serve(settings) as live:
+        assert live.app.state.grounder.detector.parallel == 2
+        body = {"image": kitti_url, "camera": KITTI_K, "prompt": {"text": "the car"}}
+        with live.client() as client:
+            r = client.post("/ground", json=body)
+    assert r.status_code == 200, r.text
+    assert "detector" in r.json()["detections"][0]["depth_sources"]
