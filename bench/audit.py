@@ -1027,7 +1027,12 @@ def signal_check(model: str, log_dir: Path, signals: tuple[int, ...]) -> dict[st
     outcomes: dict[str, Any] = {}
     for number in signals:
         name = signal.Signals(number).name
-        server = batching.start_ours(model, 8, 5.0, 1, log_dir)
+        # an ignored signal stays ignored in the child (under nohup, SIGHUP): start it default
+        inherited = signal.signal(number, signal.SIG_DFL)
+        try:
+            server = batching.start_ours(model, 8, 5.0, 1, log_dir)
+        finally:
+            signal.signal(number, inherited)
         try:
             os.kill(server.proc.pid, number)
             time.sleep(2.0)
