@@ -43,6 +43,17 @@ def checkout(revision: str, into: Path) -> Path:
     return into
 
 
+def imported_from(env: dict[str, str]) -> list[Path]:
+    """The files `model` and `service` import from in a server started with `env` (as
+    `start_serve` starts it: -P, from the checkout's folder)."""
+    probe = "import model, service; print(model.__file__); print(service.__file__)"
+    out = subprocess.run(
+        [sys.executable, "-P", "-c", probe],
+        env=env, cwd=ROOT, capture_output=True, text=True, check=True,
+    ).stdout  # fmt: skip
+    return [Path(line).resolve() for line in out.splitlines()]
+
+
 def start_serve(root: Path, name: str, plan: argparse.Namespace, log_dir: Path) -> Any:
     port = batching.free_port()
     env = {
@@ -59,9 +70,13 @@ def start_serve(root: Path, name: str, plan: argparse.Namespace, log_dir: Path) 
     if plan.preprocess_processes >= 0:  # else each revision's own default
         env["LLMI3D_PREPROCESS_PROCESSES"] = str(plan.preprocess_processes)
     command = [
-        sys.executable, "-c", "import sys; from clients.cli import main; sys.exit(main())",
+        # -P: no current directory (the checkout) ahead of PYTHONPATH on sys.path, so the
+        # archived revision's code is the code that runs
+        sys.executable, "-P", "-c", "import sys; from clients.cli import main; sys.exit(main())",
         "serve", "--host", "127.0.0.1", "--port", str(port),
     ]  # fmt: skip
+    if not all(f.is_relative_to(root.resolve()) for f in imported_from(env)):
+        raise SystemExit(f"{name} would run {imported_from(env)}, not the code under {root}")
     return batching._spawn(name, command, env, port, "/health/ready", log_dir)
 
 
