@@ -20,10 +20,14 @@ WebSockets with 1012; with ``--workers N`` every worker process is one (``Draini
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import json
 import logging
+import signal
 import socket
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -185,8 +189,30 @@ def find_app(app: Any) -> Any:
     return None
 
 
+# Besides uvicorn's SIGINT and SIGTERM: a hang-up (a closed terminal, `kill -HUP`) would
+# otherwise end the process at once, mid-request (Python's default), losing accepted work.
+DRAIN_SIGNALS = tuple(getattr(signal, name) for name in ("SIGHUP",) if hasattr(signal, name))
+
+
 class DrainingServer(uvicorn.Server):
-    """``uvicorn.Server`` that drains the app (readiness off, chats finish) before its shutdown."""
+    """``uvicorn.Server`` that drains the app (readiness off, chats finish) before its shutdown,
+    on SIGINT, SIGTERM and ``DRAIN_SIGNALS``."""
+
+    @contextlib.contextmanager
+    def capture_signals(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():  # as uvicorn: no signals
+            with super().capture_signals():
+                yield
+            return
+        previous = {sig: signal.signal(sig, self.handle_exit) for sig in DRAIN_SIGNALS}
+        try:
+            # uvicorn re-raises the signals it stopped on once it is done; ours are still
+            # handled then, so a drained hang-up ends the process normally
+            with super().capture_signals():
+                yield
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
     async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
         app = find_app(getattr(self.config, "loaded_app", None))

@@ -92,7 +92,10 @@ def slow_server(port: int, gate: Path, trace: Path, *extra: str) -> list[str]:
 
 
 @pytest.mark.slow
-def test_sigterm_loses_no_accepted_request(kitti_png, tmp_path):
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_sigterm_loses_no_accepted_request(kitti_png, tmp_path, stop):
+    """SIGTERM, and a hang-up (SIGHUP; before: the process died at once, exit -1): intake
+    closes, every accepted request gets its 200, then a clean exit 0."""
     port, n = free_port(), 6
     url = f"http://127.0.0.1:{port}"
     gate, trace = tmp_path / "gate", tmp_path / "trace"
@@ -101,7 +104,7 @@ def test_sigterm_loses_no_accepted_request(kitti_png, tmp_path):
     try:
         threads, results = post_all(url, data_url(kitti_png), n)
         until(lambda: len(prepared(trace)) == n, "every request accepted and prepared")
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(stop)
         until_not_ready(url)  # intake is closed while draining: 503, then no listener
         gate.touch()  # the model runs what was accepted
         for t in threads:
