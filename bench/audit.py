@@ -38,6 +38,7 @@ import socket
 import struct
 import sys
 import tempfile
+import threading
 import time
 import zlib
 from collections.abc import Callable, Iterator
@@ -53,6 +54,8 @@ import websockets
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import batching  # bench/batching.py: starts `llmi3d serve`
+
+from service.settings import Settings
 
 ROOT = batching.ROOT
 
@@ -1047,6 +1050,69 @@ def signal_check(model: str, log_dir: Path, signals: tuple[int, ...]) -> dict[st
     return outcomes
 
 
+# ---- concurrent decompression bombs ------------------------------------------------------------
+
+BOMB_SIDE = 6000  # a ~105 KB PNG that decodes to 6000 x 6000 x 3: 108 MB
+
+
+def bomb_check(model: str, log_dir: Path, n: int) -> dict[str, Any]:
+    """``n`` concurrent 6000² PNG bombs against a server whose per-image cap lets one decode
+    (``max_image_pixels`` = 36 MP, above the 16.8 MP default that refuses them unread) and
+    whose default server-wide budget (``max_pixels_in_flight``) holds one at a time: statuses
+    and the server's peak RSS over its RSS before, against the budget in bytes."""
+    cap, budget = BOMB_SIDE * BOMB_SIDE, Settings().max_pixels_in_flight
+    saved = {k: os.environ.get(k) for k in ("LLMI3D_MAX_IMAGE_PIXELS",)}
+    os.environ["LLMI3D_MAX_IMAGE_PIXELS"] = str(cap)
+    try:
+        server = batching.start_ours(model, 8, 5.0, 1, log_dir)
+    finally:
+        for key, value in saved.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+    body = ground(image=url_of(crafted_png(BOMB_SIDE, BOMB_SIDE)))
+    try:
+        before = rss_bytes(server.proc.pid)
+        peak, done = before, threading.Event()
+
+        def sample() -> None:
+            nonlocal peak
+            while not done.is_set():
+                peak = max(peak, rss_bytes(server.proc.pid))
+                done.wait(0.01)
+
+        sampler = threading.Thread(target=sample)
+        sampler.start()
+
+        async def fire() -> list[int]:
+            async with httpx.AsyncClient(timeout=120) as http:
+                replies = await asyncio.gather(
+                    *(http.post(server.base + "/ground", json=body) for _ in range(n))
+                )
+            return [r.status_code for r in replies]
+
+        try:
+            statuses = asyncio.run(fire())
+        finally:
+            done.set()
+            sampler.join()
+        after = httpx.post(server.base + "/ground", json=ground(), timeout=60).status_code
+    finally:
+        server.stop()
+    return {
+        "bombs": n,
+        "image": f"{BOMB_SIDE}x{BOMB_SIDE} PNG, {len(crafted_png(BOMB_SIDE, BOMB_SIDE))} bytes",
+        "max_image_pixels": cap,
+        "max_pixels_in_flight": budget,
+        "budget_mb": round(budget * 3 / 1e6, 1),  # RGB uint8
+        "by_status": dict(collections.Counter(str(s) for s in statuses)),
+        "rss_before_mb": round(before / 1e6, 1),
+        "rss_peak_over_before_mb": round((peak - before) / 1e6, 1),
+        "serves_afterwards": after,
+    }
+
+
 # ---- main ------------------------------------------------------------------------------------
 
 
@@ -1075,6 +1141,15 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
         default="SIGHUP,SIGUSR1",
         help="signals each sent to a fresh server, comma-separated ('' : none)",
     )
+    parser.add_argument(
+        "--bombs", type=int, default=8, help="concurrent 6000² PNG bombs, own server (0: none)"
+    )
+    parser.add_argument(
+        "--hostile",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="the hand-made HTTP and WebSocket cases",
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "audit.json")
     return parser.parse_args(argv)
 
@@ -1086,10 +1161,13 @@ def main(argv: list[str] | None = None) -> int:
         server = batching.start_ours(args.model, 8, 5.0, 1, Path(logs))
         try:
             schema, hostile = Tally(), Tally(keep_cases=True)
-            per_operation = schema_cases(server.base, args.examples, schema)
-            hostile_http(server.base, hostile)
-            asyncio.run(hostile_ws(server.base, hostile))
-            log(f"hostile: {hostile.summary()['cases']} cases")
+            per_operation = {}
+            if args.examples:
+                per_operation = schema_cases(server.base, args.examples, schema)
+            if args.hostile:
+                hostile_http(server.base, hostile)
+                asyncio.run(hostile_ws(server.base, hostile))
+                log(f"hostile: {hostile.summary()['cases']} cases")
             still = httpx.post(
                 server.base + "/ground", json=ground(), timeout=60
             ).status_code  # the server still serves after it all
@@ -1106,6 +1184,7 @@ def main(argv: list[str] | None = None) -> int:
         signals = signal_check(
             args.model, Path(logs), tuple(signal.Signals[name] for name in names)
         )
+        bombs = bomb_check(args.model, Path(logs), args.bombs) if args.bombs else None
     results = {
         "plan": {
             "model": args.model,
@@ -1121,6 +1200,7 @@ def main(argv: list[str] | None = None) -> int:
         "soak": soaked,
         "server_alive_after_soak": alive,
         "signals": signals,
+        "bombs": bombs,
     }
     args.out.write_text(json.dumps(results, indent=2) + "\n")
     for family in ("schema", "hostile"):
@@ -1135,8 +1215,11 @@ def main(argv: list[str] | None = None) -> int:
             f"RSS MB {soaked['rss_mb']}"
         )
     log(f"signals: {signals}")
+    log(f"bombs: {bombs}")
     log(f"wrote {args.out}")
     failed = schema.failures or hostile.failures or (soaked is not None and soaked["failures"])
+    if bombs is not None:
+        failed = failed or any(s.startswith("5") and s != "503" for s in bombs["by_status"])
     return 1 if failed or not alive else 0
 
 

@@ -97,8 +97,9 @@ def _png_size(data: bytes) -> tuple[int, int]:
     return width, height
 
 
-def _jpeg_size(data: bytes) -> tuple[int, int, int]:
-    """(width, height, offset of the first SOS segment), walking the marker segments."""
+def _jpeg_size(data: bytes) -> tuple[int, int, int, int]:
+    """(width, height, offset of the first SOS segment, colour components), walking the
+    marker segments."""
     pos, size = 2, None
     while pos + 4 <= len(data):
         if data[pos] != 0xFF:
@@ -114,14 +115,14 @@ def _jpeg_size(data: bytes) -> tuple[int, int, int]:
         if length < 2:
             raise _bad_image("JPEG segment length is corrupt")
         if marker in _SOF_MARKERS and size is None:
-            if pos + 9 > len(data):
+            if pos + 10 > len(data):
                 break
             height, width = struct.unpack(">HH", data[pos + 5 : pos + 9])  # after precision
-            size = (width, height)
+            size = (width, height, data[pos + 9])
         if marker == 0xDA:  # start of scan: entropy-coded data follows
             if size is None:
                 raise _bad_image("JPEG has no frame header before its scan")
-            return (*size, pos)
+            return size[0], size[1], pos, size[2]
         pos += 2 + length
     raise _bad_image("JPEG is truncated before its image data")
 
@@ -207,20 +208,34 @@ def decode_leased(
         raise
 
 
+def _grey(data: bytes) -> bool:
+    """A one-channel image: a grey PNG (colour type 0, or 4 with alpha) or a one-component JPEG."""
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return len(data) > 25 and data[25] in (0, 4)
+    return data[:3] == b"\xff\xd8\xff" and _jpeg_size(data)[3] == 1
+
+
 def _decode(data: bytes, width: int, height: int) -> np.ndarray:
     buffer = np.frombuffer(data, dtype=np.uint8)  # (N,)
+    # A grey image is decoded grey and then expanded: OpenCV's own expansion of one
+    # (IMREAD_COLOR) holds ~1.7x the decoded RGB bytes at its peak, past what the budget leased.
+    grey = _grey(data)
+    flags = (cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
     try:
-        bgr = cv2.imdecode(buffer, cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+        decoded = cv2.imdecode(buffer, flags)
     except cv2.error:
-        bgr = None
-    if bgr is None or bgr.ndim != 3 or bgr.shape[2] != 3:
+        decoded = None
+    if decoded is None or decoded.shape[2:] != (() if grey else (3,)):
         raise _bad_image("image could not be decoded (corrupt or truncated file)")
-    if bgr.shape[:2] != (height, width):
+    if decoded.shape[:2] != (height, width):
         raise _bad_image(
-            f"decoded size {bgr.shape[1]}x{bgr.shape[0]} disagrees with the header "
+            f"decoded size {decoded.shape[1]}x{decoded.shape[0]} disagrees with the header "
             f"({width}x{height})"
         )
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)  # (H, W, 3) RGB
+    if grey:
+        return cv2.cvtColor(decoded, cv2.COLOR_GRAY2RGB)  # (H, W, 3) RGB
+    # in place: a second full-size copy would hold twice the pixels the budget leased
+    return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB, dst=decoded)  # (H, W, 3) RGB
 
 
 class PixelBudget:

@@ -351,3 +351,54 @@ def test_base64_of_a_bomb_is_small(live_server):
     assert len(bomb) < 1500
     with live_server.client() as client:
         assert_problem(client.post("/ground", json=body(bomb)), 413)
+
+
+def _grey_alpha_png() -> bytes:
+    """A 16-bit grey + alpha PNG (colour type 4), written by hand: OpenCV writes none."""
+    import struct
+    import zlib
+
+    rng = np.random.default_rng(2)
+    rows = rng.integers(0, 65535, (5, 7, 2), dtype=np.uint16).astype(">u2")
+    raw = b"".join(b"\x00" + row.tobytes() for row in rows)
+
+    def chunk(kind: bytes, payload: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(payload))
+            + kind
+            + payload
+            + struct.pack(">I", zlib.crc32(kind + payload))
+        )
+
+    header = struct.pack(">IIBBBBB", 7, 5, 16, 4, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
+
+
+@pytest.mark.parametrize(
+    "encoded",
+    [
+        lambda grey: cv2.imencode(".png", grey)[1].tobytes(),
+        lambda grey: cv2.imencode(".png", grey.astype(np.uint16) * 257)[1].tobytes(),
+        lambda grey: cv2.imencode(".jpg", grey)[1].tobytes(),
+        lambda grey: _grey_alpha_png(),
+        lambda grey: cv2.imencode(".png", np.dstack([grey, grey[::-1], 255 - grey]))[1].tobytes(),
+    ],
+    ids=["grey PNG", "16-bit grey PNG", "grey JPEG", "grey+alpha PNG", "colour PNG"],
+)
+def test_grey_images_decode_to_the_rgb_opencv_gives(encoded):
+    """Grey PNGs and JPEGs decode grey and are expanded here (OpenCV's own expansion peaks at
+    ~1.7x the RGB bytes): the same RGB pixels as `IMREAD_COLOR` gives, colour images too."""
+    import service.images as images
+    from service.settings import Settings
+
+    grey = np.random.default_rng(1).integers(0, 255, (5, 7), dtype=np.uint8)
+    data = encoded(grey)
+    reference = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    pixels = images.decode_image(data, Settings())
+    assert pixels.shape == (5, 7, 3) and pixels.dtype == np.uint8
+    np.testing.assert_array_equal(pixels, reference[..., ::-1])
