@@ -13,7 +13,8 @@ Two deployments in one Serve application::
 - ``LLMI3DGateway``: the HTTP ingress. It forwards each request to a replica through a
   streaming ``DeploymentHandle`` call. Ray's own proxy answers a request whose replica dies
   under it with a 500; the gateway instead retries it on another replica (grounding computes,
-  it changes nothing, so a retry is safe) until the response has started, and answers 503 +
+  it changes nothing, so a retry is safe) until the response is complete (an event stream:
+  until it has started), and answers 503 +
   ``Retry-After`` when no replica can take it. WebSocket ``/chat`` sessions are pinned to one
   replica by one streaming call per session; client frames reach that call through a small
   ``ChatInbox`` actor. A session whose replica dies is closed with 1011 (reconnect).
@@ -254,21 +255,41 @@ class ChatInbox:
             queue.put_nowait({"type": "websocket.disconnect", "code": 1000})
 
 
-async def first_message(start_call: Any, retries: int) -> tuple[dict[str, Any] | None, Any, int]:
-    """Start a streaming replica call; if its replica is lost first, start it on another.
+def _is_event_stream(start: dict[str, Any]) -> bool:
+    return any(
+        key.lower() == b"content-type" and value.startswith(b"text/event-stream")
+        for key, value in start.get("headers", [])
+    )
 
-    Returns ``(first message, the stream, attempts)``, or ``(None, None, attempts)`` when no
-    replica took it (all lost, or Ray's queue in front of the replicas is full).
+
+async def open_response(
+    start_call: Any, retries: int
+) -> tuple[dict[str, Any] | None, list[bytes], Any, int]:
+    """Start a streaming replica call and read its response to the body's end (an event
+    stream: to its start); if its replica is lost before that, start it on another.
+
+    Returns ``(start message, body chunks, the stream still to read or None, attempts)``, or
+    ``(None, [], None, attempts)`` when no replica took it (all lost, or Ray's queue in front
+    of the replicas is full). A replica that dies between its response's start and its body
+    is retried too: nothing has reached the client yet.
     """
     for attempt in range(1, retries + 2):
         stream = start_call()
         try:
-            return await stream.__anext__(), stream, attempt
+            start = await stream.__anext__()
+            if _is_event_stream(start):  # answered as it comes; cannot be retried once begun
+                return start, [], stream, attempt
+            chunks = [
+                message.get("body", b"")
+                async for message in stream
+                if message["type"] == "http.response.body"
+            ]
+            return start, chunks, None, attempt
         except REPLICA_LOST as exc:
             logger.warning("replica lost under a request (attempt %d): %s", attempt, exc)
         except BackPressureError:
-            return None, None, attempt
-    return None, None, retries + 1
+            return None, [], None, attempt
+    return None, [], None, retries + 1
 
 
 async def _body(stream: Any) -> AsyncIterator[bytes]:
@@ -346,13 +367,17 @@ class LLMI3DGateway:
             if len(body) > self.max_body_bytes:
                 return _problem(413, "request body too large", {})
         scope = _portable(request.scope)
-        start, stream, attempts = await first_message(
+        start, chunks, stream, attempts = await open_response(
             lambda: self.replicas.options(stream=True).http.remote(scope, bytes(body)),
             self.retries,
         )
         if start is None:
             return _problem(503, "no replica could take the request", {"Retry-After": "1"})
-        response = StreamingResponse(_body(stream), status_code=start["status"])
+        response: Response = (
+            Response(b"".join(chunks), status_code=start["status"])
+            if stream is None
+            else StreamingResponse(_body(stream), status_code=start["status"])
+        )
         # Ray's proxy sets its own x-request-id (the same id: the replica's app echoes it).
         response.raw_headers = [(k, v) for k, v in start["headers"] if k != b"x-request-id"]
         if attempts > 1:

@@ -27,7 +27,7 @@ async def test_not_ready_while_loading(monkeypatch, tiny_grounder, kitti_url):
 
     gate = threading.Event()
 
-    def slow_load(name, device="cpu", dtype=None):
+    def slow_load(name, device="cpu", dtype=None, detector_threads=1):
         gate.wait(30)
         return tiny_grounder
 

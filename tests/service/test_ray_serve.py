@@ -35,7 +35,7 @@ from ray.serve.exceptions import BackPressureError
 from servicekit import KITTI_K, REPO, data_url, free_port
 
 from service import ray_serve
-from service.ray_serve import REPLICA_HEADER, RayOptions, first_message
+from service.ray_serve import REPLICA_HEADER, RayOptions, open_response
 from service.settings import Settings
 
 pytestmark = pytest.mark.slow
@@ -249,28 +249,57 @@ def test_autoscaling_adds_a_replica_when_the_queue_is_deep(
 
 
 class FakeStream:
-    def __init__(self, first: dict[str, Any] | BaseException) -> None:
-        self.first = first
+    """A replica call's messages, in order; an exception among them is raised in its turn."""
+
+    def __init__(self, *items: dict[str, Any] | BaseException) -> None:
+        self.items = list(items)
+
+    def __aiter__(self) -> FakeStream:
+        return self
 
     async def __anext__(self) -> dict[str, Any]:
-        if isinstance(self.first, BaseException):
-            raise self.first
-        return self.first
+        if not self.items:
+            raise StopAsyncIteration
+        item = self.items.pop(0)
+        if isinstance(item, BaseException):
+            raise item
+        return item
+
+
+START = {"type": "http.response.start", "status": 200, "headers": []}
+
+
+def body(data: bytes, more: bool = False) -> dict[str, Any]:
+    return {"type": "http.response.body", "body": data, "more_body": more}
 
 
 def test_a_request_whose_replica_dies_is_retried_on_another() -> None:
-    start = {"type": "http.response.start", "status": 200, "headers": []}
-    streams = iter([FakeStream(ActorDiedError()), FakeStream(start)])
-    first, _, attempts = asyncio.run(first_message(lambda: next(streams), retries=2))
-    assert first == start and attempts == 2
+    """Lost before its start, or after its start but before its body ends (before: the
+    client got the start and then a cut connection): retried, the whole answer read."""
+    streams = iter(
+        [
+            FakeStream(ActorDiedError()),
+            FakeStream(START, body(b"{", more=True), ActorDiedError()),
+            FakeStream(START, body(b"{", more=True), body(b"}")),
+        ]
+    )
+    first, chunks, rest, attempts = asyncio.run(open_response(lambda: next(streams), retries=2))
+    assert first == START and b"".join(chunks) == b"{}" and rest is None and attempts == 3
+
+
+def test_an_event_stream_is_answered_as_it_comes() -> None:
+    sse = {**START, "headers": [(b"content-type", b"text/event-stream; charset=utf-8")]}
+    stream = FakeStream(sse, body(b"data: 1\n\n", more=True))
+    first, chunks, rest, attempts = asyncio.run(open_response(lambda: stream, retries=2))
+    assert first == sse and chunks == [] and rest is stream and attempts == 1
 
 
 def test_no_replica_left_is_a_503_not_a_500() -> None:
     """Twin: every replica lost, or Ray's queue full -> None (the gateway answers 503)."""
-    lost = asyncio.run(first_message(lambda: FakeStream(ActorDiedError()), retries=2))
-    assert lost == (None, None, 3)
-    full = asyncio.run(first_message(lambda: FakeStream(BackPressureError(9, 8)), retries=2))
-    assert full == (None, None, 1)
+    lost = asyncio.run(open_response(lambda: FakeStream(ActorDiedError()), retries=2))
+    assert lost == (None, [], None, 3)
+    full = asyncio.run(open_response(lambda: FakeStream(BackPressureError(9, 8)), retries=2))
+    assert full == (None, [], None, 1)
 
 
 def test_ray_options_map_to_serve_deployment_options() -> None:
