@@ -530,10 +530,11 @@ class GroundingService:
 
 
 def load_grounder(model: str) -> Grounder:
-    """A registry name or checkpoint path (``Grounder.from_pretrained``)."""
+    """A registry name or checkpoint path (``Grounder.from_pretrained``), its 2D detector on
+    the server's ``detector_threads`` (``LLMI3D_DETECTOR_THREADS``, else one per core)."""
     from model.inference import Grounder
 
-    return Grounder.from_pretrained(model)
+    return Grounder.from_pretrained(model, detector_threads=Settings().detector_threads)
 
 
 def ground_local(
