@@ -1061,16 +1061,9 @@ def bomb_check(model: str, log_dir: Path, n: int) -> dict[str, Any]:
     whose default server-wide budget (``max_pixels_in_flight``) holds one at a time: statuses
     and the server's peak RSS over its RSS before, against the budget in bytes."""
     cap, budget = BOMB_SIDE * BOMB_SIDE, Settings().max_pixels_in_flight
-    saved = {k: os.environ.get(k) for k in ("LLMI3D_MAX_IMAGE_PIXELS",)}
-    os.environ["LLMI3D_MAX_IMAGE_PIXELS"] = str(cap)
-    try:
-        server = batching.start_ours(model, 8, 5.0, 1, log_dir)
-    finally:
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+    server = batching.start_ours(
+        model, 8, 5.0, 1, log_dir, settings={"LLMI3D_MAX_IMAGE_PIXELS": str(cap)}
+    )
     body = ground(image=url_of(crafted_png(BOMB_SIDE, BOMB_SIDE)))
     try:
         before = rss_bytes(server.proc.pid)

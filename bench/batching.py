@@ -236,7 +236,9 @@ def start_ours(
     threads: int,
     log_dir: Path,
     preprocess_processes: int = 0,
+    settings: dict[str, str] | None = None,
 ) -> Process:
+    """`settings`: more LLMI3D_* variables for the server, over the ones set here."""
     port = free_port()
     env = {
         **os.environ,
@@ -250,6 +252,7 @@ def start_ours(
         "LLMI3D_CHAT_MAX_SESSIONS": "256",
         "LLMI3D_CHAT_MAX_NEW_TOKENS": str(CHAT_MAX_NEW_TOKENS),
         "LLMI3D_LOG_LEVEL": "warning",
+        **(settings or {}),
     }
     # `llmi3d serve` itself: the limits below the app (service/server.py) are measured too
     command = [

@@ -32,8 +32,8 @@ _HELP = {
     "api_keys": "comma-separated API keys; empty = no auth",
     "preprocess_processes": "processes that decode + prepare /ground images; 0 = threads, "
     "-1 = one per core of each worker (at most 4), 0 on one core",
-    "detector_threads": "windows of one image each preparing process's 2D detector reads at "
-    "once; -1 = one per core of each worker (at most 4)",
+    "detector_threads": "windows of one image the 2D detector reads at once (serving and "
+    "preparing processes); -1 = one per core of each worker (at most 4)",
 }
 
 

@@ -332,8 +332,8 @@ class GroundingService:
                 )
             )
         # another process decodes: lease the header's pixel count here, where the budget lives
-        _, width, height = check_image_limits(image, self.settings)
-        lease = self.budget.lease(width * height)
+        header = check_image_limits(image, self.settings)
+        lease = self.budget.lease(header.width * header.height)
         try:
             from service.preprocess import run_prepare_request
 

@@ -16,6 +16,7 @@ import re
 import struct
 import threading
 from collections.abc import Callable
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -67,20 +68,29 @@ def decode_data_url(value: str) -> bytes:
         raise _bad_image("image is not valid base64") from None
 
 
-def read_image_header(data: bytes) -> tuple[str, int, int]:
-    """(format, width, height) from the file header alone, without decoding pixels.
+class ImageHeader(NamedTuple):
+    format: str
+    width: int
+    height: int
+    grey: bool  # one channel (a grey PNG, with or without alpha; a one-component JPEG)
+
+
+def read_image_header(data: bytes) -> ImageHeader:
+    """Format, size and channels from the file header alone, without decoding pixels.
 
     Raises 415 for a recognised but unsupported format, 400 for anything unrecognisable or a
     header that is cut short.
     """
     if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return ("png", *_png_size(data))
+        grey = len(data) > 25 and data[25] in (0, 4)  # IHDR colour type: grey, grey + alpha
+        return ImageHeader("png", *_png_size(data), grey)
     if data[:3] == b"\xff\xd8\xff":
-        return ("jpeg", *_jpeg_size(data)[:2])
+        width, height, _, components = _jpeg_size(data)
+        return ImageHeader("jpeg", width, height, components == 1)
     if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
-        return ("webp", *_webp_size(data))
+        return ImageHeader("webp", *_webp_size(data), False)
     if data[:2] == b"BM":
-        return ("bmp", *_bmp_size(data))
+        return ImageHeader("bmp", *_bmp_size(data), False)
     for signature, name in _OTHER_SIGNATURES.items():
         if data.startswith(signature):
             raise ProblemError(
@@ -157,7 +167,7 @@ def _bmp_size(data: bytes) -> tuple[int, int]:
     return abs(width), abs(height)
 
 
-def check_image_limits(data: bytes, settings: Settings) -> tuple[str, int, int]:
+def check_image_limits(data: bytes, settings: Settings) -> ImageHeader:
     """Byte limit, header, pixel limit: everything that can be decided before decoding."""
     if len(data) > settings.max_image_bytes:
         raise ProblemError(
@@ -165,7 +175,8 @@ def check_image_limits(data: bytes, settings: Settings) -> tuple[str, int, int]:
         )
     if not data:
         raise _bad_image("image is empty")
-    fmt, width, height = read_image_header(data)
+    header = read_image_header(data)
+    width, height = header.width, header.height
     if width == 0 or height == 0:
         raise _bad_image(f"image header gives an empty image ({width}x{height})")
     if width * height > settings.max_image_pixels:
@@ -174,9 +185,9 @@ def check_image_limits(data: bytes, settings: Settings) -> tuple[str, int, int]:
             detail=f"image is {width}x{height} = {width * height} pixels, "
             f"over the limit of {settings.max_image_pixels}",
         )
-    if fmt == "jpeg":
+    if header.format == "jpeg":
         _check_jpeg_complete(data)
-    return fmt, width, height
+    return header
 
 
 def _check_jpeg_complete(data: bytes) -> None:
@@ -189,8 +200,7 @@ def _check_jpeg_complete(data: bytes) -> None:
 
 def decode_image(data: bytes, settings: Settings) -> np.ndarray:
     """Checked, decoded image: (H, W, 3) uint8 RGB. Grayscale is expanded, alpha dropped."""
-    _, width, height = check_image_limits(data, settings)
-    return _decode(data, width, height)
+    return _decode(data, check_image_limits(data, settings))
 
 
 def decode_leased(
@@ -198,28 +208,21 @@ def decode_leased(
 ) -> tuple[np.ndarray, PixelLease | None]:
     """``decode_image`` whose pixels are leased from ``budget`` after the header check and
     before the decode (503 when over); the lease is the caller's to release."""
-    _, width, height = check_image_limits(data, settings)
-    lease = budget.lease(width * height) if budget is not None else None
+    header = check_image_limits(data, settings)
+    lease = budget.lease(header.width * header.height) if budget is not None else None
     try:
-        return _decode(data, width, height), lease
+        return _decode(data, header), lease
     except BaseException:
         if lease is not None:
             lease.release()
         raise
 
 
-def _grey(data: bytes) -> bool:
-    """A one-channel image: a grey PNG (colour type 0, or 4 with alpha) or a one-component JPEG."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n":
-        return len(data) > 25 and data[25] in (0, 4)
-    return data[:3] == b"\xff\xd8\xff" and _jpeg_size(data)[3] == 1
-
-
-def _decode(data: bytes, width: int, height: int) -> np.ndarray:
+def _decode(data: bytes, header: ImageHeader) -> np.ndarray:
     buffer = np.frombuffer(data, dtype=np.uint8)  # (N,)
     # A grey image is decoded grey and then expanded: OpenCV's own expansion of one
     # (IMREAD_COLOR) holds ~1.7x the decoded RGB bytes at its peak, past what the budget leased.
-    grey = _grey(data)
+    grey, width, height = header.grey, header.width, header.height
     flags = (cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR) | cv2.IMREAD_IGNORE_ORIENTATION
     try:
         decoded = cv2.imdecode(buffer, flags)
