@@ -35,6 +35,8 @@ from service.settings import Settings
 from service.worker import InferenceWorker
 
 if TYPE_CHECKING:
+    from concurrent.futures import Executor
+
     from model.inference import Grounder
 
 logger = logging.getLogger(__name__)
@@ -147,7 +149,20 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
             finished = await anyio.to_thread.run_sync(worker.drain, timeout)
             logger.info("drain %s", "complete" if finished else f"cut short after {timeout} s")
         if state.preprocess_pool is not None:
-            state.preprocess_pool.shutdown(wait=False, cancel_futures=True)
+            await _stop_pool(state.preprocess_pool)
+
+
+POOL_STOP_S = 10.0  # after the drain the pool is idle: its processes exit at once
+
+
+async def _stop_pool(pool: Executor) -> None:
+    """Shut the preprocessing pool down and wait (in a thread, at most POOL_STOP_S) for its
+    manager thread. ``shutdown(wait=False)`` leaves that thread closing its wake-up pipe while
+    the interpreter's exit hook writes to it: a race in CPython 3.11's ProcessPoolExecutor
+    (gh-125451, locked only from 3.12) that printed an OSError traceback at exit."""
+    stop = functools.partial(pool.shutdown, wait=True, cancel_futures=True)
+    with anyio.move_on_after(POOL_STOP_S):
+        await anyio.to_thread.run_sync(stop, abandon_on_cancel=True)
 
 
 async def _load(app: FastAPI) -> None:

@@ -44,6 +44,7 @@ def test_pool_gives_the_in_process_answer_and_its_errors(
     ):
         pool = pooled.app.state.preprocess_pool
         assert pool is not None
+        manager = pool._executor_manager_thread
         service = pooled.app.state.grounding
         submitted = []
         submit = pool.submit
@@ -65,6 +66,9 @@ def test_pool_gives_the_in_process_answer_and_its_errors(
     assert np.allclose(a["corners_2d"], b["corners_2d"], atol=1e-4)
     assert bad.status_code == 422 and bad.headers["content-type"] == "application/problem+json"
     assert junk.status_code in (400, 415) and "detail" in junk.json()
+    # The server stopped its pool and waited for the pool's manager thread (a shutdown that does
+    # not wait races that thread at interpreter exit in CPython 3.11: an OSError traceback).
+    assert manager is not None and not manager.is_alive()
 
 
 def test_a_pool_process_prepares_with_the_serving_models_detector(
