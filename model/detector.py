@@ -423,13 +423,24 @@ def choose_detection(
 
 
 def prompted_box(
-    detector: Detector, image: np.ndarray, caption: str, point: Sequence[float] | None = None
+    detector: Detector,
+    image: np.ndarray,
+    caption: str,
+    point: Sequence[float] | None = None,
+    detections: Sequence[Detection] | None = None,
 ) -> Detection | None:
-    """The 2D box a caption or point prompt means: detect, keep what scores at least the prompt
-    kind's `MIN_SCORE`, choose (`choose_detection`), refine."""
+    """The 2D box a caption or point prompt means: detect (or take the image's `detections`),
+    keep what scores at least the prompt kind's `MIN_SCORE`, choose (`choose_detection`),
+    refine."""
     least = MIN_SCORE["caption" if point is None else "point"]
     found = choose_detection(
-        [d for d in detector.detect(image) if d.score >= least], caption, point
+        [
+            d
+            for d in (detector.detect(image) if detections is None else detections)
+            if d.score >= least
+        ],
+        caption,
+        point,
     )
     return None if found is None else detector.refine(image, found)
 

@@ -47,8 +47,15 @@ from model.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
 from model.config import CONFIGS, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation
 from model.decoder import KVCache
-from model.detector import Detector, load_detector, prompted_box
-from model.ground import normalise_plane, rest_on_plane
+from model.detector import MIN_SCORE, Detector, load_detector, prompted_box
+from model.ground import (
+    SIGMA_ANGLE,
+    ground_contact_scale,
+    normalise_plane,
+    rest_on_plane,
+    scale_boxes,
+)
+from model.ground_estimate import GroundEstimate, estimate_from_detections
 from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
@@ -70,6 +77,10 @@ TRUST_IOU = 0.3
 SIGMA_DEPTH_TRUSTED = 0.15
 MIN_PROMPT_IOU = 0.5
 SIGMA_WIDTH = 0.3  # the box width is fitted loosely: it depends on the yaw (model/box_fit.py)
+# A request without a ground plane gets one estimated from the 2D detector's ground-standing
+# objects (model/ground_estimate.py) wherever the detector reads the image anyway (caption and
+# point prompts); a box prompt only with this on: the detector pass triples its latency.
+ESTIMATE_GROUND_FOR_BOXES = False
 Task = Literal["ground", "vqa"]
 
 
@@ -141,6 +152,10 @@ class PreparedInput:
     # box_2d is the 2D detector's box for a caption or point prompt (model/detector.py): the
     # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
     detected: bool = False
+    # The camera's ground plane estimated from the 2D detector's ground-standing objects when the
+    # request gave none (model/ground_estimate.py); used as `ground_plane` is, weighed by its
+    # own uncertainty.
+    ground_estimate: GroundEstimate | None = None
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""
@@ -303,25 +318,41 @@ def prepare_input(
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
     detector: Detector | None = None,
+    estimate_ground: bool | None = None,
 ) -> PreparedInput:
     """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
 
     With a `detector`, a caption or point prompt to ground with no box gets the detector's box
-    for it (`model.detector.prompted_box`), if it finds one, as its geometry."""
+    for it (`model.detector.prompted_box`), if it finds one, as its geometry; with
+    no ground plane in the request, the detector's ground-standing objects estimate one
+    (`model.ground_estimate`): always where the detector runs for the prompt's box, for a box
+    prompt only with `estimate_ground` (default `ESTIMATE_GROUND_FOR_BOXES`)."""
     if item.task not in ("ground", "vqa"):
         raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = _prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
-    box, found = item.box_2d, None
-    if detector is not None and item.task == "ground" and box is None:
-        found = prompted_box(detector, item.image, item.text, item.point_2d)
-        box = None if found is None else found.box
+    box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
+    box, found, estimate = item.box_2d, None, None
+    height, width = item.image.shape[:2]
+    unplaned = item.ground_plane is None
+    if (
+        detector is not None
+        and item.task == "ground"
+        and (box is None or (box_estimate and unplaned))
+    ):
+        detections = detector.detect(item.image)
+        if box is None:
+            found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
+            box = None if found is None else found.box
+        if unplaned:
+            estimate = estimate_from_detections(
+                detections, _check_K(item.K), height, MIN_SCORE["caption"]
+            )
     ids = _prompt_ids(tokenizer, config, item.text, item.history)
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
     _check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
-    height, width = item.image.shape[:2]
     plane = None
     if item.ground_plane is not None:
         plane = np.asarray(item.ground_plane, dtype=np.float64)
@@ -338,6 +369,7 @@ def prepare_input(
         label=item.text,
         ground_plane=plane,
         detected=found is not None,
+        ground_estimate=estimate,
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
 
@@ -564,6 +596,7 @@ class Grounder:
         self.region: RegionModel | None = None
         # The 2D detector that gives captions and points a box to fit (model/detector.py).
         self.detector: Detector | None = None
+        self.estimate_ground = ESTIMATE_GROUND_FOR_BOXES  # `prepare_input`'s estimate_ground
         self.config: LLMI3DConfig = model.config
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
@@ -650,7 +683,7 @@ class Grounder:
 
     def prepare(self, item: GroundingInput) -> PreparedInput:
         """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""
-        return prepare_input(item, self.config, self.tokenizer, self.detector)
+        return prepare_input(item, self.config, self.tokenizer, self.detector, self.estimate_ground)
 
     def prepare_training(self, sample: GroundingSample) -> PreparedInput:
         """Inputs + targets (head space, depth map, text labels) for `LLMI3D.loss`."""
@@ -686,7 +719,8 @@ class Grounder:
         - a point prompt is any pixel of the object (not its centre): the heads' box stands;
         - a caption or point prompt the 2D detector found a box for (`PreparedInput.detected`):
           that box, fitted as a box prompt's, with "detector" among the depth sources;
-        - a caption naming a category the model was not trained on: the size table's prior.
+        - a caption naming a category the model was not trained on, or a size outside its
+          category's real-world spread (`_plausible`): the size table's prior.
         """
         out = list(predictions)
         boxed = [i for i, item in enumerate(batch) if item.box_2d is not None]
@@ -699,7 +733,8 @@ class Grounder:
                 detected = ("detector",) if batch[i].detected else ()
                 out[i] = dataclasses.replace(pred, depth_sources=(*pred.depth_sources, *detected))
         for i, item in enumerate(batch):
-            if item.box_2d is None and item.size_prior is not None and not self._knows(item):
+            learnt = self._knows(item) and self._plausible(item, out[i])
+            if item.box_2d is None and item.size_prior is not None and not learnt:
                 out[i] = dataclasses.replace(out[i], size=_lhw(item.size_prior))
         return out
 
@@ -709,6 +744,13 @@ class Grounder:
         from model.size_priors import canonical_category
 
         return canonical_category(item.label) in CATEGORY_SIZES
+
+    def _plausible(self, item: PreparedInput, prediction: Box3DPrediction) -> bool:
+        """Whether the heads' size lies within the caption's category's real-world spread
+        (`model.size_priors.plausible_size`)."""
+        from model.size_priors import canonical_category, plausible_size
+
+        return plausible_size(prediction.size, canonical_category(item.label))
 
     def _fit_boxes(
         self, items: list[PreparedInput], predictions: list[Box3DPrediction]
@@ -732,7 +774,14 @@ class Grounder:
         own = clip_extent(projected_extent(center, size, rotation, K), wh)
         # The heads learnt sizes only for the synthetic world's categories (CATEGORY_SIZES):
         # for any other category their box is never trusted, however well it overlaps.
-        known = torch.tensor([self._knows(it) for it in items])
+        # Nor is a size outside the category's real-world spread (a 1.6 m "car": the heads read
+        # a far car as a small near one), which would drag the fitted depth with it.
+        known = torch.tensor(
+            [
+                self._knows(it) and self._plausible(it, p)
+                for it, p in zip(items, predictions, strict=True)
+            ]
+        )
         trusted = (box_iou_2d(own, box) >= TRUST_IOU) & known  # (B,)
         up = rotation[:, :, 1]
         level = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(up)
@@ -784,12 +833,9 @@ class Grounder:
             else:
                 used = ("box_fit", "region") if self.region is not None else ("box_fit",)
             center_i, size_i = fits.center[i], size[i]
-            if item.ground_plane is not None:
-                # Scaling about the camera centre keeps the projection on the prompt box.
-                center_i, size_i = rest_on_plane(
-                    center_i, size_i, fits.rotation[i], torch.from_numpy(item.ground_plane)
-                )
-                used = (*used, "ground_plane")
+            # Scaling about the camera centre keeps the projection on the prompt box.
+            center_i, size_i, on = _rest(item, center_i, size_i, fits.rotation[i])
+            used = (*used, *on)
             c = center_i.numpy()
             uv = geometry.project_points(center_i[None], K[i]).numpy()[0]
             out.append(
@@ -816,13 +862,10 @@ class Grounder:
     def _prediction(
         item: PreparedInput, boxes: dict[str, np.ndarray], i: int, label: str
     ) -> Box3DPrediction:
-        center, size = boxes["center"][i], boxes["size"][i]
-        if item.ground_plane is not None:
-            moved = rest_on_plane(
-                *(torch.from_numpy(a) for a in (center, size, boxes["rotation"][i])),
-                torch.from_numpy(item.ground_plane),
-            )
-            center, size = (t.numpy() for t in moved)
+        center_t, size_t, on = _rest(
+            item, *(torch.from_numpy(boxes[k][i]) for k in ("center", "size", "rotation"))
+        )
+        center, size = center_t.numpy(), size_t.numpy()
         uv = item.to_image_pixels(boxes["center_2d"][i])
         return Box3DPrediction(
             label=label,
@@ -831,7 +874,7 @@ class Grounder:
             center=(float(center[0]), float(center[1]), float(center[2])),
             size=tuple(float(s) for s in size),  # type: ignore[arg-type]
             rotation=tuple(tuple(float(r) for r in row) for row in boxes["rotation"][i]),
-            depth_sources=("model",) if item.ground_plane is None else ("model", "ground_plane"),
+            depth_sources=("model", *on),
         )
 
     def _ground_text(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
@@ -1004,6 +1047,24 @@ class Grounder:
         while not g.done:
             self.step([g])
         return g.answer or "", g.detection
+
+
+def _rest(
+    item: PreparedInput, center: Tensor, size: Tensor, rotation: Tensor
+) -> tuple[Tensor, Tensor, tuple[str, ...]]:
+    """One box (3,), (3,), (3, 3) moved onto the request's ground plane, or onto the estimated
+    one weighed by its uncertainty at the box's depth (`GroundEstimate.sigma_angle`), with the
+    depth source it adds ("ground_plane" / "ground_plane_estimated"); unchanged without one."""
+    if item.ground_plane is not None:
+        moved = rest_on_plane(center, size, rotation, torch.from_numpy(item.ground_plane))
+        return *moved, ("ground_plane",)
+    est = item.ground_estimate
+    if est is None:
+        return center, size, ()
+    sigma = math.hypot(SIGMA_ANGLE, est.sigma_angle(float(center[2])))
+    plane = torch.tensor(est.plane, dtype=center.dtype)
+    scale = ground_contact_scale(center, size, rotation, plane, sigma_angle=sigma)
+    return *scale_boxes(center, size, scale), ("ground_plane_estimated",)
 
 
 def _lhw(size: Sequence[float]) -> tuple[float, float, float]:

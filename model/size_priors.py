@@ -5,12 +5,20 @@ width along local z; tuples are ordered (length, height, width) as everywhere in
 
 Sources (published dataset statistics; the numbers are facts, not code):
 
-- KITTI 3D object, training split: the class-mean dimensions used as the dimension reference of
-  SMOKE (Liu et al. 2020) and MonoFlex (Zhang et al. 2021): car l 3.88 h 1.53 w 1.63, pedestrian
-  0.88 / 1.73 / 0.67, cyclist 1.78 / 1.70 / 0.58; van, truck, tram and person sitting from the
-  same label statistics (Geiger et al. 2012; as tabulated by Deep3DBox, Mousavian et al. 2017).
+- KITTI 3D object, training split: the class means and standard deviations of the labels that
+  MonoFlex (Zhang et al. 2021, `DIMENSION_MEAN` / `DIMENSION_STD`, also mmdetection3d's
+  `MonoFlexCoder.base_dims`) regresses around: car l 3.884 ± 0.426, h 1.526 ± 0.137,
+  w 1.629 ± 0.102; pedestrian 0.842 ± 0.235 / 1.761 ± 0.113 / 0.660 ± 0.143; cyclist
+  1.764 ± 0.177 / 1.737 ± 0.095 / 0.597 ± 0.124 (SMOKE, Liu et al. 2020, uses the same means
+  rounded). Van, truck, tram and person sitting: the class means of the same labels (Geiger et
+  al. 2012) as tabulated with Deep3DBox (Mousavian et al. 2017) and MonoGRNet's `KITTI_MEAN_DIMS`
+  (van l 5.068 w 1.901 h 2.205, truck 10.136 / 2.585 / 3.252, tram 16.172 / 2.532 / 3.531,
+  person sitting 0.801 / 0.598 / 1.275), without a published spread.
 - nuScenes: the per-class mean sizes of the nuScenes training boxes that mmdetection3d ships as
-  its anchor sizes (`configs/_base_/models/*nus*`, w, l, h reordered here).
+  its anchor sizes (`configs/_base_/models/*nus*`, w, l, h reordered here); PGD's nuScenes
+  `base_dims` (Wang et al. 2021, l h w: car 4.62 1.73 1.96, traffic cone 0.41 1.08 0.41, barrier
+  0.50 0.99 2.52, ...) agree within 0.1 m. The nuScenes car is larger than KITTI's (4.62 vs
+  3.88 m): the car row keeps KITTI's mean, and its spread (`SIZE_LOG_SPREAD`) covers both.
 - SUN RGB-D: VoteNet's `type_mean_size` (Qi et al. 2019, computed over the SUN RGB-D v2 training
   boxes: length along the heading, width across it, height up), for the 10 benchmark classes.
 - Objectron (Ahmadyan et al. 2021) and Omni3D (Brazil et al. 2023) categories that none of the
@@ -19,22 +27,26 @@ Sources (published dataset statistics; the numbers are facts, not code):
 
 `size_prior(caption_or_category)` finds the category named in a caption ("the white car on the
 left" → car) through `SYNONYMS`, longest name first, and returns None when none is named.
+`plausible_size` says whether a size (the heads' estimate) lies within the category's measured
+real-world spread (`size_log_spread`), the gate before a learnt size is trusted.
 """
 
 from __future__ import annotations
 
+import math
 import re
+from collections.abc import Sequence
 
 # (length, height, width) metres.
 SIZE_PRIORS: dict[str, tuple[float, float, float]] = {
     # KITTI
     "car": (3.88, 1.53, 1.63),
-    "van": (5.08, 2.21, 1.90),
-    "truck": (10.11, 3.25, 2.59),
-    "tram": (16.09, 3.53, 2.54),
-    "pedestrian": (0.88, 1.73, 0.67),
-    "person sitting": (0.80, 1.27, 0.59),
-    "cyclist": (1.78, 1.70, 0.58),
+    "van": (5.07, 2.21, 1.90),
+    "truck": (10.14, 3.25, 2.59),
+    "tram": (16.17, 3.53, 2.53),
+    "pedestrian": (0.84, 1.76, 0.66),
+    "person sitting": (0.80, 1.27, 0.60),
+    "cyclist": (1.76, 1.74, 0.60),
     # nuScenes (mmdetection3d mean sizes)
     "bus": (11.19, 3.47, 2.94),
     "trailer": (12.01, 3.82, 2.87),
@@ -89,6 +101,27 @@ TYPICAL: dict[str, tuple[float, float, float]] = {
     "pillar": (0.40, 1.80, 0.40),
 }
 ALL_PRIORS: dict[str, tuple[float, float, float]] = {**TYPICAL, **SIZE_PRIORS}
+
+# Published per-axis standard deviations, metres (length, height, width): KITTI's training labels
+# as MonoFlex tabulates them (module docstring). No other source above publishes a spread.
+SIZE_STD: dict[str, tuple[float, float, float]] = {
+    "car": (0.4259, 0.1367, 0.1022),
+    "pedestrian": (0.2349, 0.1133, 0.1427),
+    "cyclist": (0.1766, 0.0948, 0.1242),
+}
+# The same category measured by a second dataset, (length, height, width): nuScenes' mean sizes
+# (PGD `base_dims`, module docstring). Where two datasets disagree, the real-world spread is
+# wider than either's: half their log difference is added in quadrature (an equal mixture).
+SECOND_MEAN: dict[str, tuple[float, float, float]] = {
+    "car": (4.62, 1.73, 1.96),
+    "pedestrian": (0.73, 1.77, 0.67),
+}
+# Log-size spread of a category without a published one: the widest measured one rounded up
+# (KITTI pedestrian length, 0.235 / 0.842 = 0.28).
+DEFAULT_LOG_SPREAD = 0.3
+# A size further than this many spreads from the category mean on any axis is not of that
+# category (the 99.7 % interval of a normal).
+PLAUSIBLE_SPREADS = 3.0
 
 # Other names users and datasets give the same category.
 SYNONYMS: dict[str, str] = {
@@ -156,3 +189,33 @@ def size_prior(text: str) -> tuple[float, float, float] | None:
     """Mean (length, height, width) of the category named in `text`, or None."""
     category = canonical_category(text)
     return None if category is None else ALL_PRIORS[category]
+
+
+def size_log_spread(category: str) -> tuple[float, float, float]:
+    """Per-axis standard deviation of log (length, height, width) of a table category: the
+    published spread relative to the mean (std / mean), widened by a second dataset's mean
+    where there is one (`SECOND_MEAN`); `DEFAULT_LOG_SPREAD` where nothing is published."""
+    std = SIZE_STD.get(category)
+    if std is None:
+        return (DEFAULT_LOG_SPREAD,) * 3
+    mean = ALL_PRIORS[category]
+    other = SECOND_MEAN.get(category, mean)
+    spread = [
+        math.hypot(s / m, math.log(o / m) / 2) for s, m, o in zip(std, mean, other, strict=True)
+    ]
+    return (spread[0], spread[1], spread[2])
+
+
+def plausible_size(size: Sequence[float], category: str | None) -> bool:
+    """Whether (length, height, width) `size` lies within `PLAUSIBLE_SPREADS` log-spreads of the
+    table's mean for `category` on every axis; True for a category the table does not know
+    (nothing to check against) and False for a non-positive or non-finite size."""
+    if len(size) != 3 or not all(math.isfinite(v) and v > 0 for v in size):
+        return False
+    if category is None or category not in ALL_PRIORS:
+        return True
+    mean = ALL_PRIORS[category]
+    return all(
+        abs(math.log(v / m)) <= PLAUSIBLE_SPREADS * s
+        for v, m, s in zip(size, mean, size_log_spread(category), strict=True)
+    )

@@ -3,6 +3,7 @@ Grounder (model/inference.py `prepare_input`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -353,3 +354,28 @@ def test_box_prompts_and_questions_never_ask_the_detector(detecting_grounder: Gr
     vqa = GroundingInput(image(480, 640, 1), K, "what is the chair?", task="vqa")
     assert detecting_grounder.prepare(vqa).box_2d is None
     assert detecting_grounder.detector.calls == 0  # type: ignore[union-attr]
+
+
+def test_a_box_prompt_without_a_plane_may_estimate_one_from_the_detections() -> None:
+    """With `estimate_ground`, a box prompt in an image where two cars stand at different
+    distances gets the plane they imply (reported as "ground_plane_estimated"); a request that
+    gives its plane, or the default setting, never asks the detector."""
+    from tests.model.test_ground_estimate import K as STREET_K
+    from tests.model.test_ground_estimate import standing_box
+
+    near = standing_box("car", -3.0, 10.0, 0.3, 1.65, 0.0)
+    far = standing_box("car", 3.0, 30.0, 1.2, 1.65, 0.0)
+    grounder = Grounder.from_pretrained("tiny")
+    detector = FixedDetector([found(near, "Car", 0.9), found(far, "Car", 0.8)])
+    grounder.detector = detector  # type: ignore[assignment]
+    street = image(375, 1242, 0)
+    prompt = GroundingInput(street, STREET_K, "the car", box_2d=far)
+    assert grounder.prepare(prompt).ground_estimate is None and detector.calls == 0
+    grounder.estimate_ground = True
+    item = grounder.prepare(prompt)
+    assert detector.calls == 1 and item.ground_estimate is not None
+    assert item.ground_estimate.height == pytest.approx(1.65, rel=0.1)
+    (pred,) = grounder.ground([item])
+    assert "ground_plane_estimated" in pred.depth_sources
+    planed = dataclasses.replace(prompt, ground_plane=(0.0, -1.0, 0.0, 1.65))
+    assert grounder.prepare(planed).ground_estimate is None and detector.calls == 1

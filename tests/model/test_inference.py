@@ -17,6 +17,7 @@ from model.ground import ground_contact_scale, lowest_corners
 from model.heads import decode_boxes
 from model.inference import Box3DPrediction, Grounder, GroundingInput, PreparedInput, letterbox
 from model.llmi3d import LLMI3D
+from model.size_priors import ALL_PRIORS
 from tests.shared_data import shared_data_dir
 
 KITTI = shared_data_dir() / "kitti_000007"
@@ -491,7 +492,7 @@ def test_a_box_of_a_category_the_heads_never_learnt_uses_the_size_table(
         item = GroundingInput(image(375, 1242, seed), K, "the van", box_2d=box)
         (pred,) = grounder.ground([grounder.prepare(item)])
         assert "model" not in pred.depth_sources
-        np.testing.assert_allclose(pred.size, (5.08, 2.21, 1.90))
+        np.testing.assert_allclose(pred.size, ALL_PRIORS["van"])
 
 
 @pytest.mark.parametrize(("caption", "trusted"), [("the car", True), ("the van", False)])
@@ -508,18 +509,43 @@ def test_the_heads_box_is_trusted_only_for_categories_they_learnt(
     item = grounder.prepare(GroundingInput(image(375, 1242, 0), K, caption, box_2d=box))
     (pred,) = grounder.use_prompt_geometry([item], [heads])
     assert ("model" in pred.depth_sources) is trusted
-    expected = (4.2, 1.5, 1.8) if trusted else (5.08, 2.21, 1.90)
+    expected = (4.2, 1.5, 1.8) if trusted else ALL_PRIORS["van"]
     if trusted or grounder.region is None:
         np.testing.assert_allclose(pred.size, expected, atol=1e-9)
+
+
+def test_a_heads_size_outside_the_categorys_spread_is_not_trusted(grounder: Grounder) -> None:
+    """A far nuScenes car the heads read as a 1.56 × 0.66 × 0.87 m one (issue 24): its
+    projection is the prompt box, the category is learnt, yet the size is no car's, so neither
+    it nor the depth it implies is used; the same box at a car's size is."""
+    K = intrinsics(1600, 900, 1266.0)
+    R = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    for size, trusted in (((1.56, 0.66, 0.87), False), ((4.73, 1.96, 1.91), True)):
+        center = (2.0, 0.8, 16.2 if not trusted else 37.6)
+        heads = Box3DPrediction("x", (0.0, 0.0), center[2], center, size, R)
+        t = [torch.tensor(np.asarray(a, dtype=np.float64)) for a in (center, size, R)]
+        box = tuple(float(v) for v in geometry.bbox_2d_from_box(*t, torch.from_numpy(K), 1600, 900))
+        item = grounder.prepare(GroundingInput(image(900, 1600, 0), K, "the car", box_2d=box))
+        (pred,) = grounder.use_prompt_geometry([item], [heads])
+        assert ("model" in pred.depth_sources) is trusted
+        if not trusted and grounder.region is None:
+            np.testing.assert_allclose(pred.size, ALL_PRIORS["car"])
+            assert pred.depth > 16.2 * 1.5  # the car's height puts it much further
 
 
 def test_a_caption_of_an_unseen_category_gets_the_table_size(grounder: Grounder) -> None:
     item = GroundingInput(image(375, 1242, 0), intrinsics(1242, 375, 721.5), "the pedestrian")
     (pred,) = grounder.ground([grounder.prepare(item)])
-    np.testing.assert_allclose(pred.size, (0.88, 1.73, 0.67))
-    seen = GroundingInput(image(375, 1242, 0), intrinsics(1242, 375, 721.5), "the chair")
-    (pred,) = grounder.ground([grounder.prepare(seen)])
-    assert not np.allclose(pred.size, (0.59, 0.83, 0.55))  # a trained category: the heads'
+    np.testing.assert_allclose(pred.size, ALL_PRIORS["pedestrian"])
+    seen = grounder.prepare(
+        GroundingInput(image(375, 1242, 0), intrinsics(1242, 375, 721.5), "the chair")
+    )
+    R = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    for size, kept in (((0.6, 0.9, 0.5), True), ((0.6, 3.5, 0.5), False)):
+        heads = Box3DPrediction("x", (0.0, 0.0), 5.0, (0.0, 0.0, 5.0), size, R)
+        (pred,) = grounder.use_prompt_geometry([seen], [heads])
+        # a trained category: the heads' size where it is a plausible chair's, else the table's
+        np.testing.assert_allclose(pred.size, size if kept else ALL_PRIORS["chair"])
 
 
 def test_a_box_prompt_reaches_the_read_out_on_the_canvas(grounder: Grounder) -> None:
