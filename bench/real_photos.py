@@ -12,6 +12,14 @@ Reference rows, computed here on the same objects with the box prompt:
 - `prior+fit@<yaw>`: the same size and yaw, the translation solved so that the projected box
   fits the prompt box (`model/box_fit.py`).
 
+Box-prompt rows with the camera's ground plane (issue 24): `box` gives none (the benchmarks'
+requests), `box_plane` gives each frame its rig's published plane (`RIG_PLANES`: KITTI's camera
+1.65 m above the road; SUN RGB-D publishes no camera height, so its frames go without),
+`box_estimated` gives none but lets the grounder estimate one from the 2D detector's
+ground-standing objects (`Grounder.estimate_ground`, model/ground_estimate.py). Every row and
+the no-learning baseline also report the depth error by distance (`DISTANCE_BINS`) and by
+category (`depth_by_distance`, `depth_by_category`).
+
 Evaluating on real photos is measurement, not tuning: every run appends a line to
 bench/results/real_photos_runs.jsonl, so the number of looks is on record.
 
@@ -62,6 +70,62 @@ HEADLINE = (
     "box2d_iou_mean",
     "n",
 )
+
+
+# The camera's ground plane (a, b, c, d), a X + b Y + c Z + d = 0 in the camera frame (y down),
+# of the rigs real_dev's frames come from: KITTI's colour camera is 1.65 m above the road
+# (Geiger et al. 2013, the recording platform), level to the car.
+RIG_PLANES: dict[str, tuple[float, float, float, float]] = {
+    "kitti": (0.0, -1.0, 0.0, 1.65),
+    "kitti_tracking": (0.0, -1.0, 0.0, 1.65),
+}
+DISTANCE_BINS = ((0.0, 20.0), (20.0, 40.0), (40.0, math.inf))  # metres, true depth
+
+
+def depth_breakdown(
+    predictions: Sequence[Box3DPrediction | None], samples: Sequence[GroundingSample]
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Mean and median |dZ| (metres) and n by true-depth bin and by category."""
+
+    def row(idx: list[int]) -> dict[str, float]:
+        err = [
+            abs(predictions[i].depth - float(samples[i].object.center[2]))  # type: ignore[union-attr]
+            for i in idx
+            if predictions[i] is not None
+        ]
+        if not err:
+            return {"n": 0}
+        return {"n": len(err), "mean": float(np.mean(err)), "median": float(np.median(err))}
+
+    by_distance, by_category = {}, {}
+    for lo, hi in DISTANCE_BINS:
+        name = f"{lo:g}-{hi:g}" if math.isfinite(hi) else f"{lo:g}+"
+        by_distance[name] = row(
+            [i for i, s in enumerate(samples) if lo <= float(s.object.center[2]) < hi]
+        )
+    for category in sorted({s.object.category for s in samples}):
+        by_category[category] = row(
+            [i for i, s in enumerate(samples) if s.object.category == category]
+        )
+    return {"depth_by_distance": by_distance, "depth_by_category": by_category}
+
+
+def rig_plane(sample: GroundingSample) -> tuple[float, float, float, float] | bool:
+    """The sample's rig plane (`RIG_PLANES`), or False where its rig publishes none."""
+    return RIG_PLANES.get(scene_source(sample.scene), False)
+
+
+def ground_with_rig_planes(grounder: Any, samples: Sequence[GroundingSample]) -> list[Any]:
+    """Box prompts, each frame with its rig's plane (where known), batched per plane."""
+    out: list[Any] = [None] * len(samples)
+    groups: dict[Any, list[int]] = {}
+    for i, s in enumerate(samples):
+        groups.setdefault(rig_plane(s), []).append(i)
+    for plane, idx in groups.items():
+        boxes, _ = ground_batched(grounder, [samples[i] for i in idx], "box", ground_plane=plane)
+        for i, b in zip(idx, boxes, strict=True):
+            out[i] = b
+    return out
 
 
 def _prediction(label: str, center: np.ndarray, size: np.ndarray, R: np.ndarray, K: np.ndarray):
@@ -127,6 +191,7 @@ def score(
         **one(everything),
         "per_source": {src: one(idx) for src, idx in sorted(by_source.items())},
         "per_category": full["per_category"],
+        **depth_breakdown(predictions, samples),
     }
 
 
@@ -203,6 +268,15 @@ def main(argv: list[str] | None = None) -> int:
         prompted = samples if kind != "box" else [_with_box(s) for s in samples]
         rows[kind] = score(boxes[kind], prompted)
         rows[kind]["depth_sources"] = _count_sources(boxes[kind])
+    boxed = [_with_box(s) for s in samples]
+    boxes["box_plane"] = ground_with_rig_planes(grounder, samples)
+    estimate = grounder.estimate_ground
+    grounder.estimate_ground = True
+    boxes["box_estimated"], _ = ground_batched(grounder, samples, "box")
+    grounder.estimate_ground = estimate
+    for kind in ("box_plane", "box_estimated"):
+        rows[kind] = score(boxes[kind], boxed)
+        rows[kind]["depth_sources"] = _count_sources(boxes[kind])
     unique = unique_category(samples)
     rows["caption_unique_category"] = score(
         [boxes["caption"][i] for i in unique], [samples[i] for i in unique]
@@ -238,6 +312,8 @@ def main(argv: list[str] | None = None) -> int:
         "data": args.data,
         "note": args.note,
         "box_acc25": rows["box"]["Acc@0.25"],
+        "box_plane_acc25": rows["box_plane"]["Acc@0.25"],
+        "box_estimated_acc25": rows["box_estimated"]["Acc@0.25"],
     }
     with Path(args.log).open("a") as f:
         f.write(json.dumps(log) + "\n")

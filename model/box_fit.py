@@ -34,6 +34,10 @@ SIGMA_BOX = 0.03  # a prompt box's side error, as a fraction of the box size (us
 SIGMA_DEPTH = 0.5  # log-depth: the model's depth as a weak prior beside the box
 SIGMA_YAW = 0.35  # radians: the model's yaw as a prior beside the box aspect
 NEAR = 0.05  # metres: corners are kept in front of the camera while the solver moves
+# The solver stops early once every row's proposed step is below this fraction of its
+# finite-difference step (1 px, 1e-3 in log depth, 1e-4 rad): further steps change nothing
+# the metrics or a drawn box can show.
+STOP_STEP = 1e-3
 
 
 @dataclass(frozen=True)
@@ -134,7 +138,7 @@ def _residuals(
     w_yaw: Tensor,
     image_size: Tensor | None,
     tilt: Tensor,
-    sigma_width: float,
+    sigma_width: Tensor,
 ) -> Tensor:
     center, rotation = _pose(p, K, tilt)
     scale = ((box[:, 2] - box[:, 0]) + (box[:, 3] - box[:, 1])).clamp(min=1.0)[:, None] / 2
@@ -173,15 +177,16 @@ def fit_box(
     up: Tensor | None = None,
     fit_yaw: bool = True,
     sigma_depth: float | Tensor = SIGMA_DEPTH,
-    sigma_yaw: float = SIGMA_YAW,
-    sigma_width: float = SIGMA_BOX,
+    sigma_yaw: float | Tensor = SIGMA_YAW,
+    sigma_width: float | Tensor = SIGMA_BOX,
     iterations: int = 40,
 ) -> BoxFit:
     """Centre (and yaw) of boxes of `size` (B, 3) = (L, H, W) whose projections fit `box` (B, 4).
 
     alpha (B,): the allocentric yaw to start from and weigh against (`sigma_yaw`), or to keep
     when `fit_yaw` is False; depth (B,) or None: the model's depth, weighed with `sigma_depth`
-    (None: the box alone decides). K (B, 3, 3) intrinsics of the pixels of `box`.
+    (None: the box alone decides). K (B, 3, 3) intrinsics of the pixels of `box`. The sigmas
+    are one number or one per row (B,).
     """
     if box.ndim != 2 or box.shape[-1] != 4:
         raise ValueError(f"box must be (B, 4), got {tuple(box.shape)}")
@@ -199,7 +204,8 @@ def fit_box(
     w_depth = torch.zeros(B, dtype=dtype)
     if depth is not None:
         w_depth = 1.0 / torch.as_tensor(sigma_depth, dtype=dtype).expand(B)
-    w_yaw = torch.full((B,), 1.0 / sigma_yaw, dtype=dtype)  # sigma_yaw inf: the box alone
+    w_yaw = 1.0 / torch.as_tensor(sigma_yaw, dtype=dtype).expand(B)  # inf: the box alone
+    sigma_width = torch.as_tensor(sigma_width, dtype=dtype).expand(B)
     p = torch.stack([(box[:, 0] + box[:, 2]) / 2, (box[:, 1] + box[:, 3]) / 2, z0.log(), alpha], 1)
     free = torch.tensor([1.0, 1.0, 1.0, 1.0 if fit_yaw else 0.0], dtype=dtype)
     image_size = None if image_size is None else image_size.to(dtype)
@@ -228,6 +234,8 @@ def fit_box(
         g = (J.transpose(1, 2) @ r[..., None])[..., 0]  # (B, 4)
         damp = lam[:, None, None] * (torch.diag_embed(JtJ.diagonal(dim1=1, dim2=2)) + 1e-9 * eye)
         delta = -torch.linalg.solve(JtJ + damp + (1 - free).diag(), g) * free  # (B, 4)
+        if bool(((delta / steps).abs() < STOP_STEP).all()):
+            break  # every row's next step is far below its finite-difference step: converged
         p_new = p + delta
         r_new, J_new = evaluate(p_new)
         cost_new = (r_new**2).sum(1)
@@ -240,3 +248,11 @@ def fit_box(
     center, rotation = _pose(p, K, tilt)
     extent = projected_extent(center, size, rotation, K)
     return BoxFit(center=center, rotation=rotation, box_iou=box_iou_2d(extent, box))
+
+
+def box_residual(fit: BoxFit, size: Tensor, box: Tensor, K: Tensor, image_size: Tensor) -> Tensor:
+    """(B,) Σ over the four sides of ((fitted extent − prompt box) / (s σ_box))², s the box's
+    mean side: the fit's χ² against the prompt box alone (extent clipped to the image)."""
+    extent = clip_extent(projected_extent(fit.center, size, fit.rotation, K), image_size)
+    scale = ((box[:, 2] - box[:, 0]) + (box[:, 3] - box[:, 1])).clamp(min=1.0)[:, None] / 2
+    return (((extent - box) / (scale * SIGMA_BOX)) ** 2).sum(-1)

@@ -39,6 +39,7 @@ from model.box_fit import (
     SIGMA_BOX,
     allocentric_yaw,
     box_iou_2d,
+    box_residual,
     clip_extent,
     fit_box,
     projected_extent,
@@ -59,7 +60,7 @@ from model.ground_estimate import GroundEstimate, estimate_from_detections
 from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
 from model.llmi3d import IGNORE_INDEX, LLMI3D
 from model.lora import merge_lora
-from model.region import RegionModel, box_numbers, crop_region, load_region
+from model.region import RegionModel, box_numbers, crop_region, load_region, yaw_hypotheses
 from model.size_priors import size_prior
 from model.text3d import format_box_text, parse_box_text
 from model.tokenizer import StreamDecoderLike, Tokenizer
@@ -81,6 +82,8 @@ SIGMA_WIDTH = 0.3  # the box width is fitted loosely: it depends on the yaw (mod
 # objects (model/ground_estimate.py) wherever the detector reads the image anyway (caption and
 # point prompts); a box prompt only with this on: the detector pass triples its latency.
 ESTIMATE_GROUND_FOR_BOXES = False
+# A box prompt's yaw: the reader's hypothesis that fits the prompt box best (`_choose_yaw`).
+YAW_HYPOTHESES = True
 Task = Literal["ground", "vqa"]
 
 
@@ -752,6 +755,34 @@ class Grounder:
 
         return plausible_size(prediction.size, canonical_category(item.label))
 
+    @staticmethod
+    def _choose_yaw(
+        hypotheses: tuple[Tensor, Tensor], size: Tensor, box: Tensor, K: Tensor, wh: Tensor
+    ) -> Tensor:
+        """The reader's yaw hypotheses (`model.region.yaw_hypotheses`: its top peaks and their
+        mirrors, (B, M) with their log probabilities), each fitted to the prompt box with the
+        width held as tightly as the other sides and the yaw near the hypothesis (a bin's
+        width); → (B,) the fitted yaw of the one with the least χ² against the prompt box
+        (`box_residual`) minus twice the reader's log probability: both −2 log likelihoods."""
+        from model.region import BINS
+
+        hyp, log_p = hypotheses
+        B, M = hyp.shape
+        rep = lambda t: t.repeat_interleave(M, dim=0)  # noqa: E731
+        fits = fit_box(
+            rep(size),
+            rep(box),
+            rep(K),
+            hyp.reshape(-1),
+            image_size=rep(wh),
+            sigma_yaw=math.pi / BINS,
+            sigma_width=SIGMA_BOX,
+        )
+        score = box_residual(fits, rep(size), rep(box), rep(K), rep(wh)) - 2 * log_p.reshape(-1)
+        best = score.view(B, M).argmin(-1)  # (B,)
+        fitted = allocentric_yaw(fits.rotation, fits.center).view(B, M)
+        return fitted.gather(-1, best[:, None])[:, 0]
+
     def _fit_boxes(
         self, items: list[PreparedInput], predictions: list[Box3DPrediction]
     ) -> list[Box3DPrediction]:
@@ -787,6 +818,7 @@ class Grounder:
         level = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(up)
         up = torch.where(trusted[:, None], up, level)
         region_size, region_alpha = size.clone(), alpha.clone()
+        hypotheses = None
         if self.region is not None and not bool(trusted.all()):
             est = self.region.estimate(
                 [it.region_crop for it in items],  # type: ignore[misc]
@@ -794,9 +826,18 @@ class Grounder:
                 [it.size_prior for it in items],
             )
             region_size, region_alpha = torch.from_numpy(est.size), torch.from_numpy(est.alpha)
+            if YAW_HYPOTHESES and est.probs is not None:
+                hypotheses = yaw_hypotheses(torch.from_numpy(est.probs))
         elif self.region is None:
             table = [it.size_prior or p.size for it, p in zip(items, predictions, strict=True)]
             region_size = torch.tensor(table, dtype=torch.float64)
+        if hypotheses is not None:  # only the rows that use the reader's yaw
+            rows = (~trusted).nonzero()[:, 0]
+            chosen = self._choose_yaw(
+                (hypotheses[0][rows], hypotheses[1][rows]),
+                *(t[rows] for t in (region_size, box, K, wh)),
+            )
+            region_alpha = region_alpha.index_copy(0, rows, chosen)
         size = torch.where(trusted[:, None], size, region_size)
         alpha = torch.where(trusted, alpha, region_alpha)
         sigma = torch.where(trusted, SIGMA_DEPTH_TRUSTED, math.inf)

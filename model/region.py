@@ -168,6 +168,23 @@ def decode_yaw_probs(p: Tensor, peak: bool = False) -> Tensor:
     return torch.atan2(mean[:, 1], mean[:, 0]).remainder(2 * math.pi) / 2
 
 
+def yaw_hypotheses(p: Tensor, peaks: int = 2) -> tuple[Tensor, Tensor]:
+    """(B, BINS) bin probabilities → the yaws worth fitting (B, 2·peaks) and their log
+    probabilities: the `peaks` highest local maxima (circular, period π) and the mirror of each
+    (α → π − α, the left-right flip a crop barely tells apart), each mirror scored by the bin it
+    falls in."""
+    p = p.double()
+    local = (p >= p.roll(1, -1)) & (p >= p.roll(-1, -1))
+    top = torch.where(local, p, torch.zeros_like(p)).topk(peaks, dim=-1).indices  # (B, peaks)
+    centres = bin_centres().to(p.device)
+    alpha = centres[top]
+    mirror = math.pi - alpha
+    mirror_bin = (mirror / (math.pi / BINS)).long().clamp(0, BINS - 1)
+    hyp = torch.cat([alpha, mirror], -1)  # (B, 2 peaks)
+    log_p = torch.cat([p.gather(-1, top), p.gather(-1, mirror_bin)], -1).clamp_min(1e-6).log()
+    return hyp, log_p
+
+
 def yaw_targets(alpha: Tensor, sigma_bins: float = 1.0) -> Tensor:
     """(B,) α → (B, BINS) soft labels: a wrapped Gaussian over the bins (period π)."""
     d = alpha.double()[:, None] - bin_centres()[None]  # (B, BINS)
@@ -181,6 +198,7 @@ class RegionEstimate:
     alpha: np.ndarray  # (B,) allocentric yaw in [0, π)
     size: np.ndarray  # (B, 3) (L, H, W) metres
     prior_known: np.ndarray  # (B,) bool: the caption named a category of the size table
+    probs: np.ndarray | None = None  # (B, BINS) the yaw bins' probabilities (flip-averaged)
 
 
 class RegionModel(nn.Module):
@@ -240,6 +258,7 @@ class RegionModel(nn.Module):
             alpha=decode_yaw_probs(probs, peak).numpy(),
             size=size,
             prior_known=np.array([p is not None for p in priors]),
+            probs=probs.numpy(),
         )
 
 

@@ -116,9 +116,12 @@ SECOND_MEAN: dict[str, tuple[float, float, float]] = {
     "car": (4.62, 1.73, 1.96),
     "pedestrian": (0.73, 1.77, 0.67),
 }
-# Log-size spread of a category without a published one: the widest measured one rounded up
-# (KITTI pedestrian length, 0.235 / 0.842 = 0.28).
+# Log-size spread of a dataset-mean row without a published spread: the widest measured one
+# rounded up (KITTI pedestrian length, 0.235 / 0.842 = 0.28); of a `TYPICAL` row (a typical size,
+# no dataset behind it, and categories as varied as desk and floor lamps) wider still, so that
+# the gate only catches a size off by more than e^(3 · 0.5) ≈ 4.5 times.
 DEFAULT_LOG_SPREAD = 0.3
+TYPICAL_LOG_SPREAD = 0.5
 # A size further than this many spreads from the category mean on any axis is not of that
 # category (the 99.7 % interval of a normal).
 PLAUSIBLE_SPREADS = 3.0
@@ -197,7 +200,8 @@ def size_log_spread(category: str) -> tuple[float, float, float]:
     where there is one (`SECOND_MEAN`); `DEFAULT_LOG_SPREAD` where nothing is published."""
     std = SIZE_STD.get(category)
     if std is None:
-        return (DEFAULT_LOG_SPREAD,) * 3
+        typical = category in TYPICAL and category not in SIZE_PRIORS
+        return ((TYPICAL_LOG_SPREAD if typical else DEFAULT_LOG_SPREAD),) * 3
     mean = ALL_PRIORS[category]
     other = SECOND_MEAN.get(category, mean)
     spread = [
@@ -208,14 +212,22 @@ def size_log_spread(category: str) -> tuple[float, float, float]:
 
 def plausible_size(size: Sequence[float], category: str | None) -> bool:
     """Whether (length, height, width) `size` lies within `PLAUSIBLE_SPREADS` log-spreads of the
-    table's mean for `category` on every axis; True for a category the table does not know
-    (nothing to check against) and False for a non-positive or non-finite size."""
+    table's mean for `category`: the height, and the two horizontal sides as a pair, longer
+    with longer (which of them is the "length" is a labelling convention datasets disagree on:
+    SUN RGB-D's table is wider than long, the synthetic world's longer than wide). True for a
+    category the table does not know (nothing to check against), False for a non-positive or
+    non-finite size."""
     if len(size) != 3 or not all(math.isfinite(v) and v > 0 for v in size):
         return False
     if category is None or category not in ALL_PRIORS:
         return True
-    mean = ALL_PRIORS[category]
-    return all(
-        abs(math.log(v / m)) <= PLAUSIBLE_SPREADS * s
-        for v, m, s in zip(size, mean, size_log_spread(category), strict=True)
-    )
+    mean, spread = ALL_PRIORS[category], size_log_spread(category)
+
+    def within(v: float, m: float, s: float) -> bool:
+        return abs(math.log(v / m)) <= PLAUSIBLE_SPREADS * s
+
+    if not within(size[1], mean[1], spread[1]):
+        return False
+    flat = sorted((size[0], size[2]))
+    sides = sorted(((mean[0], spread[0]), (mean[2], spread[2])))
+    return all(within(v, m, s) for v, (m, s) in zip(flat, sides, strict=True))
