@@ -11,6 +11,7 @@ from model.size_priors import (
     DEFAULT_LOG_SPREAD,
     PLAUSIBLE_SPREADS,
     SIZE_STD,
+    TYPICAL_LOG_SPREAD,
     plausible_size,
     size_log_spread,
 )
@@ -27,7 +28,8 @@ def test_a_published_spread_is_the_relative_std_widened_by_a_second_dataset() ->
         size_log_spread("car"), SIZE_STD["car"], ALL_PRIORS["car"], strict=True
     ):
         assert got > std / mean
-    assert size_log_spread("lamp") == (DEFAULT_LOG_SPREAD,) * 3
+    assert size_log_spread("chair") == (DEFAULT_LOG_SPREAD,) * 3  # a dataset mean, no spread
+    assert size_log_spread("lamp") == (TYPICAL_LOG_SPREAD,) * 3  # a typical size
 
 
 def test_the_far_nuscenes_car_of_issue_24_is_no_car_but_a_real_nuscenes_car_is() -> None:
@@ -56,3 +58,10 @@ def test_a_degenerate_size_is_never_plausible(size: tuple) -> None:
 def test_a_category_the_table_does_not_know_has_nothing_to_check() -> None:
     assert plausible_size((100.0, 0.01, 3.0), None)
     assert plausible_size((100.0, 0.01, 3.0), "spaceship")
+
+
+def test_which_horizontal_side_is_the_length_is_a_convention() -> None:
+    """SUN RGB-D's table is 0.79 long and 1.28 wide; a 1.3 × 0.8 one is the same table."""
+    length, height, width = ALL_PRIORS["table"]
+    assert plausible_size((width, height, length), "table")
+    assert not plausible_size((width, height * 3.0, length), "table")
