@@ -37,7 +37,7 @@ NEAR = 0.05  # metres: corners are kept in front of the camera while the solver 
 # The solver stops early once every row's proposed step is below this fraction of its
 # finite-difference step (1 px, 1e-3 in log depth, 1e-4 rad): further steps change nothing
 # the metrics or a drawn box can show.
-STOP_STEP = 1e-3
+STOP_STEP = 1e-5
 
 
 @dataclass(frozen=True)
