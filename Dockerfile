@@ -42,7 +42,7 @@ COPY pyproject.toml README.md ./
 RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; print(*p['dependencies'], *p['optional-dependencies']['server'], sep='\n')" > /tmp/requirements.txt \
     && pip install --no-cache-dir -r /tmp/requirements.txt
 
-# The 2D detector for caption and point prompts (model/detector.py checks its SHA-256 on load).
+# The 2D detector for caption and point prompts (model/pipeline/detector.py checks its SHA-256 on load).
 # Without DETECTOR_DIR the COPY brings a stand-in and the folder stays empty.
 COPY ${DETECTOR_DIR:-pyproject.toml} /tmp/detector/
 RUN mkdir -p /opt/llmi3d/detector \

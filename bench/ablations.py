@@ -207,7 +207,7 @@ def dataset_path(name: str) -> Path:
 
 def make_data() -> None:
     from model.data.synthetic import SyntheticDataset, export_omni3d
-    from model.train import synthetic_config
+    from model.training.run_setup import synthetic_config
 
     for name, (seed, n, overrides) in DATASETS.items():
         if dataset_path(name).is_file():
@@ -246,9 +246,11 @@ def run_one(
 ) -> dict[str, Any]:
     import torch
 
-    from model.evaluate import evaluate
-    from model.inference import Grounder
-    from model.train import Trainer, TrainSettings, eval_samples
+    from model.pipeline.grounder import Grounder
+    from model.training.evaluate import evaluate
+    from model.training.run_setup import eval_samples
+    from model.training.settings import TrainSettings
+    from model.training.train import Trainer
 
     out = run_dir(round_, run, seed)
     settings = TrainSettings(
@@ -296,7 +298,7 @@ def run_one(
 
 
 def json_safe(value: Any) -> Any:
-    from model.train import json_safe as safe
+    from model.training.metrics import json_safe as safe
 
     return safe(value)
 
@@ -435,9 +437,9 @@ def rotation_by_footprint(round_: Round) -> str:
     a markdown table."""
     import torch
 
-    from model.evaluate import evaluate
-    from model.inference import Grounder
-    from model.train import eval_samples
+    from model.pipeline.grounder import Grounder
+    from model.training.evaluate import evaluate
+    from model.training.run_setup import eval_samples
 
     torch.set_num_threads(1)
     names = {r.name: r for r in round_.runs if "rotation" in r.groups}
@@ -470,9 +472,9 @@ def latency(round_: Round, n: int = 128, batch: int = 16, repeats: int = 3) -> d
     running)."""
     import torch
 
-    from model.evaluate import grounding_input
-    from model.inference import Grounder
-    from model.train import eval_samples
+    from model.pipeline.grounder import Grounder
+    from model.training.evaluate import grounding_input
+    from model.training.run_setup import eval_samples
 
     torch.set_num_threads(1)
     samples = list(eval_samples(str(dataset_path("eval_vary")), "box"))[:n]

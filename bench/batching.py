@@ -105,7 +105,8 @@ def raw_throughput(
     """Items/s of `Grounder.ground` per batch size and tokens/s of batched decoding."""
     import torch
 
-    from model.inference import Grounder, GroundingInput
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.processor import GroundingInput
 
     torch.set_num_threads(threads)
     grounder = Grounder.from_pretrained(model)
@@ -151,7 +152,7 @@ def raw_throughput(
 def serving_work_ms(grounder: Any, jpeg: bytes, budget_s: float) -> dict[str, float]:
     """Median ms of each per-request step around the forward pass (parse, decode, prepare,
     response geometry), run in-process on the benchmark's thread."""
-    from model.inference import GroundingInput
+    from model.pipeline.processor import GroundingInput
     from service.images import decode_data_url, decode_image
     from service.schemas import GroundRequest, detection_from_prediction, resolve_camera
     from service.settings import Settings
@@ -441,7 +442,7 @@ if ls is not None:
         def setup(self, device: str) -> None:
             import torch
 
-            from model.inference import Grounder
+            from model.pipeline.grounder import Grounder
             from service.settings import Settings
 
             torch.set_num_threads(int(os.environ.get("LLMI3D_THREADS", "1")))
@@ -452,7 +453,7 @@ if ls is not None:
         # FastAPI endpoint from them, and under `from __future__ import annotations` they are
         # strings it cannot resolve (every request would be a 422).
         def decode_request(self, request):  # type: ignore[no-untyped-def]
-            from model.inference import GroundingInput
+            from model.pipeline.processor import GroundingInput
             from service.images import decode_data_url, decode_image
             from service.schemas import GroundRequest, check_prompt_geometry, resolve_camera
 

@@ -1,6 +1,7 @@
 """The 2D detector's score threshold, chosen on synthetic scenes only (issue 14).
 
-Caption and point prompts get the detector's box (model/detector.py) when it finds one above
+Caption and point prompts get the detector's box (model/pipeline/detector.py) when it finds one
+above
 `MIN_SCORE`; this grounds the synthetic held-out seeds with the detector off and at each
 threshold, so the threshold can be one at which synthetic caption and point numbers do not fall.
 Real photographs are never used here.
@@ -19,9 +20,10 @@ from pathlib import Path
 
 import torch
 
-from model.detector import MIN_SCORE, load_detector
-from model.evaluate import evaluate
-from model.train import eval_samples, json_safe, load_grounder
+from model.pipeline.detector import MIN_SCORE, load_detector
+from model.training.evaluate import evaluate
+from model.training.metrics import json_safe
+from model.training.run_setup import eval_samples, load_grounder
 
 KEYS = ("Acc@0.25", "Acc@0.5", "DepthError", "box2d_iou_median")
 

@@ -32,9 +32,10 @@ import numpy as np
 import torch
 
 from bench.batching import ground_point, start_ours
-from model.config import LLMI3DConfig
 from model.data.synthetic import SyntheticDataset
-from model.inference import Grounder
+from model.network.config import LLMI3DConfig
+from model.pipeline.grounder import Grounder
+from model.training.targets import prepare_training_input
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -56,8 +57,8 @@ def reduced_7b(dry_run: bool) -> LLMI3DConfig:
 
 
 def fwd_bwd(config: LLMI3DConfig, device: str, batch: int, reps: int, ckpt: bool) -> dict:
-    from model.distributed import enable_gradient_checkpointing
-    from model.llmi3d import LLMI3D
+    from model.network.llmi3d import LLMI3D
+    from model.training.distributed import enable_gradient_checkpointing
 
     torch.manual_seed(0)
     model = LLMI3D(config).to(device).train()
@@ -65,7 +66,9 @@ def fwd_bwd(config: LLMI3DConfig, device: str, batch: int, reps: int, ckpt: bool
         enable_gradient_checkpointing(model)
     grounder = Grounder(model, device=device)
     data = SyntheticDataset(seed=0, n=batch, prompt_kinds=("caption",))
-    items = [grounder.prepare_training(data[i]) for i in range(batch)]
+    items = [
+        prepare_training_input(data[i], grounder.config, grounder.tokenizer) for i in range(batch)
+    ]
     params = [p for p in model.parameters() if p.requires_grad]
     times = []
     if device.startswith("cuda"):

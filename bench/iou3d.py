@@ -1,4 +1,4 @@
-"""Throughput of the exact oriented 3D IoU (model/iou3d.py) on CPU.
+"""Throughput of the exact oriented 3D IoU (model/geometry/iou3d.py) on CPU.
 
 Random overlapping oriented box pairs, batches of 1k and 10k, median of several runs.
 Prints JSON and writes bench/results/iou3d.json.
@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from model.geometry import box_corners, quaternion_to_matrix
-from model.iou3d import box3d_iou, box3d_iou_axis_aligned
+from model.geometry.iou3d import box3d_iou, box3d_iou_axis_aligned
 
 RESULTS = Path(__file__).resolve().parent / "results" / "iou3d.json"
 

@@ -24,11 +24,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.checkpoint import CHECKPOINT_DIR
-from model.config import LLMI3DConfig
-from model.inference import Grounder, GroundingInput
-from model.llmi3d import LLMI3D
-from model.region import load_region
+from model.loaders.checkpoint import CHECKPOINT_DIR
+from model.network.config import LLMI3DConfig
+from model.network.llmi3d import LLMI3D
+from model.pipeline.grounder import Grounder
+from model.pipeline.processor import GroundingInput
+from model.pipeline.region_reader import load_region
 
 PAPER_TRAINABLE = ("lora", "encoder_fusion", "projector", "heads", "query")
 
@@ -115,7 +116,8 @@ def main() -> None:
             row[f"vqa_tokens_per_s_batch{batch}"] = per_wall
             row[f"vqa_tokens_per_cpu_s_batch{batch}"] = per_cpu
         if name == "default":
-            # Box prompts through the pretrained region reader (model/region.py) and the box fit:
+            # Box prompts through the pretrained region reader (model/pipeline/region_reader.py)
+            # and the box fit:
             # what the shipped default runs for every box prompt its heads do not explain.
             grounder.region = load_region(CHECKPOINT_DIR / "default_region.safetensors")
             for batch in (1, 16):

@@ -40,7 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from model.data.synthetic import SyntheticDataset
-    from model.train import load_grounder
+    from model.training.run_setup import load_grounder
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", action="append", required=True, help="twice or more")

@@ -19,7 +19,7 @@ scored with the same exact oriented IoU as `llmi3d eval`. Two questions:
    swap gains is what perfecting that part alone would buy. For captions also how often it
    picks the right object (its box's centre inside the object's 2D box), by caption form. And
    how its log depth error follows the scene's camera height (which the image does not show),
-   and its boxes moved onto the scene's true ground plane (`model/ground.py`, what
+   and its boxes moved onto the scene's true ground plane (`model/geometry/ground_plane.py`, what
    `llmi3d eval --ground-plane` measures), and onto a plane with the true normal but the
    camera height pooled from its own boxes of every object in the scene (`pooled_planes`).
 
@@ -41,10 +41,10 @@ import numpy as np
 from model.data.prompts import parse_caption
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
 from model.data.types import GroundingSample, ObjectAnnotation
-from model.evaluate import BoxArrays, box_ious
+from model.training.evaluate import BoxArrays, box_ious
 
 if TYPE_CHECKING:
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
 RESULTS = Path(__file__).resolve().parent / "results" / "oracles.json"
 # (sigma log depth, sigma log size, sigma yaw in radians)
@@ -111,7 +111,7 @@ def camera_height_dependence(
     -1 is a model that reads depth from ground contact with one fixed camera height."""
     import torch
 
-    from model.ground import normalise_plane
+    from model.geometry.ground_plane import normalise_plane
 
     err = np.log(pred.center[:, 2] / gt.center[:, 2])
     log_h = np.log(normalise_plane(torch.from_numpy(planes))[1].numpy())
@@ -123,7 +123,7 @@ def on_ground_plane(pred: BoxArrays, planes: np.ndarray) -> BoxArrays:
     """The boxes moved onto their scenes' ground planes (N, 4), as `Grounder` does with one."""
     import torch
 
-    from model.ground import rest_on_plane
+    from model.geometry.ground_plane import rest_on_plane
 
     center, size = rest_on_plane(
         *(torch.from_numpy(a) for a in (pred.center, pred.size, pred.rotation, planes))
@@ -138,8 +138,8 @@ def pooled_planes(grounder: Grounder, samples: list[GroundingSample]) -> np.ndar
     per-object depths could know → (N, 4)."""
     import torch
 
-    from model.evaluate import ground_batched
-    from model.ground import lowest_corners, normalise_plane
+    from model.geometry.ground_plane import lowest_corners, normalise_plane
+    from model.training.evaluate import ground_batched
 
     prompts = [
         GroundingSample(s.scene, j, "box", o.category)
@@ -163,8 +163,8 @@ def model_swaps(model: str, samples: SyntheticDataset, prompt: str) -> dict[str,
     boxes on the true ground plane and the depth error's dependence on the camera height."""
     import torch
 
-    from model.evaluate import ground_batched
-    from model.train import load_grounder
+    from model.training.evaluate import ground_batched
+    from model.training.run_setup import load_grounder
 
     grounder = load_grounder(model)
     grounder.model.eval()

@@ -5,7 +5,8 @@ kind steers which object of a scene is asked about), so their accuracies come fr
 objects and their difference carries both sets' sampling noise. Here every caption sample of
 `--data` is grounded three times on the same image and object: the caption alone, the caption
 plus the object's 2D box, the caption plus its projected centre as a point (as
-`model.evaluate.grounding_input` re-prompts a sample). The difference in Acc@t is then the mean
+`model.training.evaluate.grounding_input` re-prompts a sample). The difference in Acc@t is then the
+mean
 of per-object differences; its standard error comes from those, and the discordant counts
 (`better`: right only with the visual prompt, `worse`: right only with the caption) give
 McNemar's z = (better - worse) / sqrt(better + worse).
@@ -26,10 +27,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from model.data.types import GroundingSample, PromptKind
-from model.evaluate import BoxArrays, box_ious
+from model.training.evaluate import BoxArrays, box_ious
 
 if TYPE_CHECKING:
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
 RESULTS = Path(__file__).resolve().parent / "results"
 THRESHOLDS = (0.25, 0.5)
@@ -74,7 +75,7 @@ def grounded_ious(
     """IoUs (N,) of `grounder`'s boxes for `samples` re-prompted as `kind`, with their objects."""
     import torch
 
-    from model.evaluate import ground_batched
+    from model.training.evaluate import ground_batched
 
     grounder.model.eval()
     with torch.inference_mode():
@@ -96,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from model.data.synthetic import SyntheticDataset
-    from model.train import load_grounder
+    from model.training.run_setup import load_grounder
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--model", default="default")

@@ -7,10 +7,11 @@ the predicted box's projection with the object's 2D box, overall and per source.
 
 Reference rows, computed here on the same objects with the box prompt:
 
-- `prior@<yaw>`: the no-learning baseline: the category's size prior (`model/size_priors.py`),
+- `prior@<yaw>`: the no-learning baseline: the category's size prior
+(`model/geometry/size_priors.py`),
   Z = H · fy / h_box, the centre back-projected from the box centre, a fixed allocentric yaw;
 - `prior+fit@<yaw>`: the same size and yaw, the translation solved so that the projected box
-  fits the prompt box (`model/box_fit.py`).
+  fits the prompt box (`model/geometry/box_fit.py`).
 
 Evaluating on real photos is measurement, not tuning: every run appends a line to
 bench/results/real_photos_runs.jsonl, so the number of looks is on record.
@@ -37,14 +38,14 @@ import numpy as np
 import torch
 
 from model import geometry
-from model.box_fit import fit_box
 from model.data import load_dataset
 from model.data.real import scene_source
 from model.data.types import GroundingSample, PromptKind
-from model.evaluate import compute_metrics, ground_batched, image_metrics
-from model.inference import Box3DPrediction
-from model.region import FALLBACK_SIZE
-from model.size_priors import size_prior
+from model.geometry.box_fit import fit_box
+from model.geometry.size_priors import size_prior
+from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.region_reader import FALLBACK_SIZE
+from model.training.evaluate import compute_metrics, ground_batched, image_metrics
 
 RESULTS = Path(__file__).resolve().parent / "results"
 KINDS: tuple[PromptKind, ...] = ("box", "point", "caption")
@@ -146,7 +147,7 @@ def draw(
     n_frames: int = 6,
 ) -> None:
     """A column of frames with the true (green) and predicted (red) boxes."""
-    from model.evaluate import BoxArrays
+    from model.training.evaluate import BoxArrays
 
     frames: dict[str, list[int]] = {}
     for i, s in enumerate(samples):
@@ -167,7 +168,7 @@ def draw(
                 if corners[:, 2].min() <= 0.1:
                     continue
                 uv = geometry.project_points(corners, K).numpy()
-                for a, b in geometry._EDGES:
+                for a, b in geometry.BOX_EDGES:
                     cv2.line(image, tuple(uv[a].astype(int)), tuple(uv[b].astype(int)), colour, 2)
         scale = 1000 / image.shape[1]
         rows.append(cv2.resize(image, (1000, round(image.shape[0] * scale))))
@@ -176,7 +177,8 @@ def draw(
 
 
 def main(argv: list[str] | None = None) -> int:
-    from model.train import json_safe, load_grounder
+    from model.training.metrics import json_safe
+    from model.training.run_setup import load_grounder
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", default="default")
@@ -193,7 +195,7 @@ def main(argv: list[str] | None = None) -> int:
     samples = list(load_dataset(f"real:{args.data}"))
     grounder = load_grounder(args.model)
     if args.region:
-        from model.region import load_region
+        from model.pipeline.region_reader import load_region
 
         grounder.region = load_region(args.region).to(grounder.device)
     rows: dict[str, Any] = {}

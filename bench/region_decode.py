@@ -1,7 +1,8 @@
 """How the region reader's yaw is read out, chosen on synthetic validation crops (issue 14).
 
 For each region checkpoint: fresh crops of the selection scenes (seed 2 000 000 on, disjoint
-from training and test; `model.region.synthetic_region_samples`), plain and with the training's
+from training and test; `model.training.region.synthetic_region_samples`), plain and with
+the training's
 real-photo augmentation and edge truncation, read four ways: the circular mean of the bins or
 its peak (`decode_yaw(peak=)`), with and without the mirrored crop averaged in
 (`RegionModel.estimate(flip=)`). Median and mean |α error| (mod 180°) per way. No real photo is
@@ -22,7 +23,8 @@ import numpy as np
 import torch
 
 from model.data.photos import load_photos
-from model.region import load_region, synthetic_region_samples
+from model.pipeline.region_reader import load_region
+from model.training.region import synthetic_region_samples
 
 RESULTS = Path(__file__).parent / "results"
 

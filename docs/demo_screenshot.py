@@ -27,7 +27,7 @@ import numpy as np
 import uvicorn
 
 from model.data.synthetic import SyntheticDataset
-from model.evaluate import BoxArrays, box_ious
+from model.training.evaluate import BoxArrays, box_ious
 from service.main import create_app
 from service.settings import Settings
 

@@ -30,7 +30,7 @@ def _fail(command: str, err: BaseException) -> int:
 
 
 def _add_set_option(p: argparse.ArgumentParser, help_text: str) -> None:
-    """The repeatable `--set KEY=VALUE` (parsed by `model.train.parse_overrides`)."""
+    """The repeatable `--set KEY=VALUE` (parsed by `model.training.settings.parse_overrides`)."""
     p.add_argument(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=help_text
     )
@@ -112,7 +112,7 @@ def add_train_command(subparsers: Any) -> None:
 
 
 def _settings_from_args(args: argparse.Namespace) -> Any:
-    from model.train import TrainSettings, load_settings, parse_overrides
+    from model.training.settings import TrainSettings, load_settings, parse_overrides
 
     if args.resume:
         settings = load_settings(args.resume)
@@ -166,7 +166,7 @@ def _relaunch_under_torchrun(args: argparse.Namespace) -> int:
     """`--nproc N`: run this same command under torchrun, without --nproc, and wait for it."""
     import subprocess
 
-    from model.distributed import torchrun_command
+    from model.training.distributed import torchrun_command
 
     argv = list(getattr(args, "argv", None) or sys.argv[1:])
     if argv[:1] != ["train"]:
@@ -184,7 +184,7 @@ def _relaunch_under_torchrun(args: argparse.Namespace) -> int:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from model.train import train
+    from model.training.train import train
 
     if args.nproc < 1:
         return _fail("train", ValueError(f"--nproc must be >= 1, got {args.nproc}"))
@@ -260,16 +260,12 @@ def add_eval_command(subparsers: Any) -> None:
 def run_eval(args: argparse.Namespace) -> int:
     import torch
 
-    from model.checkpoint import resolve_checkpoint
-    from model.evaluate import GroundPlaneUse, evaluate, format_table
-    from model.ground import normalise_plane
-    from model.train import (
-        eval_samples,
-        json_safe,
-        load_grounder,
-        parse_overrides,
-        record_metrics,
-    )
+    from model.geometry.ground_plane import normalise_plane
+    from model.loaders.checkpoint import resolve_checkpoint
+    from model.training.evaluate import GroundPlaneUse, evaluate, format_table
+    from model.training.metrics import json_safe, record_metrics
+    from model.training.run_setup import eval_samples, load_grounder
+    from model.training.settings import parse_overrides
 
     try:
         if args.batch_size < 1:

@@ -6,7 +6,7 @@ session leaves most of the hardware idle; stacking the decoding steps of many se
 batched forward is what makes chat scale. `ChatEngine` does that, the way Orca / vLLM style
 "continuous batching" does:
 
-- every request becomes a `Generation` (model/inference.py) that owns its own KV cache;
+- every request becomes a `Generation` (model/pipeline/grounder.py) that owns its own KV cache;
 - requests that arrived together are prefilled together (`Grounder.start`);
 - each `run_step()` advances *all* live generations by one token in one `Grounder.step` call;
 - a generation joins the batch at the next step after its prefill and leaves it the step it is
@@ -36,13 +36,14 @@ from typing import Any, Protocol
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from model.inference import StepEvent
+from model.pipeline.grounder import StepEvent
 
 logger = logging.getLogger(__name__)
 
 
 class ChatGrounder(Protocol):
-    """The part of `model.inference.Grounder` the engine needs (fakes in tests fill it too)."""
+    """The part of `model.pipeline.grounder.Grounder` the engine needs (fakes in tests fill it
+    too)."""
 
     def start(self, batch: list[Any]) -> list[Any]: ...
 

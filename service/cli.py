@@ -98,7 +98,8 @@ def export_settings(args: argparse.Namespace) -> Settings:
 
 
 def default_model() -> str:
-    # model.checkpoint.resolve_checkpoint's shipped folder; not imported here: `llmi3d --help`
+    # model.loaders.checkpoint.resolve_checkpoint's shipped folder; not imported here: `llmi3d
+    # --help`
     # should not wait for torch
     if (DEFAULT_CHECKPOINT / "default.safetensors").is_file():
         return "default"

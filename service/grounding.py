@@ -50,7 +50,9 @@ from service.settings import Settings
 if TYPE_CHECKING:
     from concurrent.futures import Executor
 
-    from model.inference import Box3DPrediction, Grounder, GroundingInput, PreparedInput
+    from model.network.inputs import PreparedInput
+    from model.pipeline.grounder import Box3DPrediction, Grounder
+    from model.pipeline.processor import GroundingInput
     from service.worker import InferenceWorker
 
 logger = logging.getLogger(__name__)
@@ -114,7 +116,7 @@ class Result:
 def grounding_input(
     image: SessionImage, prompt: Prompt, task: str, history: History = ()
 ) -> GroundingInput:
-    from model.inference import GroundingInput
+    from model.pipeline.processor import GroundingInput
 
     return GroundingInput(
         image=image.pixels,
@@ -436,7 +438,8 @@ class GroundingService:
     def response(
         self, params: GroundParams, ready: Prepared, result: Result, started: float
     ) -> GroundResponse:
-        """The ``/ground`` response body: geometry of every box from ``model/geometry.py``."""
+        """The ``/ground`` response body: geometry of every box from
+        ``model/geometry/camera.py``."""
         finish = time.perf_counter()
         include = set(params.include)
         detections = [
@@ -532,7 +535,7 @@ class GroundingService:
 def load_grounder(model: str) -> Grounder:
     """A registry name or checkpoint path (``Grounder.from_pretrained``), its 2D detector on
     the server's ``detector_threads`` (``LLMI3D_DETECTOR_THREADS``, else one per core)."""
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
     return Grounder.from_pretrained(model, detector_threads=Settings().detector_threads)
 

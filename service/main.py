@@ -37,7 +37,7 @@ from service.worker import InferenceWorker
 if TYPE_CHECKING:
     from concurrent.futures import Executor
 
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
 logger = logging.getLogger(__name__)
 
@@ -169,7 +169,7 @@ async def _load(app: FastAPI) -> None:
     state, settings = app.state, app.state.settings
     try:
         if state.grounder is None:
-            from model.inference import Grounder
+            from model.pipeline.grounder import Grounder
 
             logger.info("loading model %r on %s", settings.model, settings.device)
             load = functools.partial(

@@ -6,7 +6,8 @@ On by default on a machine with more than one core (``preprocess_processes = -1`
 per core of each worker, at most 4; ``0``: the event loop's thread pool does it). With ``N > 0``
 each of N spawned processes holds the model's config and tokenizer (never its weights)
 and, when the model has one, its own copy of the 2D detector for caption and point prompts
-(model/detector.py, loaded from the same file, reading ``detector_threads`` windows of an image
+(model/pipeline/detector.py, loaded from the same file, reading ``detector_threads`` windows of an
+image
 at once: a lone request's passes use the cores the other processes leave idle), and runs
 `service.grounding.prepare_request` (the caller takes its pixel lease). Only our own objects
 cross the process boundary: request parameters, image bytes, prepared arrays, and
@@ -21,7 +22,8 @@ from concurrent.futures import ProcessPoolExecutor
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from model.inference import GroundingInput, PreparedInput
+    from model.network.inputs import PreparedInput
+    from model.pipeline.processor import GroundingInput
 
 _prepare: Any = None  # in a pool process: GroundingInput -> PreparedInput
 
@@ -44,10 +46,10 @@ def _initialise(
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
 
-    from model.config import LLMI3DConfig
-    from model.detector import Detector
-    from model.inference import prepare_input
-    from model.tokenizer import tokenizer_from_dict
+    from model.loaders.tokenizers import tokenizer_from_dict
+    from model.network.config import LLMI3DConfig
+    from model.pipeline.detector import Detector
+    from model.pipeline.processor import prepare_input
 
     _prepare = functools.partial(
         prepare_input,

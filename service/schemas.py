@@ -5,7 +5,7 @@ and are re-exported here. Checks that need the image size (principal point, prom
 image, a usable ground plane) run after the header is read: ``resolve_camera`` and
 ``check_prompt_geometry``.
 ``detection_from_prediction`` turns a model ``Box3DPrediction`` into the response's detection
-with ``model/geometry.py`` (corners, projections, clipped 2D box, quaternion).
+with ``model/geometry/camera.py`` (corners, projections, clipped 2D box, quaternion).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from model import geometry
-from model.ground import normalise_plane
+from model.geometry.ground_plane import normalise_plane
 from service.errors import ProblemError
 from service.protocol import (
     DEFAULT_FOV_DEG,
@@ -39,7 +39,7 @@ from service.protocol import (
 )
 
 if TYPE_CHECKING:
-    from model.inference import Box3DPrediction
+    from model.pipeline.grounder import Box3DPrediction
 
 # A principal point may sit off-centre (crops), but not more than one image size outside it.
 PRINCIPAL_POINT_MARGIN = 1.0
@@ -169,7 +169,7 @@ def _finite_or_none(values: torch.Tensor) -> list[float] | None:
 def detection_from_prediction(
     pred: Box3DPrediction, K: np.ndarray, width: int, height: int, include: set[str]
 ) -> Detection:
-    """The response object for one predicted box, all geometry from ``model/geometry.py``.
+    """The response object for one predicted box, all geometry from ``model/geometry/camera.py``.
 
     K: (3, 3) intrinsics of the uploaded ``width x height`` image. ``include`` may hold
     ``"corners_2d"`` (with ``corners_in_front``) and ``"corners_3d"``. Raises ``ProblemError``

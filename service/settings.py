@@ -39,7 +39,7 @@ class Settings(BaseSettings):
     # -1 = derived: the cores per uvicorn worker, at most 4, and none on a one-core machine.
     preprocess_processes: int = Field(-1, ge=-1, le=64)
     # Windows of one image the 2D detector reads at once, in the serving process and in each
-    # preprocessing process (one interpreter thread each; model/detector.py), so a lone
+    # preprocessing process (one interpreter thread each; model/pipeline/detector.py), so a lone
     # request's passes use idle cores.
     # -1 = derived: the cores per uvicorn worker, at most 4.
     detector_threads: int = Field(-1, ge=-1, le=16)

@@ -32,7 +32,8 @@ from service.metrics import Metrics
 from service.settings import Settings
 
 if TYPE_CHECKING:
-    from model.inference import Grounder, PreparedInput
+    from model.network.inputs import PreparedInput
+    from model.pipeline.grounder import Grounder
 
 logger = logging.getLogger(__name__)
 
@@ -220,7 +221,7 @@ class InferenceWorker:
     def _warmup(self) -> None:
         """One forward before reporting ready, so the first client does not pay for it."""
         from model.geometry import default_intrinsics
-        from model.inference import GroundingInput
+        from model.pipeline.processor import GroundingInput
 
         started = time.perf_counter()
         try:

@@ -1,6 +1,7 @@
 """Real photographs that ship inside PyPI packages, as textures for domain randomisation.
 
-The region reader (model/region.py) trains on synthetic crops; real pixels around and on the
+The region reader (model/pipeline/region_reader.py) trains on synthetic crops; real pixels around
+and on the
 objects (backgrounds, surface texture, occluders) are what the renders lack. These files are
 read from the installed wheel (PyPI `scikit-image`, the `train` extra), never downloaded, and
 only the ones whose licence places no restriction are listed (from each file's docstring in

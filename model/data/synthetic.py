@@ -35,7 +35,7 @@ import torch
 from model import geometry
 from model.data.prompts import describe, sample_grounding
 from model.data.types import GroundingSample, ObjectAnnotation, PromptKind, Scene
-from model.size_priors import SIZE_PRIORS
+from model.geometry.size_priors import SIZE_PRIORS, SYNTHETIC_SIZES
 
 logger = logging.getLogger(__name__)
 
@@ -52,25 +52,13 @@ __all__ = [
     "generate_scene",
 ]
 
-# Typical (length, height, width) in metres: extents along the object's local (x, y, z).
-CATEGORY_SIZES: dict[str, tuple[float, float, float]] = {
-    "car": (4.2, 1.5, 1.8),
-    "chair": (0.5, 0.9, 0.5),
-    "table": (1.4, 0.75, 0.8),
-    "lamp": (0.35, 1.6, 0.35),
-    "box": (0.6, 0.5, 0.5),
-    "bed": (2.1, 0.6, 1.6),
-    "bottle": (0.1, 0.3, 0.1),
-    "sofa": (2.0, 0.85, 0.9),
-    "cabinet": (1.0, 1.9, 0.5),
-    "bicycle": (1.75, 1.05, 0.45),
-    "pillar": (0.4, 1.8, 0.4),
-    "bin": (0.45, 0.65, 0.45),
-    "bookshelf": (1.0, 2.0, 0.35),
-}
+# Typical (length, height, width) in metres: extents along the object's local (x, y, z). The
+# table lives beside the real-world priors (model/geometry/size_priors.py says why it is apart).
+CATEGORY_SIZES = SYNTHETIC_SIZES
 
 # Categories the generator can also draw, with the real-world size table's means
-# (model/size_priors.py): outdoor and indoor classes of KITTI, nuScenes and SUN RGB-D. They are
+# (model/geometry/size_priors.py): outdoor and indoor classes of KITTI, nuScenes and SUN RGB-D.
+# They are
 # not in `SyntheticConfig.categories` by default, so the default scenes (and the seeds the shipped
 # model was measured on) stay as they were; `--synthetic 'categories=[...]'` asks for them.
 EXTRA_CATEGORIES = (

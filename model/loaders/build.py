@@ -15,11 +15,11 @@ from typing import Any
 
 import torch
 
-from model.config import LLMI3DConfig
-from model.llmi3d import LLMI3D
 from model.loaders import clip, convnext, llama, llava
 from model.loaders.weights import LoaderError, WeightSource
-from model.tokenizer import Tokenizer
+from model.network.config import LLMI3DConfig
+from model.network.llmi3d import LLMI3D
+from model.network.tokenizer import Tokenizer
 
 logger = logging.getLogger(__name__)
 
@@ -85,7 +85,7 @@ def build_model(
     if base_source is not None:
         keys = [k for k in base_source if llava.projector_key(k) is not None]
         state = {llava.projector_key(k): t for k, t in base_source.read(keys)}
-        from model.checkpoint import load_state_dict_strict
+        from model.loaders.checkpoint import load_state_dict_strict
 
         load_state_dict_strict(model.projector, state)  # type: ignore[arg-type]
     if config.hr_base is not None:
@@ -118,7 +118,7 @@ def base_parts(config: LLMI3DConfig) -> tuple[str, ...]:
 
 
 def _tokenizer(base: str, spec: dict[str, Any]) -> Tokenizer:
-    from model.hf_adapter import HFTokenizerAdapter
+    from model.loaders.hf_tokenizer import HFTokenizerAdapter
 
     folder = Path(base)
     if not any((folder / name).is_file() for name in ("tokenizer.json", "tokenizer.model")):
@@ -150,9 +150,10 @@ def save_model(
     card: dict[str, Any],
     state: dict[str, torch.Tensor] | None = None,
 ) -> Path:
-    """`save_checkpoint`, leaving out what `model.config.base` / `hr_base` hold; LoRA in peft.
+    """`save_checkpoint`, leaving out what `model.network.config.base` / `hr_base` hold; LoRA in
+    peft.
     `state`: the model's full state when it is not `model.state_dict()` (gathered FSDP shards)."""
-    from model.checkpoint import save_checkpoint
+    from model.loaders.checkpoint import save_checkpoint
     from model.loaders.peft_format import write_peft
 
     state = model.state_dict() if state is None else state
@@ -181,7 +182,7 @@ def save_model(
 
 def load_weights(model: LLMI3D, path: str | Path, state: dict[str, Any] | None = None) -> None:
     """Load checkpoint `path` into `model` (built by `build_model` from the same card)."""
-    from model.checkpoint import load_checkpoint, load_state_dict_strict
+    from model.loaders.checkpoint import load_checkpoint, load_state_dict_strict
     from model.loaders.peft_format import import_peft
 
     if state is None:
@@ -200,8 +201,8 @@ def load_weights(model: LLMI3D, path: str | Path, state: dict[str, Any] | None =
 
 def load_model(path: str | Path, dtype: torch.dtype = torch.float32) -> tuple[LLMI3D, dict]:
     """(model, card) of checkpoint `path`, built from its card's config (and folders)."""
-    from model.checkpoint import load_checkpoint
-    from model.tokenizer import tokenizer_from_dict
+    from model.loaders.checkpoint import load_checkpoint
+    from model.loaders.tokenizers import tokenizer_from_dict
 
     state, card = load_checkpoint(path)
     if not isinstance(card, dict) or not isinstance(card.get("config"), dict):

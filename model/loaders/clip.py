@@ -25,9 +25,9 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from model.checkpoint import load_state_dict_strict
-from model.clip_vit import CLIPVisionTower
+from model.loaders.checkpoint import load_state_dict_strict
 from model.loaders.weights import LoaderError, WeightSource
+from model.network.clip_vit import CLIPVisionTower
 
 _LAYER = re.compile(r"encoder\.layers\.(\d+)\.(.+)")
 _LAYER_NAMES = {

@@ -1,4 +1,5 @@
-"""ConvNeXt weights in four namings → the HR branch `model.encoder.ConvNeXt` (DESIGN section 7).
+"""ConvNeXt weights in four namings → the HR branch `model.network.encoder.ConvNeXt` (DESIGN
+section 7).
 
 Mini-Gemini's HR branch is OpenCLIP's ConvNeXt-L (a timm trunk under `visual.trunk.`); ImageNet
 ConvNeXts come as HF `ConvNextModel` folders, timm or the original release. The naming is
@@ -30,9 +31,9 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from model.checkpoint import load_state_dict_strict
-from model.encoder import ConvNeXt
+from model.loaders.checkpoint import load_state_dict_strict
 from model.loaders.weights import LoaderError, WeightSource
+from model.network.encoder import ConvNeXt
 
 logger = logging.getLogger(__name__)
 

@@ -30,10 +30,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from model.checkpoint import load_state_dict_strict
-from model.decoder import Decoder
+from model.loaders.checkpoint import load_state_dict_strict
 from model.loaders.weights import WeightSource
-from model.lora import lora_modules
+from model.network.decoder import Decoder
+from model.network.lora import lora_modules
 
 logger = logging.getLogger(__name__)
 

@@ -61,7 +61,8 @@ from service.schemas import (
 from service.settings import Settings
 
 if TYPE_CHECKING:
-    from model.inference import Box3DPrediction, Grounder, PreparedInput
+    from model.network.inputs import PreparedInput
+    from model.pipeline.grounder import Box3DPrediction, Grounder
 
 logger = logging.getLogger(__name__)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from bench import ablations
-from model.config import LLMI3DConfig
+from model.network.config import LLMI3DConfig
 
 
 @pytest.mark.parametrize("name", sorted(ablations.ROUNDS))

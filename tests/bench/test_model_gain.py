@@ -9,7 +9,8 @@ import pytest
 
 import bench.model_gain as model_gain
 import bench.prompt_gain as prompt_gain
-from model.train import Trainer, TrainSettings
+from model.training.settings import TrainSettings
+from model.training.train import Trainer
 
 
 def test_model_names_stay_short_and_distinct() -> None:

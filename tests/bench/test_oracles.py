@@ -19,8 +19,9 @@ from bench.oracles import (
     selection_by_caption,
 )
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
-from model.evaluate import BoxArrays, box_ious
-from model.inference import Box3DPrediction, GroundingInput
+from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.processor import GroundingInput
+from model.training.evaluate import BoxArrays, box_ious
 
 
 @pytest.fixture(scope="module")

@@ -6,8 +6,8 @@ import json
 from pathlib import Path
 
 from bench import region_decode
-from model.checkpoint import save_checkpoint
-from model.region import RegionHead, region_checkpoint_card
+from model.loaders.checkpoint import save_checkpoint
+from model.pipeline.region_reader import RegionHead, region_checkpoint_card
 
 
 def test_region_decode_writes_the_four_readouts_per_crop_set(tmp_path: Path) -> None:

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from model.inference import Box3DPrediction
+from model.pipeline.grounder import Box3DPrediction
 from service.schemas import Detection, GroundResponse, detection_from_prediction
 
 

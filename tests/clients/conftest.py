@@ -17,7 +17,7 @@ from tests.service.servicekit import LiveServer, serve, tiny_settings
 @pytest.fixture(scope="session")
 def live_server() -> Iterator[LiveServer]:
     """Auth is on (one key), so the tests exercise the SDK's and the page's key handling."""
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
     api_key = "test-key-123"
     settings = tiny_settings(api_keys=[api_key], max_wait_ms=1.0)

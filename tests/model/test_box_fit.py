@@ -1,4 +1,4 @@
-"""The 2D–3D consistency fit (model/box_fit.py) on known geometry."""
+"""The 2D–3D consistency fit (model/geometry/box_fit.py) on known geometry."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from model import geometry
-from model.box_fit import allocentric_yaw, box_iou_2d, fit_box, projected_extent
+from model.geometry.box_fit import allocentric_yaw, box_iou_2d, fit_box, projected_extent
 
 K1 = torch.tensor([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1]], dtype=torch.float64)
 
@@ -87,7 +87,7 @@ def test_box_iou_2d() -> None:
 
 def test_a_fit_of_some_rows_equals_those_rows_of_the_whole_fit() -> None:
     """Each row's fit is independent (its own damping), so the grounder may refit a subset."""
-    from model.box_fit import fit_box
+    from model.geometry.box_fit import fit_box
 
     K = torch.tensor([[721.5, 0, 609.6], [0, 721.5, 172.9], [0, 0, 1.0]]).expand(3, 3, 3)
     size = torch.tensor([[3.9, 1.5, 1.6], [0.9, 1.7, 0.7], [5.1, 2.2, 1.9]])

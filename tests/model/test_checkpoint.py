@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from model.checkpoint import (
+from model.loaders.checkpoint import (
     CHECKPOINT_FORMAT,
     CheckpointError,
     load_checkpoint,
@@ -19,8 +19,8 @@ from model.checkpoint import (
     read_model_card,
     save_checkpoint,
 )
-from model.decoder import Decoder
-from model.tokenizer import ByteTokenizer
+from model.network.decoder import Decoder
+from model.network.tokenizer import ByteTokenizer
 
 CONFIG = {"vocab_size": 263, "n_layer": 2, "n_head": 4, "n_embd": 32, "max_seq_len": 32}
 
@@ -194,7 +194,7 @@ def test_load_state_dict_strict_allows_missing_lora_keys_when_asked() -> None:
 
 
 def test_one_resolver_for_files_run_directories_and_shipped_names(tmp_path, monkeypatch):
-    from model import checkpoint
+    from model.loaders import checkpoint
 
     run = tmp_path / "run"
     run.mkdir()
@@ -213,7 +213,7 @@ def test_one_resolver_for_files_run_directories_and_shipped_names(tmp_path, monk
 
 
 def test_model_cards_migrate_one_version_at_a_time():
-    from model.checkpoint import CARD_VERSION, CheckpointError, migrate_card
+    from model.loaders.checkpoint import CARD_VERSION, CheckpointError, migrate_card
 
     v1 = {"config": {"name": "tiny"}}
     migrated = migrate_card(v1)

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from model.cli import add_eval_command, add_train_command, main
-from model.evaluate import REQUIRED_KEYS
+from model.training.evaluate import REQUIRED_KEYS
 from tests.shared_data import shared_data_dir
 
 KITTI_MONO3D = shared_data_dir() / "kitti_000007" / "annotations_mono3d.json"

@@ -1,4 +1,4 @@
-"""LLMI3DConfig: registry, serialisation and self-checks (model/config.py)."""
+"""LLMI3DConfig: registry, serialisation and self-checks (model/network/config.py)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from model.config import CONFIGS, OPTIONAL_LOSS_WEIGHTS, LLMI3DConfig
+from model.network.config import CONFIGS, OPTIONAL_LOSS_WEIGHTS, LLMI3DConfig
 
 
 def test_registry_has_the_named_variants() -> None:

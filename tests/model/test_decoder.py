@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from model.decoder import Decoder, KVCache
+from model.network.decoder import Decoder, KVCache
 
 V, C, MAX = 263, 32, 64
 

@@ -15,8 +15,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from model.distributed import DistContext, ShardedSampler, enable_gradient_checkpointing
-from model.train import ResumableSampler, Trainer, TrainSettings, load_settings
+from model.training.distributed import DistContext, ShardedSampler, enable_gradient_checkpointing
+from model.training.settings import TrainSettings, load_settings
+from model.training.targets import prepare_training_input
+from model.training.train import ResumableSampler, Trainer
 
 REPO = Path(__file__).resolve().parents[2]
 # Every loss term a per-sample mean (the depth-map L1 averages pixels over the whole batch).
@@ -129,7 +131,7 @@ def test_two_processes_equal_one_process_with_double_batch(tmp_path: Path) -> No
 def test_fsdp_two_processes_match_one_process_and_save_a_loadable_checkpoint(
     tmp_path: Path,
 ) -> None:
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
     run = tmp_path / "fsdp"
     done = subprocess.run(
@@ -223,7 +225,12 @@ def test_gradient_checkpointing_gives_the_same_gradients(tmp_path: Path) -> None
             grad_checkpointing=checkpointed,
         )
         trainer = Trainer(settings)
-        items = [trainer.grounder.prepare_training(trainer.samples[i]) for i in range(2)]
+        items = [
+            prepare_training_input(
+                trainer.samples[i], trainer.grounder.config, trainer.grounder.tokenizer
+            )
+            for i in range(2)
+        ]
         trainer.loss_fn(trainer.model.collate(items))["total"].backward()
         return {
             n: p.grad.clone() for n, p in trainer.model.named_parameters() if p.grad is not None
@@ -236,8 +243,8 @@ def test_gradient_checkpointing_gives_the_same_gradients(tmp_path: Path) -> None
 
 
 def test_gradient_checkpointing_wraps_each_block_once(tmp_path: Path) -> None:
-    from model.config import LLMI3DConfig
-    from model.llmi3d import LLMI3D
+    from model.network.config import LLMI3DConfig
+    from model.network.llmi3d import LLMI3D
 
     model = LLMI3D(LLMI3DConfig.from_name("tiny"))
     assert enable_gradient_checkpointing(model) == 2 + 1  # 2 LLM blocks + 1 ViT block

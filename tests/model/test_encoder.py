@@ -1,4 +1,5 @@
-"""The image encoder: ConvNeXt, branches, ViT, SECBA and their ablations (model/encoder.py)."""
+"""The image encoder: ConvNeXt, branches, ViT, SECBA and their ablations
+(model/network/encoder.py)."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import math
 import pytest
 import torch
 
-from model.config import LLMI3DConfig
-from model.encoder import SECBA, ConvNeXt, SpatialEnhancedEncoder
+from model.network.config import LLMI3DConfig
+from model.network.encoder import SECBA, ConvNeXt, SpatialEnhancedEncoder
 
 
 def images(config: LLMI3DConfig, b: int = 2, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:

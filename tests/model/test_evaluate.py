@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from model.data.types import ObjectAnnotation
-from model.evaluate import answer_matches, compute_metrics, evaluate, normalize_answer
-from model.inference import Box3DPrediction, Grounder
+from model.pipeline.grounder import Box3DPrediction, Grounder
+from model.training.evaluate import answer_matches, compute_metrics, evaluate, normalize_answer
 
 
 def _target(center, size, yaw=0.0, category="car") -> ObjectAnnotation:

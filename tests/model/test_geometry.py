@@ -1,4 +1,4 @@
-"""Tests for model/geometry.py: real KITTI boxes, round trips and gradchecks in float64."""
+"""Tests for model/geometry/camera.py: real KITTI boxes, round trips and gradchecks in float64."""
 
 from __future__ import annotations
 

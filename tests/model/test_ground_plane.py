@@ -1,4 +1,5 @@
-"""The ground-plane depth refinement (model/ground.py), checked on real synthetic geometry."""
+"""The ground-plane depth refinement (model/geometry/ground_plane.py), checked on real synthetic
+geometry."""
 
 from __future__ import annotations
 
@@ -7,13 +8,13 @@ import torch
 
 from model import geometry
 from model.data.synthetic import generate_scene
-from model.evaluate import BoxArrays
-from model.ground import (
+from model.geometry.ground_plane import (
     ground_contact_scale,
     lowest_corners,
     normalise_plane,
     scale_boxes,
 )
+from model.training.evaluate import BoxArrays
 
 
 def scene_boxes(seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:

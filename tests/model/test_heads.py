@@ -1,4 +1,5 @@
-"""The 3D Query readout and the dense heads (model/heads.py): soft-argmax, read-outs, targets."""
+"""The 3D Query readout and the dense heads (model/network/heads.py): soft-argmax, read-outs,
+targets."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ import math
 import pytest
 import torch
 
-from model.config import LLMI3DConfig
-from model.heads import (
+from model.network.config import LLMI3DConfig
+from model.network.heads import (
     BoxHeads,
     DenseHeads,
     QueryReadout,
@@ -255,7 +256,7 @@ def test_rotation_loss_treats_a_box_and_its_half_turn_as_the_same() -> None:
 
 
 def test_the_read_out_restricted_to_a_prompt_box_keeps_only_its_cells() -> None:
-    from model.heads import QueryReadout, restrict_to_region
+    from model.network.heads import QueryReadout, restrict_to_region
 
     h, w = 4, 8
     grid = QueryReadout.grid(None, h, w, torch.zeros(1))  # type: ignore[arg-type]

@@ -13,8 +13,8 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import save_file
 
-from model.hf_adapter import HFTokenizerAdapter, load_llama_decoder
-from model.lora import LoRALinear
+from model.loaders.hf_tokenizer import HFTokenizerAdapter, load_llama_decoder
+from model.network.lora import LoRALinear
 
 HAS_TRANSFORMERS = importlib.util.find_spec("transformers") is not None
 CONFIG = {

@@ -1,4 +1,4 @@
-"""Grounder: preparation, batched grounding, step-wise VQA, loading (model/inference.py)."""
+"""Grounder: preparation, batched grounding, step-wise VQA, loading (model/pipeline/grounder.py)."""
 
 from __future__ import annotations
 
@@ -10,13 +10,16 @@ import pytest
 import torch
 
 from model import geometry
-from model.checkpoint import save_checkpoint
-from model.config import LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation, Scene
-from model.ground import ground_contact_scale, lowest_corners
-from model.heads import decode_boxes
-from model.inference import Box3DPrediction, Grounder, GroundingInput, PreparedInput, letterbox
-from model.llmi3d import LLMI3D
+from model.geometry.ground_plane import ground_contact_scale, lowest_corners
+from model.loaders.checkpoint import save_checkpoint
+from model.network.config import LLMI3DConfig
+from model.network.heads import decode_boxes
+from model.network.inputs import PreparedInput
+from model.network.llmi3d import LLMI3D
+from model.pipeline.grounder import Box3DPrediction, Grounder
+from model.pipeline.processor import GroundingInput, letterbox
+from model.training.targets import prepare_training_input
 from tests.shared_data import shared_data_dir
 
 KITTI = shared_data_dir() / "kitti_000007"
@@ -256,7 +259,9 @@ def vqa_grounder() -> tuple[Grounder, list[PreparedInput]]:
     model = LLMI3D(config)
     model.set_trainable(("llm", "projector", "query"))  # no encoder backward: faster
     trainer = Grounder(model)
-    batch = model.collate([trainer.prepare_training(vqa_sample(*v)) for v in VQA])
+    batch = model.collate(
+        [prepare_training_input(vqa_sample(*v), trainer.config, trainer.tokenizer) for v in VQA]
+    )
     optimizer = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-2)
     supervised = batch.text_labels != -100
     for _ in range(150):
@@ -384,8 +389,10 @@ def test_training_targets_on_kitti_decode_back_to_the_annotation() -> None:
     grounder = Grounder.from_pretrained("tiny")
     scene = kitti_scene()
     for target, obj in enumerate(scene.objects):
-        item = grounder.prepare_training(
-            GroundingSample(scene, target, "caption", f"the {obj.category}")
+        item = prepare_training_input(
+            GroundingSample(scene, target, "caption", f"the {obj.category}"),
+            grounder.config,
+            grounder.tokenizer,
         )
         head = {k: torch.from_numpy(v)[None] for k, v in item.targets.head.items()}
         side = float(grounder.config.hr_size)
@@ -405,9 +412,13 @@ def test_prepare_training_rejects_bad_samples() -> None:
     grounder = Grounder.from_pretrained("tiny")
     scene = kitti_scene()
     with pytest.raises(ValueError, match="target"):
-        grounder.prepare_training(GroundingSample(scene, 9, "caption", "x"))
+        prepare_training_input(
+            GroundingSample(scene, 9, "caption", "x"), grounder.config, grounder.tokenizer
+        )
     with pytest.raises(ValueError, match="answer"):
-        grounder.prepare_training(GroundingSample(scene, 0, "vqa", "which?"))
+        prepare_training_input(
+            GroundingSample(scene, 0, "vqa", "which?"), grounder.config, grounder.tokenizer
+        )
 
 
 def test_text3d_ground_generates_and_falls_back_to_the_prior_box() -> None:
@@ -459,7 +470,7 @@ def test_a_card_from_before_the_readout_loads_the_paper_heads(tmp_path) -> None:
 
 
 def projected_box_iou(p: Box3DPrediction, K: np.ndarray, box: tuple, wh: tuple) -> float:
-    from model.box_fit import box_iou_2d
+    from model.geometry.box_fit import box_iou_2d
 
     t = [torch.tensor(np.asarray(a, dtype=np.float64)) for a in (p.center, p.size, p.rotation)]
     extent = geometry.bbox_2d_from_box(*t, torch.from_numpy(K), *wh)

@@ -1,4 +1,5 @@
-"""Tests for model/iou3d.py: exact oriented 3D IoU against an independent Monte-Carlo estimate
+"""Tests for model/geometry/iou3d.py: exact oriented 3D IoU against an independent Monte-Carlo
+estimate
 and closed-form cases (identical, nested, touching, disjoint, rotated cubes)."""
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from torch.autograd import gradcheck
 
 from model import geometry
 from model.geometry import box_corners, euler_to_matrix, quaternion_to_matrix
-from model.iou3d import box3d_iou, box3d_iou_axis_aligned, box3d_volume
+from model.geometry.iou3d import box3d_iou, box3d_iou_axis_aligned, box3d_volume
 
 F64 = torch.float64
 

@@ -1,5 +1,5 @@
-"""Heads, box decoding, Text3D and the whole network's forward/loss (model/heads.py,
-model/text3d.py, model/llmi3d.py)."""
+"""Heads, box decoding, Text3D and the whole network's forward/loss (model/network/heads.py,
+model/network/text3d.py, model/network/llmi3d.py)."""
 
 from __future__ import annotations
 
@@ -10,12 +10,12 @@ import pytest
 import torch
 
 from model import geometry
-from model.config import DEPTH_MODES, ROTATION_MODES, LLMI3DConfig
 from model.data.types import GroundingSample, ObjectAnnotation, Scene
-from model.heads import decode_boxes, encode_targets, head_keys
-from model.inference import prepare_training_input
-from model.llmi3d import LLMI3D
-from model.text3d import format_box_text, parse_box_text
+from model.network.config import DEPTH_MODES, ROTATION_MODES, LLMI3DConfig
+from model.network.heads import decode_boxes, encode_targets, head_keys
+from model.network.llmi3d import LLMI3D
+from model.network.text3d import format_box_text, parse_box_text
+from model.training.targets import prepare_training_input
 
 # KITTI 000007, the car of annotation id 2: bbox_cam3d = [x, y, z, l, h, w, ry] (centre moved up by
 # h/2 from KITTI's bottom centre is already done in the mono3d file: it is the geometric centre).

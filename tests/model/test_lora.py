@@ -6,8 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from model.decoder import Decoder
-from model.lora import (
+from model.network.decoder import Decoder
+from model.network.lora import (
     LoRALinear,
     apply_lora,
     lora_parameters,

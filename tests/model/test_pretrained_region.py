@@ -1,5 +1,6 @@
-"""The pretrained region reader (model/efficientnet.py, model/region.py), the size table
-(model/size_priors.py) and the real-photo loader (model/data/real.py)."""
+"""The pretrained region reader (model/network/efficientnet.py, model/pipeline/region_reader.py),
+the size table
+(model/geometry/size_priors.py) and the real-photo loader (model/data/real.py)."""
 
 from __future__ import annotations
 
@@ -11,8 +12,9 @@ import pytest
 import torch
 
 from model.data.real import load_real, scene_source
-from model.efficientnet import SameConv2d, load_pretrained, weights_path
-from model.region import (
+from model.geometry.size_priors import ALL_PRIORS, canonical_category, size_prior
+from model.network.efficientnet import SameConv2d, load_pretrained, weights_path
+from model.pipeline.region_reader import (
     BINS,
     CROP,
     RegionHead,
@@ -20,9 +22,8 @@ from model.region import (
     box_numbers,
     crop_region,
     decode_yaw,
-    yaw_targets,
 )
-from model.size_priors import ALL_PRIORS, canonical_category, size_prior
+from model.training.region import yaw_targets
 from tests.shared_data import shared_data_dir
 
 # ImageNet classes of road vehicles and their parts (beach wagon, cab, convertible, grille,
@@ -149,8 +150,8 @@ def test_real_loader_refuses_other_formats(tmp_path: Path) -> None:
 
 
 def test_a_region_checkpoint_stores_only_the_head_and_names_its_backbone(tmp_path, lite0) -> None:
-    from model.checkpoint import read_model_card, save_checkpoint
-    from model.region import load_region, region_card, region_checkpoint_card
+    from model.loaders.checkpoint import read_model_card, save_checkpoint
+    from model.pipeline.region_reader import load_region, region_card, region_checkpoint_card
 
     head = RegionHead()
     card = region_checkpoint_card({}, {})
@@ -184,7 +185,7 @@ def test_the_texture_photos_load_from_the_installed_wheel() -> None:
 
 def test_photo_augmentation_keeps_the_image_edge_black_and_changes_the_object() -> None:
     from model.data.photos import load_photos
-    from model.region import _photo_augment
+    from model.training.region import _photo_augment
 
     crop = np.full((CROP, CROP, 3), 120, np.uint8)
     crop[:, :20] = 0  # outside the image
@@ -199,7 +200,7 @@ def test_photo_augmentation_keeps_the_image_edge_black_and_changes_the_object() 
 
 
 def test_truncation_cuts_the_image_and_ends_the_box_at_the_cut() -> None:
-    from model.region import _truncate
+    from model.training.region import _truncate
 
     image = np.full((100, 200, 3), 50, np.uint8)
     box = np.array([40.0, 20.0, 140.0, 80.0])
@@ -215,8 +216,8 @@ def test_truncation_cuts_the_image_and_ends_the_box_at_the_cut() -> None:
 def test_a_fine_tuned_head_conv_replaces_the_pretrained_one_and_round_trips(
     tmp_path, lite0
 ) -> None:
-    from model.checkpoint import read_model_card, save_checkpoint
-    from model.region import TRUNK_CHANNELS, load_region, region_checkpoint_card
+    from model.loaders.checkpoint import read_model_card, save_checkpoint
+    from model.pipeline.region_reader import TRUNK_CHANNELS, load_region, region_checkpoint_card
 
     model = RegionModel(lite0)
     generator = torch.Generator().manual_seed(0)
@@ -243,7 +244,7 @@ def test_a_fine_tuned_head_conv_replaces_the_pretrained_one_and_round_trips(
 
 
 def test_region_crops_cache_round_trips(tmp_path) -> None:
-    from model.region import RegionData
+    from model.training.region import RegionData
 
     data = RegionData(
         torch.rand(3, 320, 4, 4).half(), torch.rand(3, 9), torch.rand(3), torch.rand(3, 3)
@@ -255,7 +256,7 @@ def test_region_crops_cache_round_trips(tmp_path) -> None:
 
 
 def test_peak_decoding_picks_one_peak_of_a_two_peaked_yaw() -> None:
-    from model.region import bin_centres
+    from model.pipeline.region_reader import bin_centres
 
     probs = torch.zeros(1, BINS, dtype=torch.float64)
     probs[0, 3], probs[0, 9] = 0.55, 0.45  # two peaks 45° apart: the mean lies between them

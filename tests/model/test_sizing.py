@@ -1,4 +1,5 @@
-"""docs/SCALING.md's numbers are what model/sizing.py computes from the config and loader code,
+"""docs/SCALING.md's numbers are what model/training/sizing.py computes from the config and loader
+code,
 and those agree with LLaMA-7B / CLIP-L / LoRA parameter formulas written out independently."""
 
 from __future__ import annotations
@@ -7,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from model import sizing
-from model.config import LLMI3DConfig
+from model.network.config import LLMI3DConfig
+from model.training import sizing
 
 DOC = Path(__file__).resolve().parents[2] / "docs" / "SCALING.md"
 
@@ -22,7 +23,9 @@ def test_scaling_doc_embeds_what_the_code_computes() -> None:
     text = DOC.read_text()
     begin, end = "<!-- sizing:begin -->\n", "<!-- sizing:end -->"
     embedded = text[text.index(begin) + len(begin) : text.index(end)]
-    assert embedded == sizing.render(), "docs/SCALING.md is stale: rerun python -m model.sizing"
+    assert embedded == sizing.render(), (
+        "docs/SCALING.md is stale: rerun python -m model.training.sizing"
+    )
 
 
 def test_parameter_counts_match_the_architecture_formulas(model) -> None:  # type: ignore[no-untyped-def]

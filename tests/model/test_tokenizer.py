@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import pytest
 
-from model.tokenizer import (
+from model.loaders.tokenizers import tokenizer_from_dict
+from model.network.tokenizer import (
     SPECIAL_TOKENS,
     ByteTokenizer,
     PrefixStreamDecoder,
     Tokenizer,
     pad_batch,
-    tokenizer_from_dict,
 )
 
 TEXTS = ["a red car", "der Stuhl links", "椅子在哪里？", "box 📦 here", "", "<pos> in text"]

@@ -11,21 +11,12 @@ import pytest
 import torch
 
 from model.data.synthetic import SyntheticDataset
-from model.evaluate import grounding_input
-from model.inference import Grounder
-from model.train import (
-    ResumableSampler,
-    Trainer,
-    TrainSettings,
-    WarmupCosine,
-    WeightEMA,
-    _amp_plan,
-    load_settings,
-    optimizer_from_safetensors,
-    optimizer_to_safetensors,
-    parse_overrides,
-    train,
-)
+from model.pipeline.grounder import Grounder
+from model.training.evaluate import grounding_input
+from model.training.settings import TrainSettings, load_settings, parse_overrides
+from model.training.state import WeightEMA, optimizer_from_safetensors, optimizer_to_safetensors
+from model.training.targets import prepare_training_input
+from model.training.train import ResumableSampler, Trainer, WarmupCosine, _amp_plan, train
 
 
 def _settings(tmp_path, **kw) -> TrainSettings:
@@ -50,7 +41,10 @@ def _fixed_loss(trainer: Trainer, samples) -> float:
     model = trainer.model
     model.eval()
     with torch.no_grad():
-        items = [trainer.grounder.prepare_training(s) for s in samples]
+        items = [
+            prepare_training_input(s, trainer.grounder.config, trainer.grounder.tokenizer)
+            for s in samples
+        ]
         loss = float(model.loss(model.collate(items))["total"])
     model.train()
     return loss
@@ -348,7 +342,7 @@ def test_adding_dense_context_keeps_the_function_then_trains(tmp_path):
 
 
 def _record_in_process(args) -> None:
-    from model.train import record_metrics
+    from model.training.metrics import record_metrics
 
     checkpoint, key = args
     for i in range(5):

@@ -1,11 +1,11 @@
-"""Visual prompts drawn onto the image (model/visual_prompt.py)."""
+"""Visual prompts drawn onto the image (model/pipeline/visual_prompt.py)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from model.visual_prompt import (
+from model.pipeline.visual_prompt import (
     OUTLINE_COLOUR,
     PROMPT_COLOUR,
     box_margin,

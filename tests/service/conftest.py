@@ -35,7 +35,7 @@ def kitti_url(kitti_png: bytes) -> str:
 
 @pytest.fixture(scope="session")
 def tiny_grounder() -> Any:
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
     return Grounder.from_pretrained("tiny")
 

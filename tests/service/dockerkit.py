@@ -124,7 +124,7 @@ def local_torch_wheel_dir() -> str | None:
 def local_detector_dir() -> str | None:
     """The 2D detector's TFLite file that `make setup` unpacked, copied into the build context
     (``DETECTOR_DIR``); None when there is none (the image then runs without it)."""
-    from model.detector import default_path
+    from model.pipeline.detector import default_path
 
     source = default_path()
     if source is None or not source.is_file():

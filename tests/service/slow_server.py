@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from servicekit import SlowGrounder, tiny_settings
 
-from model.inference import Grounder
+from model.pipeline.grounder import Grounder
 from service.cli import run_uvicorn
 from service.main import create_app
 from service.settings import Settings

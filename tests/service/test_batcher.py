@@ -333,7 +333,7 @@ def test_64_simultaneous_requests_are_batched_and_each_gets_its_own_answer(
     import numpy as np
     from servicekit import KITTI_K, data_url, metric_samples, serve
 
-    from model.inference import GroundingInput
+    from model.pipeline.processor import GroundingInput
 
     texts = [f"object number {i}" for i in range(64)]
     image = data_url(kitti_png)

@@ -27,7 +27,7 @@ import websockets
 from servicekit import KITTI_K, LiveServer, ManualClock, SlowGrounder, serve, tiny_settings, until
 from websockets.exceptions import ConnectionClosed
 
-from model.inference import Box3DPrediction, Grounder, StepEvent
+from model.pipeline.grounder import Box3DPrediction, Grounder, StepEvent
 from service.chat_engine import ChatEngine, ChatMetrics, GenerationError
 from service.schemas import Detection
 

@@ -213,7 +213,7 @@ def test_container_runs_unprivileged_on_a_read_only_root(container: str) -> None
 @pytest.mark.docker
 def test_the_image_carries_the_2d_detector(container: str) -> None:
     """Captions and points get the detector's box in the image as with `make serve`."""
-    load = "from model.detector import load_detector; assert load_detector() is not None"
+    load = "from model.pipeline.detector import load_detector; assert load_detector() is not None"
     dockerkit.docker("exec", container, "python", "-c", load)
 
 

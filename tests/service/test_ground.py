@@ -12,7 +12,7 @@ import torch
 from servicekit import KITTI_K, assert_problem, data_url
 
 from model import geometry
-from model.inference import GroundingInput
+from model.pipeline.processor import GroundingInput
 
 
 def direct(tiny_grounder, png: bytes, K: np.ndarray, text: str, **prompt):

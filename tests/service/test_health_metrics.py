@@ -23,7 +23,7 @@ async def test_live_and_ready_once_loaded(make_app):
 
 
 async def test_not_ready_while_loading(monkeypatch, tiny_grounder, kitti_url):
-    import model.inference
+    import model.pipeline.grounder
 
     gate = threading.Event()
 
@@ -31,7 +31,9 @@ async def test_not_ready_while_loading(monkeypatch, tiny_grounder, kitti_url):
         gate.wait(30)
         return tiny_grounder
 
-    monkeypatch.setattr(model.inference.Grounder, "from_pretrained", staticmethod(slow_load))
+    monkeypatch.setattr(
+        model.pipeline.grounder.Grounder, "from_pretrained", staticmethod(slow_load)
+    )
     app = create_app(tiny_settings())
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)

@@ -77,8 +77,9 @@ def test_a_pool_process_prepares_with_the_serving_models_detector(
     """What `_initialise` gives a pool process: a caption gets the detector's box there too."""
     import cv2
 
-    from model.detector import default_path
-    from model.inference import Grounder, GroundingInput
+    from model.pipeline.detector import default_path
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.processor import GroundingInput
     from service import preprocess
     from tests.shared_data import shared_data_dir
 
@@ -135,7 +136,7 @@ def _thread_counts() -> tuple[int, int, int]:
 def test_pool_processes_prepare_on_one_thread_and_detect_on_detector_threads(
     tiny_grounder,
 ) -> None:
-    from model.detector import default_path
+    from model.pipeline.detector import default_path
     from service.preprocess import start_pool
 
     config, tokenizer = tiny_grounder.config.to_dict(), tiny_grounder.tokenizer.to_dict()

@@ -20,7 +20,8 @@ pytestmark = needs_transformers
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One training step of `tiny` on the folder: the checkpoint + peft adapter a user serves."""
-    from model.train import Trainer, TrainSettings
+    from model.training.settings import TrainSettings
+    from model.training.train import Trainer
 
     root = tmp_path_factory.mktemp("pretrained")
     folder = tiny_llava_folder(root / "llava")

@@ -10,13 +10,13 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import save_file
 
-from model.clip_vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD
-from model.config import LLMI3DConfig
-from model.encoder import ConvNeXt
-from model.llmi3d import Batch
 from model.loaders.build import base_parts, build_model, config_for_folder, resolved_config
 from model.loaders.convnext import convnext_key_map, detect_naming, load_convnext
 from model.loaders.weights import LoaderError, WeightSource
+from model.network.clip_vit import CLIP_MEAN, CLIP_STD, IMAGENET_MEAN, IMAGENET_STD
+from model.network.config import LLMI3DConfig
+from model.network.encoder import ConvNeXt
+from model.network.llmi3d import Batch
 from tests.hf_folders import (
     IMAGE_TOKEN,
     needs_transformers,
@@ -285,8 +285,8 @@ def test_missing_folder_tokenizer_and_foreign_weights_are_refused(
 
 def test_tokenizer_padded_to_the_embedding_rows(llava_dir: Path) -> None:
     """llava-1.5-hf pads its embedding past the tokenizer (32064 rows, 32002 tokens)."""
-    from model.hf_adapter import HFTokenizerAdapter
-    from model.tokenizer import tokenizer_from_dict
+    from model.loaders.hf_tokenizer import HFTokenizerAdapter
+    from model.loaders.tokenizers import tokenizer_from_dict
 
     tok = HFTokenizerAdapter(llava_dir, min_vocab_size=64)
     assert tok.vocab_size == 64 and tok.n_tokens < 64

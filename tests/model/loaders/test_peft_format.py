@@ -8,7 +8,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from model.decoder import Decoder
 from model.loaders.llama import load_llama_decoder
 from model.loaders.peft_format import (
     ADAPTER_CONFIG,
@@ -17,7 +16,8 @@ from model.loaders.peft_format import (
     import_peft,
     read_adapter_config,
 )
-from model.lora import lora_modules
+from model.network.decoder import Decoder
+from model.network.lora import lora_modules
 from tests.hf_folders import needs_transformers
 
 pytestmark = needs_transformers

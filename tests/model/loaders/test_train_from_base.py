@@ -10,9 +10,10 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from model.inference import Grounder
 from model.loaders.build import adapter_dir, load_model
-from model.train import Trainer, TrainSettings
+from model.pipeline.grounder import Grounder
+from model.training.settings import TrainSettings
+from model.training.train import Trainer
 from tests.hf_folders import needs_transformers, tiny_convnext_folder, tiny_llava_folder
 
 pytestmark = needs_transformers

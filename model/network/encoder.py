@@ -15,7 +15,8 @@ embedding is added to F_sl before W_K/W_V (the HR keys would otherwise carry no 
 the attention output enters a residual on T_vit followed by LayerNorm.
 
 M_depth is predicted as log virtual depth (metres in the virtual camera of the model config, see
-model/geometry.py `real_to_virtual_depth`): the same camera-normalised quantity as the depth head,
+model/geometry/camera.py `real_to_virtual_depth`): the same camera-normalised quantity as the depth
+head,
 so one canvas scale means one depth scale whatever the focal length.
 
 Ablations (section 2.6), chosen by the config:
@@ -32,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.config import LLMI3DConfig
+from model.network.config import LLMI3DConfig
 
 
 class LayerNorm2d(nn.LayerNorm):
@@ -198,7 +199,8 @@ class SpatialEnhancedEncoder(nn.Module):
     """HR ConvNeXt + spatial/rgb/depth branches + LR ViT + SECBA (see the module docstring)."""
 
     def __init__(self, config: LLMI3DConfig, vit: nn.Module | None = None) -> None:
-        """`vit`: a prebuilt LR branch (e.g. `model.clip_vit.CLIPVisionTower` from a checkpoint,
+        """`vit`: a prebuilt LR branch (e.g. `model.network.clip_vit.CLIPVisionTower` from a
+        checkpoint,
         model/loaders) in place of the random `ViT`; it maps lr to (B, N, vit_dim), has `grid`."""
         super().__init__()
         self.config = config

@@ -4,7 +4,7 @@ Every number is computed from the code that builds the model, never typed in: th
 built on the meta device (no memory) by the same loader code that reads a LLaVA-1.5-7B folder
 (model/loaders), parameters are counted per part, FLOPs are counted by `FlopCounterMode` on a
 meta forward/backward, and activation memory is the size of the tensors autograd saves
-(`saved_tensors_hooks`) in bfloat16. `python -m model.sizing` prints the tables that
+(`saved_tensors_hooks`) in bfloat16. `python -m model.training.sizing` prints the tables that
 docs/SCALING.md embeds; tests/model/test_sizing.py checks they are the same.
 
 What is assumed, not measured (the GPU specs and the utilisation) is in `GPUS` and `MFU`.
@@ -21,10 +21,10 @@ from torch import nn
 from torch.autograd.graph import saved_tensors_hooks
 from torch.utils.flop_counter import FlopCounterMode
 
-from model.config import LLMI3DConfig
-from model.decoder import Decoder
-from model.llmi3d import LLMI3D
 from model.loaders import clip, llama, llava
+from model.network.config import LLMI3DConfig
+from model.network.decoder import Decoder
+from model.network.llmi3d import LLMI3D
 
 # config.json of llava-hf/llava-1.5-7b-hf (CLIP ViT-L/14-336 + Vicuna-7B), with the defaults
 # transformers fills in; its tokenizer has 32002 tokens, the embedding 32064 rows.
@@ -128,7 +128,7 @@ class Costs:
 def _llm_pass(model: LLMI3D, x: torch.Tensor) -> torch.Tensor:
     """The LLM's blocks over input embeddings x (1, T, C), as `Decoder.forward` runs them
     (called directly: its input checks read values, which meta tensors do not have)."""
-    from model.decoder import rope_cos_sin
+    from model.network.decoder import rope_cos_sin
 
     dec = model.decoder
     T = x.shape[1]

@@ -6,7 +6,7 @@ allocentric yaw, the translation whose projected box's tight extent equals the p
 determined (Deep3DBox, Mousavian et al. 2017: each side of the 2D box is touched by one corner of
 the 3D box). We solve it as a small least-squares problem instead of enumerating corner
 assignments, so it also weighs the measurements against the model's own estimates, the way
-`model/ground.py` weighs the ground plane:
+`model/geometry/ground_plane.py` weighs the ground plane:
 
     p = (u, v, log Z, α)        box centre pixel, log depth, allocentric yaw (about camera y)
     r = [ (x1'(p) − x1, y1'(p) − y1, x2'(p) − x2, y2'(p) − y2) / (s σ_box),  s = (w + h) / 2

@@ -11,11 +11,12 @@
   stacks the live caches (`KVCache.stack`), runs one batched decoding step and splits them back,
   so sessions join and leave between steps (continuous batching). When a generation emits
   `<pos>`, its next input is the 3D Query and that step's hidden state gives the box.
-- `prepare_training(sample)`: the same path as `prepare` plus head-space targets, the
-  object-level depth map target and the text labels (model/llmi3d.py `loss`).
+
+`prepare` is the processor's `prepare_input` (model/pipeline/processor.py); training inputs with
+their targets are `model/training/targets.py`'s `prepare_training_input`.
 
 With `box_decoding="text"` (the Text3D baseline) the box is generated as text after `<pos>` and
-parsed (model/text3d.py); `ground` then runs the generation loop.
+parsed (model/network/text3d.py); `ground` then runs the generation loop.
 """
 
 from __future__ import annotations
@@ -29,13 +30,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
 
 from model import geometry
-from model.box_fit import (
+from model.geometry.box_fit import (
     SIGMA_BOX,
     allocentric_yaw,
     box_iou_2d,
@@ -43,48 +43,36 @@ from model.box_fit import (
     fit_box,
     projected_extent,
 )
-from model.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
-from model.config import CONFIGS, LLMI3DConfig
-from model.data.types import GroundingSample, ObjectAnnotation
-from model.decoder import KVCache
-from model.detector import Detector, load_detector, prompted_box
-from model.ground import normalise_plane, rest_on_plane
-from model.heads import cell_offsets, centre_cells, decode_boxes, encode_targets, head_dims
-from model.llmi3d import IGNORE_INDEX, LLMI3D
-from model.lora import merge_lora
-from model.region import RegionModel, box_numbers, crop_region, load_region
-from model.size_priors import size_prior
-from model.text3d import format_box_text, parse_box_text
-from model.tokenizer import StreamDecoderLike, Tokenizer
-from model.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
+from model.geometry.ground_plane import rest_on_plane
+from model.geometry.size_priors import SYNTHETIC_SIZES, canonical_category
+from model.loaders.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
+from model.network.config import CONFIGS, LLMI3DConfig
+from model.network.decoder import KVCache
+from model.network.heads import decode_boxes, head_dims
+from model.network.inputs import PreparedInput
+from model.network.llmi3d import LLMI3D
+from model.network.lora import merge_lora
+from model.network.text3d import parse_box_text
+from model.network.tokenizer import StreamDecoderLike, Tokenizer
+from model.pipeline.detector import Detector, load_detector
+from model.pipeline.processor import GroundingInput, prepare_input
+from model.pipeline.region_reader import RegionModel, load_region
 
 logger = logging.getLogger(__name__)
 
 # Config fields that change no weight and may differ from the card at inference time.
 INFERENCE_SETTINGS = ("dense_window", "query_region")
-# Box prompts (`Grounder._fit_boxes`, model/box_fit.py), chosen on the synthetic selection
+# Box prompts (`Grounder._fit_boxes`, model/geometry/box_fit.py), chosen on the synthetic selection
 # seeds: the heads' own box is trusted when its projection overlaps the prompt box at least
 # TRUST_IOU, their depth then weighs with log-sigma SIGMA_DEPTH_TRUSTED against the box; a fit
 # that overlaps its prompt less than MIN_PROMPT_IOU is refitted with a tight width.
 TRUST_IOU = 0.3
 SIGMA_DEPTH_TRUSTED = 0.15
 MIN_PROMPT_IOU = 0.5
-SIGMA_WIDTH = 0.3  # the box width is fitted loosely: it depends on the yaw (model/box_fit.py)
+SIGMA_WIDTH = (
+    0.3  # the box width is fitted loosely: it depends on the yaw (model/geometry/box_fit.py)
+)
 Task = Literal["ground", "vqa"]
-
-
-@dataclass(frozen=True)
-class GroundingInput:
-    image: np.ndarray  # (H, W, 3) uint8 RGB, as uploaded
-    K: np.ndarray  # (3, 3) float64 intrinsics of `image`
-    text: str  # caption (task "ground") or question (task "vqa")
-    box_2d: tuple[float, float, float, float] | None = None  # x1, y1, x2, y2, image pixels
-    point_2d: tuple[float, float] | None = None  # x, y, image pixels
-    task: Task = "ground"
-    history: tuple[tuple[str, str], ...] = ()  # earlier (user, assistant) turns
-    # a X + b Y + c Z + d = 0, camera frame, metres: the ground the objects stand on, if known
-    # (model/ground.py); the boxes are then moved along their rays to rest on it
-    ground_plane: tuple[float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -96,56 +84,11 @@ class Box3DPrediction:
     size: tuple[float, float, float]  # (length, height, width) metres
     rotation: tuple[tuple[float, float, float], ...]  # (3, 3) R: object axes -> camera axes
     # What set the depth: "model" (the heads' geometry projection), "box_fit" (the translation
-    # that fits the prompt box, model/box_fit.py), "ground_plane" (model/ground.py);
-    # "detector": the box fitted was the 2D detector's for a caption or point (model/detector.py).
+    # that fits the prompt box, model/geometry/box_fit.py), "ground_plane"
+    # (model/geometry/ground_plane.py);
+    # "detector": the box fitted was the 2D detector's for a caption or point
+    # (model/pipeline/detector.py).
     depth_sources: tuple[str, ...] = ("model",)
-
-
-@dataclass(frozen=True, eq=False)
-class TrainingTargets:
-    """What `LLMI3D.loss` compares against, for one prepared input."""
-
-    head: dict[str, np.ndarray]  # {key: (dim,)} head space (model/heads.py)
-    depth_map: np.ndarray | None  # (h, w) float32 log virtual depth, NaN where no object
-    text_labels: np.ndarray  # (T,) int64: next-token target per position, IGNORE_INDEX elsewhere
-    # config.dense_heads: the cells (h·w indices) that objects own (`config.dense_assign`), the
-    # owners' head-space targets there, and which of those cells the prompted object owns.
-    dense_cells: np.ndarray | None = None  # (M,) int64
-    dense_head: dict[str, np.ndarray] | None = None  # {key: (M, dim)}
-    dense_target: np.ndarray | None = None  # (M,) bool
-
-
-@dataclass(frozen=True, eq=False)
-class PreparedInput:
-    """Model-ready inputs for one prompt: letterboxed canvases, canvas K, token ids."""
-
-    hr_image: np.ndarray  # (S_hr, S_hr, 3) uint8, letterboxed (visual prompt drawn)
-    lr_image: np.ndarray  # (S_lr, S_lr, 3) uint8, letterboxed
-    K: np.ndarray  # (3, 3) float64 intrinsics of the HR canvas
-    K_image: np.ndarray  # (3, 3) float64 intrinsics of the original image
-    image_size: tuple[int, int]  # (width, height) of the original image
-    letterbox: tuple[float, float, float, float]  # (sx, sy, pad_x, pad_y): canvas = s·image + pad
-    token_ids: np.ndarray  # (T,) int64
-    task: Task
-    label: str  # the caption (ground) or the question (vqa)
-    targets: TrainingTargets | None = None
-    ground_plane: np.ndarray | None = None  # (4,) float64, as `GroundingInput.ground_plane`
-    # The prompt's geometry as numbers (image pixels) and, for a box prompt, the region crop of
-    # the original image (model/region.py) with its box numbers; `size_prior` is the size table's
-    # (L, H, W) for the category the caption names, None when it names none.
-    box_2d: tuple[float, float, float, float] | None = None
-    point_2d: tuple[float, float] | None = None
-    region_crop: np.ndarray | None = None  # (CROP, CROP, 3) uint8
-    region_numbers: np.ndarray | None = None  # (N_BOX_NUMBERS,) float32
-    size_prior: tuple[float, float, float] | None = None
-    # box_2d is the 2D detector's box for a caption or point prompt (model/detector.py): the
-    # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
-    detected: bool = False
-
-    def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
-        """(..., 2) HR-canvas pixels → original image pixels."""
-        sx, sy, pad_x, pad_y = self.letterbox
-        return (np.asarray(uv_canvas, dtype=np.float64) - (pad_x, pad_y)) / (sx, sy)
 
 
 @dataclass
@@ -181,361 +124,6 @@ class Generation:
 
 
 # --------------------------------------------------------------------------------------------
-# Preparation (CPU, no model state)
-# --------------------------------------------------------------------------------------------
-
-
-def letterbox(image: np.ndarray, side: int) -> tuple[np.ndarray, tuple[float, float, int, int]]:
-    """Resize (INTER_AREA) to fit a side×side canvas, centred, zero padding.
-
-    Returns the canvas and (sx, sy, pad_x, pad_y) with canvas pixel = (sx u + pad_x, sy v + pad_y).
-    """
-    height, width = image.shape[:2]
-    scale = side / max(width, height)
-    new_w, new_h = max(1, round(width * scale)), max(1, round(height * scale))
-    resized = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA)
-    pad_x, pad_y = (side - new_w) // 2, (side - new_h) // 2
-    canvas = np.zeros((side, side, 3), dtype=np.uint8)
-    canvas[pad_y : pad_y + new_h, pad_x : pad_x + new_w] = resized.reshape(new_h, new_w, 3)
-    return canvas, (new_w / width, new_h / height, pad_x, pad_y)
-
-
-def _check_K(K: np.ndarray) -> np.ndarray:
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
-        raise ValueError(f"K must be a finite (3, 3) matrix, got {K.tolist()}")
-    if K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"K must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not np.allclose(K[2], (0.0, 0.0, 1.0)) or K[1, 0] != 0:
-        raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
-    return K
-
-
-def _check_image(image: np.ndarray) -> None:
-    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
-        shape = getattr(image, "shape", type(image).__name__)
-        raise ValueError(f"image must be an (H, W, 3) uint8 RGB array, got {shape}")
-    if image.dtype != np.uint8 or min(image.shape[:2]) < 1:
-        raise ValueError(f"image must be non-empty uint8 RGB, got {image.dtype} {image.shape}")
-
-
-def _text_bytes(tokenizer: Tokenizer, text: str, what: str, limit: int) -> list[int]:
-    if not isinstance(text, str):
-        raise ValueError(f"{what} must be a str, got {type(text).__name__}")
-    n = len(text.encode("utf-8"))
-    if n > limit:
-        raise ValueError(f"{what} is {n} UTF-8 bytes, longer than this model's limit of {limit}")
-    return tokenizer.encode(text)
-
-
-@dataclass(frozen=True)
-class _Canvas:
-    hr: np.ndarray
-    lr: np.ndarray
-    K: np.ndarray
-    letterbox: tuple[float, float, float, float]
-
-
-def _prepare_canvas(
-    image: np.ndarray,
-    K: np.ndarray,
-    box_2d: Sequence[float] | None,
-    point_2d: Sequence[float] | None,
-    config: LLMI3DConfig,
-) -> _Canvas:
-    _check_image(image)
-    K = _check_K(K)
-    if box_2d is not None:
-        check_box(image, box_2d)
-    if point_2d is not None:
-        check_point(image, point_2d)
-    drawn = image
-    if box_2d is not None:
-        drawn = draw_box_prompt(drawn, box_2d)
-    if point_2d is not None:
-        drawn = draw_point_prompt(drawn, point_2d)
-    hr, (sx, sy, pad_x, pad_y) = letterbox(drawn, config.hr_size)
-    lr, _ = letterbox(drawn, config.lr_size)
-    K_canvas = geometry.letterbox_intrinsics(
-        geometry.scale_intrinsics(torch.from_numpy(K), sx, sy), 1.0, pad_x, pad_y
-    ).numpy()
-    return _Canvas(hr=hr, lr=lr, K=K_canvas, letterbox=(sx, sy, float(pad_x), float(pad_y)))
-
-
-def _prompt_ids(
-    tokenizer: Tokenizer,
-    config: LLMI3DConfig,
-    text: str,
-    history: Sequence[tuple[str, str]],
-) -> list[int]:
-    """<bos> <image>×N [history turns] "USER: {text}\\nASSISTANT: " as ids."""
-    ids = [tokenizer.bos_id, *([tokenizer.image_id] * config.n_img_tokens)]
-    for turn in history:
-        if len(turn) != 2:
-            raise ValueError(f"history turns must be (user, assistant) pairs, got {turn!r}")
-        user, assistant = turn
-        ids += tokenizer.encode(f"USER: {user}\nASSISTANT: {assistant}\n")
-    ids += tokenizer.encode("USER: ")
-    ids += _text_bytes(tokenizer, text, "prompt text", config.max_text_bytes)
-    ids += tokenizer.encode("\nASSISTANT: ")
-    return ids
-
-
-def _check_length(n_tokens: int, reserve: int, config: LLMI3DConfig) -> None:
-    if n_tokens + reserve > config.max_seq_len:
-        raise ValueError(
-            f"prompt with history is {n_tokens} tokens; with {reserve} reserved for the answer it "
-            f"exceeds this model's context of {config.max_seq_len} tokens"
-        )
-
-
-def _box_tail_ids(tokenizer: Tokenizer, config: LLMI3DConfig, task: Task) -> list[int]:
-    """The inference-time tail after the prompt (see model/llmi3d.py's layout table)."""
-    if task == "vqa":
-        return []
-    if config.box_decoding == "query":
-        return [tokenizer.pos_id, tokenizer.query_id]
-    return [tokenizer.pos_id]
-
-
-def prepare_input(
-    item: GroundingInput,
-    config: LLMI3DConfig,
-    tokenizer: Tokenizer,
-    detector: Detector | None = None,
-) -> PreparedInput:
-    """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
-
-    With a `detector`, a caption or point prompt to ground with no box gets the detector's box
-    for it (`model.detector.prompted_box`), if it finds one, as its geometry."""
-    if item.task not in ("ground", "vqa"):
-        raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
-    if not item.text.strip() and item.box_2d is None and item.point_2d is None:
-        raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
-    canvas = _prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
-    box, found = item.box_2d, None
-    if detector is not None and item.task == "ground" and box is None:
-        found = prompted_box(detector, item.image, item.text, item.point_2d)
-        box = None if found is None else found.box
-    ids = _prompt_ids(tokenizer, config, item.text, item.history)
-    ids += _box_tail_ids(tokenizer, config, item.task)
-    generates = item.task == "vqa" or config.box_decoding == "text"
-    _check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
-    height, width = item.image.shape[:2]
-    plane = None
-    if item.ground_plane is not None:
-        plane = np.asarray(item.ground_plane, dtype=np.float64)
-        normalise_plane(torch.from_numpy(plane))  # raises ValueError on a degenerate plane
-    return PreparedInput(
-        hr_image=canvas.hr,
-        lr_image=canvas.lr,
-        K=canvas.K,
-        K_image=_check_K(item.K),
-        image_size=(width, height),
-        letterbox=canvas.letterbox,
-        token_ids=np.asarray(ids, dtype=np.int64),
-        task=item.task,
-        label=item.text,
-        ground_plane=plane,
-        detected=found is not None,
-        **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
-    )
-
-
-def _prompt_geometry(
-    image: np.ndarray,
-    K: np.ndarray,
-    box_2d: Sequence[float] | None,
-    point_2d: Sequence[float] | None,
-    text: str,
-) -> dict[str, Any]:
-    """The `PreparedInput` fields that carry the prompt's geometry (already checked)."""
-    prior = size_prior(text)
-    out: dict[str, Any] = {"size_prior": prior}
-    if point_2d is not None:
-        out["point_2d"] = (float(point_2d[0]), float(point_2d[1]))
-    if box_2d is not None:
-        box = tuple(float(v) for v in box_2d)
-        out["box_2d"] = box
-        out["region_crop"] = crop_region(image, box)
-        out["region_numbers"] = box_numbers(box, np.asarray(K, dtype=np.float64), prior)
-    return out
-
-
-def _object_depth_canvas(
-    objects: Sequence[ObjectAnnotation],
-    depth_map: np.ndarray | None,
-    image_size: tuple[int, int],
-    canvas: _Canvas,
-    side: int,
-) -> np.ndarray:
-    """Object-level metric depth on the HR canvas (side, side), 0 where no object.
-
-    From the scene's depth map when it has one (nearest-neighbour letterbox), else painted from
-    the objects' 2D boxes, far to near so the nearer object wins where boxes overlap.
-    """
-    sx, sy, pad_x, pad_y = canvas.letterbox
-    width, height = image_size
-    new_w, new_h = round(width * sx), round(height * sy)
-    out = np.zeros((side, side), dtype=np.float32)
-    px, py = int(pad_x), int(pad_y)
-    if depth_map is not None:
-        if depth_map.shape != (height, width):
-            raise ValueError(f"depth_map must be {(height, width)}, got {depth_map.shape}")
-        resized = cv2.resize(
-            depth_map.astype(np.float32), (new_w, new_h), interpolation=cv2.INTER_NEAREST
-        )
-        out[py : py + new_h, px : px + new_w] = resized
-        return out
-    for obj in sorted(objects, key=lambda o: -float(o.center[2])):
-        if float(obj.center[2]) <= 0:
-            continue
-        x1, y1, x2, y2 = (float(v) for v in obj.bbox_2d)
-        c1, r1 = math.floor(x1 * sx + pad_x), math.floor(y1 * sy + pad_y)
-        c2, r2 = math.ceil(x2 * sx + pad_x), math.ceil(y2 * sy + pad_y)
-        out[max(r1, 0) : max(r2, 0), max(c1, 0) : max(c2, 0)] = float(obj.center[2])
-    return out
-
-
-def prepare_training_input(
-    sample: GroundingSample, config: LLMI3DConfig, tokenizer: Tokenizer
-) -> PreparedInput:
-    """Inputs + targets for one sample, through the same canvas/tokenizer path as `prepare`."""
-    scene = sample.scene
-    if not 0 <= sample.target < len(scene.objects):
-        raise ValueError(
-            f"target {sample.target} is not an object index (0..{len(scene.objects) - 1})"
-        )
-    task: Task = "vqa" if sample.kind == "vqa" else "ground"
-    if task == "vqa" and sample.answer is None:
-        raise ValueError("a vqa sample needs an answer")
-    canvas = _prepare_canvas(scene.image, scene.K, sample.box_2d, sample.point_2d, config)
-    obj = sample.object
-    K_canvas = torch.from_numpy(canvas.K)[None]  # (1, 3, 3) float64
-    boxes = {
-        "center": torch.as_tensor(np.asarray(obj.center, dtype=np.float64))[None],
-        "size": torch.as_tensor(np.asarray(obj.size, dtype=np.float64))[None],
-        "rotation": torch.as_tensor(np.asarray(obj.rotation, dtype=np.float64))[None],
-    }
-    canvas_size = (float(config.hr_size), float(config.hr_size))
-    head = {
-        k: v[0].numpy() for k, v in encode_targets(boxes, K_canvas, canvas_size, config).items()
-    }
-
-    prompt = _prompt_ids(tokenizer, config, sample.text, ())
-    answer = tokenizer.encode(sample.answer) if task == "vqa" else []
-    if config.box_decoding == "query":
-        generated = [*answer, tokenizer.pos_id]  # supervised next tokens
-        ids = [*prompt, *generated, tokenizer.query_id]
-    else:
-        box_text = tokenizer.encode(format_box_text(head, config))
-        generated = [*answer, tokenizer.pos_id, *box_text, tokenizer.eos_id]
-        ids = [*prompt, *generated]
-    if task == "ground":
-        generated = [] if config.box_decoding == "query" else generated[1:]  # <pos> is an input
-    _check_length(len(ids), 0, config)
-    labels = np.full(len(ids), IGNORE_INDEX, dtype=np.int64)
-    # Position t predicts ids[t + 1]: the generated span ends one before the tail's last input.
-    end = len(ids) - 1 if config.box_decoding == "query" else len(ids)
-    start = end - len(generated)
-    labels[start - 1 : end - 1] = generated
-
-    depth_canvas = _object_depth_canvas(
-        scene.objects,
-        scene.depth_map,
-        (scene.image.shape[1], scene.image.shape[0]),
-        canvas,
-        config.hr_size,
-    )
-    grid = cv2.resize(
-        depth_canvas, (config.hr_grid, config.hr_grid), interpolation=cv2.INTER_NEAREST
-    )
-    fx = float(canvas.K[0, 0])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d_v = grid * (config.virtual_fx / fx) * (config.hr_size / config.virtual_width)
-        depth_target = np.where(grid > 0, np.log(d_v), np.nan).astype(np.float32)
-
-    dense: dict[str, object] = {}
-    if config.dense_heads:
-        dense = _dense_training_targets(
-            scene.objects, sample.target, K_canvas, canvas.letterbox, config
-        )
-    height, width = scene.image.shape[:2]
-    return PreparedInput(
-        hr_image=canvas.hr,
-        lr_image=canvas.lr,
-        K=canvas.K,
-        K_image=_check_K(scene.K),
-        image_size=(width, height),
-        letterbox=canvas.letterbox,
-        token_ids=np.asarray(ids, dtype=np.int64),
-        task=task,
-        label=sample.text,
-        targets=TrainingTargets(
-            head=head,
-            depth_map=depth_target,
-            text_labels=labels,
-            **dense,  # type: ignore[arg-type]
-        ),
-    )
-
-
-# With dense_assign="box", the cells inside this central fraction of an object's 2D box (per
-# side) are its cells, as FCOS's centre sampling: border cells see mostly background.
-_INNER_BOX = 0.7
-
-
-def _dense_training_targets(
-    objects: Sequence[ObjectAnnotation],
-    target: int,
-    K_canvas: Tensor,
-    letterbox_params: tuple[float, float, float, float],
-    config: LLMI3DConfig,
-) -> dict[str, object]:
-    """`TrainingTargets` fields for the dense heads.
-
-    Every object in front of the camera owns its centre cell (`dense_assign="center"`) or the
-    cells whose centres lie in the inner part of its 2D box (`"box"`; the centre cell when
-    none does); objects are painted far to near, so the nearest wins a shared cell. At each
-    owned cell the target is the owner's head space, (u, v) as the offset from that cell."""
-    g = config.hr_grid
-    keep = [i for i, o in enumerate(objects) if float(o.center[2]) > 0 and np.all(o.size > 0)]
-    kept = [objects[i] for i in keep]
-    boxes = {
-        name: torch.from_numpy(np.stack([getattr(o, name) for o in kept]).astype(np.float64))
-        for name in ("center", "size", "rotation")
-    }
-    canvas_size = (float(config.hr_size), float(config.hr_size))
-    head = encode_targets(boxes, K_canvas.expand(len(keep), 3, 3), canvas_size, config)
-    centre = centre_cells(head["uv"], g)  # (N,)
-    sx, sy, pad_x, pad_y = letterbox_params
-    centres = (np.arange(g) + 0.5) * (config.hr_size / g)  # cell centres, canvas px
-    owner = np.full((g, g), -1, dtype=np.int64)  # row in `keep` per cell
-    for row in sorted(range(len(keep)), key=lambda r: -float(boxes["center"][r, 2])):
-        inside = np.zeros((g, g), dtype=bool)
-        if config.dense_assign == "box":
-            x1, y1, x2, y2 = (float(v) for v in kept[row].bbox_2d)
-            mx, my = (x1 + x2) / 2, (y1 + y2) / 2
-            hw, hh = (x2 - x1) * _INNER_BOX / 2, (y2 - y1) * _INNER_BOX / 2
-            cols = np.abs(centres - ((mx * sx) + pad_x)) <= hw * sx
-            rows_in = np.abs(centres - ((my * sy) + pad_y)) <= hh * sy
-            inside = rows_in[:, None] & cols[None, :]
-        if not inside.any():
-            inside.flat[int(centre[row])] = True
-        owner[inside] = row
-    cells = np.flatnonzero(owner >= 0)  # (M,) h·w indices
-    rows = owner.flat[cells]
-    at_cell = {k: v[rows].float().numpy() for k, v in head.items()}
-    at_cell["uv"] = cell_offsets(head["uv"][rows], torch.from_numpy(cells), g).float().numpy()
-    owned_by_target = rows == keep.index(target) if target in keep else np.zeros(len(cells), bool)
-    return {
-        "dense_cells": cells.astype(np.int64),
-        "dense_head": at_cell,
-        "dense_target": owned_by_target,
-    }
-
-
-# --------------------------------------------------------------------------------------------
 # Grounder
 # --------------------------------------------------------------------------------------------
 
@@ -559,10 +147,11 @@ class Grounder:
             torch.set_num_threads(num_threads)
         self.device = torch.device(device)
         self.model = model.to(self.device)
-        # The prompted region's pretrained reader (model/region.py): yaw and size for box
-        # prompts, whose translation then fits the prompt box (model/box_fit.py).
+        # The prompted region's pretrained reader (model/pipeline/region_reader.py): yaw and size
+        # for box
+        # prompts, whose translation then fits the prompt box (model/geometry/box_fit.py).
         self.region: RegionModel | None = None
-        # The 2D detector that gives captions and points a box to fit (model/detector.py).
+        # The 2D detector that gives captions and points a box to fit (model/pipeline/detector.py).
         self.detector: Detector | None = None
         self.config: LLMI3DConfig = model.config
         self.tokenizer: Tokenizer = model.tokenizer
@@ -591,7 +180,7 @@ class Grounder:
 
         The model is put in eval mode with LoRA merged, ready to serve. A model with a region
         reader also gets the 2D detector, reading `detector_threads` windows of an image at once
-        (`model.detector.Detector`).
+        (`model.pipeline.detector.Detector`).
         """
         from model.loaders.build import build_model, config_for_folder
         from model.loaders.llava import is_llava_folder
@@ -652,10 +241,6 @@ class Grounder:
         """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""
         return prepare_input(item, self.config, self.tokenizer, self.detector)
 
-    def prepare_training(self, sample: GroundingSample) -> PreparedInput:
-        """Inputs + targets (head space, depth map, text labels) for `LLMI3D.loss`."""
-        return prepare_training_input(sample, self.config, self.tokenizer)
-
     # ------------------------------------------------------------------------- grounding
 
     def ground(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
@@ -705,15 +290,12 @@ class Grounder:
 
     def _knows(self, item: PreparedInput) -> bool:
         """Whether the caption's category is one the model was trained on."""
-        from model.data.synthetic import CATEGORY_SIZES
-        from model.size_priors import canonical_category
-
-        return canonical_category(item.label) in CATEGORY_SIZES
+        return canonical_category(item.label) in SYNTHETIC_SIZES
 
     def _fit_boxes(
         self, items: list[PreparedInput], predictions: list[Box3DPrediction]
     ) -> list[Box3DPrediction]:
-        """The box-prompt step of `use_prompt_geometry` (model/box_fit.py).
+        """The box-prompt step of `use_prompt_geometry` (model/geometry/box_fit.py).
 
         The heads' box is *trusted* when its projection already overlaps the prompt box
         (2D IoU >= TRUST_IOU) and the caption names a category they were trained on: the scene

@@ -48,7 +48,7 @@ class CheckpointError(ValueError):
 
 # ---- the one resolver: what a model name or path means -------------------------------------
 
-CHECKPOINT_DIR = Path(__file__).parent / "checkpoints"  # shipped: <name>.safetensors + .json
+CHECKPOINT_DIR = Path(__file__).parents[1] / "checkpoints"  # shipped: <name>.safetensors + .json
 RUN_CHECKPOINT = "checkpoint"  # a training run directory holds checkpoint.safetensors
 
 

@@ -2,7 +2,7 @@
 
 - `Acc@0.25`, `Acc@0.5`: the fraction of prompts whose predicted box has a 3D IoU with the
   ground-truth box *strictly greater* than the threshold. The IoU is the exact oriented one
-  (`model.iou3d.box3d_iou`); `iou="axis-aligned"` uses the IoU of the camera-axis-aligned
+  (`model.geometry.iou3d.box3d_iou`); `iou="axis-aligned"` uses the IoU of the camera-axis-aligned
   hulls of the corners instead, which is what Mono3DVG's evaluation computes.
 - `DepthError`: mean |Z_pred − Z_gt| of the box centre, metres.
 - `LengthError`, `WidthError`, `HeightError`: mean absolute size errors, metres (sizes are
@@ -31,10 +31,10 @@ import torch
 
 from model.data.types import GroundingSample, ObjectAnnotation, PromptKind
 from model.geometry import box_corners
-from model.iou3d import box3d_iou, box3d_iou_axis_aligned
+from model.geometry.iou3d import box3d_iou, box3d_iou_axis_aligned
 
 if TYPE_CHECKING:
-    from model.inference import Box3DPrediction, Grounder
+    from model.pipeline.grounder import Box3DPrediction, Grounder
 
 logger = logging.getLogger(__name__)
 
@@ -198,8 +198,8 @@ def image_metrics(
     """Metrics that need the image: the median depth error, the yaw error and the 2D IoU of each
     predicted box's projection (clipped to the image) with the object's 2D box (the box prompt
     of a box-prompted sample), as mean and median over the prompts that produced a box."""
-    from model.box_fit import box_iou_2d
     from model.geometry import bbox_2d_from_box
+    from model.geometry.box_fit import box_iou_2d
 
     pairs = [(p, s) for p, s in zip(predictions, samples, strict=True) if p is not None]
     if not pairs:
@@ -247,7 +247,7 @@ def grounding_input(
     `kind` drops the visual prompts the kind does not use ("caption" keeps only the text) and
     keeps those the sample carries; a "box"/"point" kind needs the sample to have that prompt.
     """
-    from model.inference import GroundingInput
+    from model.pipeline.processor import GroundingInput
 
     kind = kind or sample.kind
     box_2d = sample.box_2d if kind == "box" else None

@@ -2,8 +2,9 @@
 
 The paper fine-tunes a LLaMA-family LLM with LoRA; this module is that LLM at any scale: RMSNorm
 (pre-norm), rotary position embeddings, SwiGLU (or GELU) MLP, optional grouped-query attention,
-and LoRA adapters on chosen projections (`model/lora.py`). The weights use Hugging Face LLaMA's
-layout (`model/hf_adapter.py` maps the key names), including its RoPE convention: the head
+and LoRA adapters on chosen projections (`model/network/lora.py`). The weights use Hugging Face
+LLaMA's
+layout (`model/loaders/hf_tokenizer.py` maps the key names), including its RoPE convention: the head
 dimension is split into halves, `rotate_half(x) = cat(-x2, x1)`, not interleaved pairs.
 
 The LLM seam (docs/ARCHITECTURE.md) takes embeddings, not ids, because LLMI3D splices image
@@ -33,7 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.lora import apply_lora
+from model.network.lora import apply_lora
 
 # LoRA target aliases: LLaMA's projection names map onto this module's names.
 LORA_TARGET_ALIASES: dict[str, str] = {"o": "proj", "gate": "fc1", "down": "fc2", "up": "fc3"}

@@ -1,7 +1,7 @@
 """The "Text3D" baseline: the LLM writes the box as text digits (DESIGN section 2.6).
 
 Instead of reading the 3D Query's hidden state with MLP heads, the LLM generates, after `<pos>`,
-the same head-space values (model/heads.py) as text in one fixed format, then `<eos>`:
+the same head-space values (model/network/heads.py) as text in one fixed format, then `<eos>`:
 
     uv=0.512,0.433 depth=-0.231 height=-0.870 size=0.981,-0.012,0.118 rotation=0.998,...
 
@@ -19,8 +19,8 @@ from collections.abc import Mapping, Sequence
 import torch
 from torch import Tensor
 
-from model.config import LLMI3DConfig
-from model.heads import head_dims, head_keys
+from model.network.config import LLMI3DConfig
+from model.network.heads import head_dims, head_keys
 
 DECIMALS = 3
 _NUMBER = r"[-+]?\d+(?:\.\d+)?"

@@ -32,9 +32,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from model.iou3d import box3d_iou, box3d_iou_axis_aligned, box3d_volume
+from model.geometry.iou3d import box3d_iou, box3d_iou_axis_aligned, box3d_volume
 
 __all__ = [
+    "BOX_EDGES",
     "CORNER_SIGNS",
     "allocentric_to_egocentric",
     "back_project",
@@ -77,7 +78,7 @@ CORNER_SIGNS = (
     (-1.0, 1.0, 1.0),
 )
 # The 12 box edges as corner index pairs (4 along local x, 4 along y, 4 along z).
-_EDGES = (
+BOX_EDGES = (
     (0, 1),
     (3, 2),
     (4, 5),
@@ -223,7 +224,7 @@ def bbox_2d_from_box(
     if not near > 0:
         raise ValueError(f"near must be positive, got {near}")
     corners = box_corners(center, size, rotation)  # (..., 8, 3)
-    edges = torch.tensor(_EDGES, device=corners.device)  # (12, 2)
+    edges = torch.tensor(BOX_EDGES, device=corners.device)  # (12, 2)
     p, q = corners[..., edges[:, 0], :], corners[..., edges[:, 1], :]  # (..., 12, 3) each
     zp, zq = p[..., 2], q[..., 2]  # (..., 12)
     crosses = (zp > near) != (zq > near)

@@ -1,6 +1,6 @@
 """LLMI3D: image encoder + projector + LLM + 3D Query heads (DESIGN section 2, all of it).
 
-Sequence layout of one row (ids from model/tokenizer.py):
+Sequence layout of one row (ids from model/network/tokenizer.py):
 
     <bos> <image>×N  [USER: q\\nASSISTANT: a\\n]*  USER: {text}\\nASSISTANT:  ...tail
 
@@ -16,7 +16,8 @@ The `<query>` slot's input embedding is the learnable 3D Query; the LLM's final-
 there is F_3D, which the heads read (section 2.2). Rows are right-padded with `<pad>` and masked;
 RoPE positions are 0..T-1 per row, so padding changes nothing a real token sees.
 
-Losses (section 2.5): L1 in head space (model/heads.py) on the rows with a box target, L1 on the
+Losses (section 2.5): L1 in head space (model/network/heads.py) on the rows with a box target, L1
+on the
 depth map (log virtual depth) at the pixels inside object boxes, cross-entropy on the answer
 bytes, `<pos>` and (Text3D) the box text; "total" is the weighted sum with `config.loss_weights`.
 """
@@ -32,14 +33,14 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from model.config import LLMI3DConfig
-from model.decoder import Decoder
-from model.encoder import SpatialEnhancedEncoder
-from model.heads import BoxHeads, head_dims, head_keys, head_l1
-from model.tokenizer import ByteTokenizer, Tokenizer
+from model.network.config import LLMI3DConfig
+from model.network.decoder import Decoder
+from model.network.encoder import SpatialEnhancedEncoder
+from model.network.heads import BoxHeads, head_dims, head_keys, head_l1
+from model.network.tokenizer import ByteTokenizer, Tokenizer
 
 if TYPE_CHECKING:
-    from model.inference import PreparedInput
+    from model.network.inputs import PreparedInput
 
 IGNORE_INDEX = -100  # text label of positions without a next-token target
 # Image normalisation (ImageNet statistics, as ConvNeXt and CLIP-style ViTs expect).
@@ -292,7 +293,7 @@ class LLMI3D(nn.Module):
         """{"total", and one entry per active term}; needs a batch collated with targets."""
         if batch.text_labels is None or batch.head_targets is None or batch.box_mask is None:
             raise ValueError(
-                "loss needs a batch with targets (PreparedInput from prepare_training)"
+                "loss needs a batch with targets (PreparedInput from prepare_training_input)"
             )
         x, m_depth, spatial = self.embed_inputs(batch)
         hidden, _ = self.decoder(x, batch.positions, batch.key_mask)  # (B, T, C)

@@ -30,7 +30,7 @@ DEPTH_MODES = ("virtual+height", "virtual", "height", "metric", "direct_xyz")
 ROTATION_MODES = ("6d_allocentric", "6d_egocentric", "euler")
 BOX_DECODINGS = ("query", "text")
 MLP_KINDS = ("swiglu", "gelu")
-# Parameter groups that `LLMI3D.set_trainable` understands (model/llmi3d.py).
+# Parameter groups that `LLMI3D.set_trainable` understands (model/network/llmi3d.py).
 TRAINABLE_PARTS = (
     "encoder_backbone",  # HR ConvNeXt + LR ViT
     "encoder_fusion",  # Conv_spatial, Conv_rgb, Conv_depth, SECBA (the paper trains these fully)
@@ -40,7 +40,7 @@ TRAINABLE_PARTS = (
     "heads",  # 3D Query heads
     "query",  # the learnable 3D Query embedding
 )
-VOCAB_SIZE = 263  # ByteTokenizer: 256 bytes + 7 special tokens (model/tokenizer.py)
+VOCAB_SIZE = 263  # ByteTokenizer: 256 bytes + 7 special tokens (model/network/tokenizer.py)
 # Bytes of the fixed chat frame around the user's text: "USER: " + text + "\nASSISTANT: ".
 PROMPT_FRAME_BYTES = len("USER: \nASSISTANT: ")
 

@@ -16,7 +16,7 @@ from collections.abc import Iterable
 from typing import Any
 
 from model.loaders.llama import hf_to_decoder_key, load_llama_decoder, read_llama_config
-from model.tokenizer import PrefixStreamDecoder
+from model.network.tokenizer import PrefixStreamDecoder
 
 __all__ = ["HFTokenizerAdapter", "hf_to_decoder_key", "load_llama_decoder", "read_llama_config"]
 
@@ -28,7 +28,7 @@ _EXTRA_SPECIALS = ("<image>", "<pos>", "<query>", "<sep>")
 
 
 class HFTokenizerAdapter:
-    """A Hugging Face tokenizer behind the `model.tokenizer.Tokenizer` protocol.
+    """A Hugging Face tokenizer behind the `model.network.tokenizer.Tokenizer` protocol.
 
     User text never yields special ids: text is split around every special-token string and
     each such string is encoded in two pieces (`"<"`, `"pos>"`), neither of which is special.

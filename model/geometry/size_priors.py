@@ -90,6 +90,27 @@ TYPICAL: dict[str, tuple[float, float, float]] = {
 }
 ALL_PRIORS: dict[str, tuple[float, float, float]] = {**TYPICAL, **SIZE_PRIORS}
 
+# The synthetic world's base sizes (model/data/synthetic.py draws each object around them), and so
+# the sizes the shipped heads learnt. A second table on purpose: it defines the training data the
+# shipped weights and their measured seeds stand on, so it must not follow the real-world
+# statistics above when those are revised; `Grounder` uses its keys to know which categories the
+# heads were trained on, and real-world sizes always come from the tables above.
+SYNTHETIC_SIZES: dict[str, tuple[float, float, float]] = {
+    "car": (4.2, 1.5, 1.8),
+    "chair": (0.5, 0.9, 0.5),
+    "table": (1.4, 0.75, 0.8),
+    "lamp": (0.35, 1.6, 0.35),
+    "box": (0.6, 0.5, 0.5),
+    "bed": (2.1, 0.6, 1.6),
+    "bottle": (0.1, 0.3, 0.1),
+    "sofa": (2.0, 0.85, 0.9),
+    "cabinet": (1.0, 1.9, 0.5),
+    "bicycle": (1.75, 1.05, 0.45),
+    "pillar": (0.4, 1.8, 0.4),
+    "bin": (0.45, 0.65, 0.45),
+    "bookshelf": (1.0, 2.0, 0.35),
+}
+
 # Other names users and datasets give the same category.
 SYNONYMS: dict[str, str] = {
     "person": "pedestrian",

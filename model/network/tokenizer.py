@@ -11,7 +11,7 @@ tokens are never parsed out of user text: `encode("<pos>")` gives the five bytes
 cannot inject a control token. Programs place specials by id (`tokenizer.pos_id`).
 
 `Tokenizer` is the protocol the rest of the model codes against; `ByteTokenizer` fills it here and
-`model.hf_adapter.HFTokenizerAdapter` fills it for a Hugging Face tokenizer.
+`model.loaders.hf_tokenizer.HFTokenizerAdapter` fills it for a Hugging Face tokenizer.
 """
 
 from __future__ import annotations
@@ -183,25 +183,6 @@ class PrefixStreamDecoder:
         new = text[self._emitted :]
         self._emitted = len(text)
         return new
-
-
-def tokenizer_from_dict(data: dict[str, Any]) -> Tokenizer:
-    """Rebuild the tokenizer a model card recorded with `Tokenizer.to_dict()`."""
-    kind = data.get("type") if isinstance(data, dict) else None
-    if kind == "byte":
-        tokenizer = ByteTokenizer()
-        recorded = data.get("special_tokens", tokenizer.special_tokens)
-        if recorded != tokenizer.special_tokens or data.get("vocab_size") != tokenizer.vocab_size:
-            raise ValueError(
-                "byte tokenizer in the model card does not match this version: "
-                f"vocab_size={data.get('vocab_size')}, special_tokens={recorded}"
-            )
-        return tokenizer
-    if kind == "hf":
-        from model.hf_adapter import HFTokenizerAdapter  # lazy: transformers is optional
-
-        return HFTokenizerAdapter(data["path"], min_vocab_size=data.get("min_vocab_size"))
-    raise ValueError(f"unknown tokenizer type {kind!r} in {data!r}; expected 'byte' or 'hf'")
 
 
 def pad_batch(sequences: Sequence[Sequence[int]], pad_id: int) -> tuple[list[list[int]], list[int]]:

@@ -2,10 +2,12 @@
 
 The final-layer hidden state of the 3D Query, F_3D (B, n_embd), feeds one small MLP per box
 quantity. The heads predict in a normalised "head space"; `decode_boxes` turns head space into a
-metric box with model/geometry.py and `encode_targets` is its exact inverse (the training targets).
+metric box with model/geometry/camera.py and `encode_targets` is its exact inverse (the training
+targets).
 
 Frame: the heads see the letterboxed HR canvas, so (u, v) and h are in that canvas: `K` and
-`image_size` passed here are the canvas intrinsics and size (model/inference.py maps results back
+`image_size` passed here are the canvas intrinsics and size (model/pipeline/grounder.py maps
+results back
 to the original image; a letterbox is a 2D similarity, so the 3D box is the same).
 
 Head space (the L1 losses are taken here; `depth_prior`, `size_prior`, `height_prior`, the
@@ -18,7 +20,7 @@ virtual camera `virtual_fx`/`virtual_width` come from the config):
   2D box is taller or shorter by the object's rotation and perspective).
 - `size`: log((L, H, W) / size_prior).
 - `rotation`: 6D (first two rows of R; allocentric or egocentric) or Euler (yaw, pitch, roll)
-  of the egocentric R (model/geometry.py `euler_to_matrix`).
+  of the egocentric R (model/geometry/camera.py `euler_to_matrix`).
 - `xyz` (depth_mode "direct_xyz"): (X / depth_prior, Y / depth_prior, log(Z / depth_prior)).
 
 Decoding (section 2.3): Z1 = virtual_to_real_depth(d_v), Z2 = height_depth(H, h, f_y),
@@ -37,7 +39,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from model import geometry
-from model.config import LLMI3DConfig
+from model.network.config import LLMI3DConfig
 
 
 def head_keys(config: LLMI3DConfig) -> tuple[str, ...]:

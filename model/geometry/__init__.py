@@ -1,0 +1,63 @@
+"""Geometry: the camera and 3D boxes, exact oriented 3D IoU, the ground plane, the box fit and the
+size priors (DESIGN section 3). Torch only, batched over leading dims; imports nothing else of
+`model`. `from model import geometry` gives the camera and box functions of DESIGN's table
+(`camera.py`, with `box3d_iou` from `iou3d.py`); the other modules are imported by name.
+"""
+
+from model.geometry.camera import (
+    BOX_EDGES,
+    CORNER_SIGNS,
+    allocentric_to_egocentric,
+    back_project,
+    bbox_2d_from_box,
+    bbox_2d_from_corners,
+    box3d_iou,
+    box3d_iou_axis_aligned,
+    box3d_volume,
+    box_corners,
+    corners_in_front,
+    default_intrinsics,
+    egocentric_to_allocentric,
+    euler_to_matrix,
+    height_depth,
+    letterbox_intrinsics,
+    matrix_to_euler,
+    matrix_to_quaternion,
+    matrix_to_rotation_6d,
+    project_points,
+    quaternion_to_matrix,
+    real_to_virtual_depth,
+    rotation_6d_to_matrix,
+    scale_intrinsics,
+    virtual_to_real_depth,
+    yaw_to_matrix,
+)
+
+__all__ = [
+    "BOX_EDGES",
+    "CORNER_SIGNS",
+    "allocentric_to_egocentric",
+    "back_project",
+    "bbox_2d_from_box",
+    "bbox_2d_from_corners",
+    "box3d_iou",
+    "box3d_iou_axis_aligned",
+    "box3d_volume",
+    "box_corners",
+    "corners_in_front",
+    "default_intrinsics",
+    "egocentric_to_allocentric",
+    "euler_to_matrix",
+    "height_depth",
+    "letterbox_intrinsics",
+    "matrix_to_euler",
+    "matrix_to_quaternion",
+    "matrix_to_rotation_6d",
+    "project_points",
+    "quaternion_to_matrix",
+    "real_to_virtual_depth",
+    "rotation_6d_to_matrix",
+    "scale_intrinsics",
+    "virtual_to_real_depth",
+    "yaw_to_matrix",
+]

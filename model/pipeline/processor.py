@@ -1,0 +1,220 @@
+"""The processor: an image, its camera and a prompt → network input, with no weights in it (as
+transformers' `processing_llava.py` beside `modeling_llava.py`).
+
+`prepare_input` (what `Grounder.prepare` runs; CPU only, thread-safe, touches no model state):
+validates the prompt, draws the visual prompt (box / point) on a copy of the image, letterboxes
+it to the HR and LR canvases (cv2.INTER_AREA), maps K into the HR canvas, tokenizes the chat
+prompt and, for a caption or point with no box, asks the 2D detector for one
+(`model/pipeline/detector.py`). The preprocessing pool's processes run only this.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from model import geometry
+from model.geometry.ground_plane import normalise_plane
+from model.geometry.size_priors import size_prior
+from model.network.config import LLMI3DConfig
+from model.network.inputs import PreparedInput, Task
+from model.network.tokenizer import Tokenizer
+from model.pipeline.detector import Detector, prompted_box
+from model.pipeline.region_reader import box_numbers, crop_region
+from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
+
+
+@dataclass(frozen=True)
+class GroundingInput:
+    image: np.ndarray  # (H, W, 3) uint8 RGB, as uploaded
+    K: np.ndarray  # (3, 3) float64 intrinsics of `image`
+    text: str  # caption (task "ground") or question (task "vqa")
+    box_2d: tuple[float, float, float, float] | None = None  # x1, y1, x2, y2, image pixels
+    point_2d: tuple[float, float] | None = None  # x, y, image pixels
+    task: Task = "ground"
+    history: tuple[tuple[str, str], ...] = ()  # earlier (user, assistant) turns
+    # a X + b Y + c Z + d = 0, camera frame, metres: the ground the objects stand on, if known
+    # (model/geometry/ground_plane.py); the boxes are then moved along their rays to rest on it
+    ground_plane: tuple[float, float, float, float] | None = None
+
+
+def letterbox(image: np.ndarray, side: int) -> tuple[np.ndarray, tuple[float, float, int, int]]:
+    """Resize (INTER_AREA) to fit a side×side canvas, centred, zero padding.
+
+    Returns the canvas and (sx, sy, pad_x, pad_y) with canvas pixel = (sx u + pad_x, sy v + pad_y).
+    """
+    height, width = image.shape[:2]
+    scale = side / max(width, height)
+    new_w, new_h = max(1, round(width * scale)), max(1, round(height * scale))
+    resized = cv2.resize(image, (new_w, new_h), interpolation=cv2.INTER_AREA)
+    pad_x, pad_y = (side - new_w) // 2, (side - new_h) // 2
+    canvas = np.zeros((side, side, 3), dtype=np.uint8)
+    canvas[pad_y : pad_y + new_h, pad_x : pad_x + new_w] = resized.reshape(new_h, new_w, 3)
+    return canvas, (new_w / width, new_h / height, pad_x, pad_y)
+
+
+def check_K(K: np.ndarray) -> np.ndarray:
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+        raise ValueError(f"K must be a finite (3, 3) matrix, got {K.tolist()}")
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise ValueError(f"K must have positive focal lengths, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], (0.0, 0.0, 1.0)) or K[1, 0] != 0:
+        raise ValueError(f"K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]], got {K.tolist()}")
+    return K
+
+
+def _check_image(image: np.ndarray) -> None:
+    if not isinstance(image, np.ndarray) or image.ndim != 3 or image.shape[2] != 3:
+        shape = getattr(image, "shape", type(image).__name__)
+        raise ValueError(f"image must be an (H, W, 3) uint8 RGB array, got {shape}")
+    if image.dtype != np.uint8 or min(image.shape[:2]) < 1:
+        raise ValueError(f"image must be non-empty uint8 RGB, got {image.dtype} {image.shape}")
+
+
+def _text_bytes(tokenizer: Tokenizer, text: str, what: str, limit: int) -> list[int]:
+    if not isinstance(text, str):
+        raise ValueError(f"{what} must be a str, got {type(text).__name__}")
+    n = len(text.encode("utf-8"))
+    if n > limit:
+        raise ValueError(f"{what} is {n} UTF-8 bytes, longer than this model's limit of {limit}")
+    return tokenizer.encode(text)
+
+
+@dataclass(frozen=True)
+class Canvas:
+    hr: np.ndarray
+    lr: np.ndarray
+    K: np.ndarray
+    letterbox: tuple[float, float, float, float]
+
+
+def prepare_canvas(
+    image: np.ndarray,
+    K: np.ndarray,
+    box_2d: Sequence[float] | None,
+    point_2d: Sequence[float] | None,
+    config: LLMI3DConfig,
+) -> Canvas:
+    _check_image(image)
+    K = check_K(K)
+    if box_2d is not None:
+        check_box(image, box_2d)
+    if point_2d is not None:
+        check_point(image, point_2d)
+    drawn = image
+    if box_2d is not None:
+        drawn = draw_box_prompt(drawn, box_2d)
+    if point_2d is not None:
+        drawn = draw_point_prompt(drawn, point_2d)
+    hr, (sx, sy, pad_x, pad_y) = letterbox(drawn, config.hr_size)
+    lr, _ = letterbox(drawn, config.lr_size)
+    K_canvas = geometry.letterbox_intrinsics(
+        geometry.scale_intrinsics(torch.from_numpy(K), sx, sy), 1.0, pad_x, pad_y
+    ).numpy()
+    return Canvas(hr=hr, lr=lr, K=K_canvas, letterbox=(sx, sy, float(pad_x), float(pad_y)))
+
+
+def prompt_ids(
+    tokenizer: Tokenizer,
+    config: LLMI3DConfig,
+    text: str,
+    history: Sequence[tuple[str, str]],
+) -> list[int]:
+    """<bos> <image>×N [history turns] "USER: {text}\\nASSISTANT: " as ids."""
+    ids = [tokenizer.bos_id, *([tokenizer.image_id] * config.n_img_tokens)]
+    for turn in history:
+        if len(turn) != 2:
+            raise ValueError(f"history turns must be (user, assistant) pairs, got {turn!r}")
+        user, assistant = turn
+        ids += tokenizer.encode(f"USER: {user}\nASSISTANT: {assistant}\n")
+    ids += tokenizer.encode("USER: ")
+    ids += _text_bytes(tokenizer, text, "prompt text", config.max_text_bytes)
+    ids += tokenizer.encode("\nASSISTANT: ")
+    return ids
+
+
+def check_length(n_tokens: int, reserve: int, config: LLMI3DConfig) -> None:
+    if n_tokens + reserve > config.max_seq_len:
+        raise ValueError(
+            f"prompt with history is {n_tokens} tokens; with {reserve} reserved for the answer it "
+            f"exceeds this model's context of {config.max_seq_len} tokens"
+        )
+
+
+def _box_tail_ids(tokenizer: Tokenizer, config: LLMI3DConfig, task: Task) -> list[int]:
+    """The inference-time tail after the prompt (see model/network/llmi3d.py's layout table)."""
+    if task == "vqa":
+        return []
+    if config.box_decoding == "query":
+        return [tokenizer.pos_id, tokenizer.query_id]
+    return [tokenizer.pos_id]
+
+
+def prepare_input(
+    item: GroundingInput,
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+    detector: Detector | None = None,
+) -> PreparedInput:
+    """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
+
+    With a `detector`, a caption or point prompt to ground with no box gets the detector's box
+    for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry."""
+    if item.task not in ("ground", "vqa"):
+        raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
+    if not item.text.strip() and item.box_2d is None and item.point_2d is None:
+        raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
+    canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
+    box, found = item.box_2d, None
+    if detector is not None and item.task == "ground" and box is None:
+        found = prompted_box(detector, item.image, item.text, item.point_2d)
+        box = None if found is None else found.box
+    ids = prompt_ids(tokenizer, config, item.text, item.history)
+    ids += _box_tail_ids(tokenizer, config, item.task)
+    generates = item.task == "vqa" or config.box_decoding == "text"
+    check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
+    height, width = item.image.shape[:2]
+    plane = None
+    if item.ground_plane is not None:
+        plane = np.asarray(item.ground_plane, dtype=np.float64)
+        normalise_plane(torch.from_numpy(plane))  # raises ValueError on a degenerate plane
+    return PreparedInput(
+        hr_image=canvas.hr,
+        lr_image=canvas.lr,
+        K=canvas.K,
+        K_image=check_K(item.K),
+        image_size=(width, height),
+        letterbox=canvas.letterbox,
+        token_ids=np.asarray(ids, dtype=np.int64),
+        task=item.task,
+        label=item.text,
+        ground_plane=plane,
+        detected=found is not None,
+        **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
+    )
+
+
+def _prompt_geometry(
+    image: np.ndarray,
+    K: np.ndarray,
+    box_2d: Sequence[float] | None,
+    point_2d: Sequence[float] | None,
+    text: str,
+) -> dict[str, Any]:
+    """The `PreparedInput` fields that carry the prompt's geometry (already checked)."""
+    prior = size_prior(text)
+    out: dict[str, Any] = {"size_prior": prior}
+    if point_2d is not None:
+        out["point_2d"] = (float(point_2d[0]), float(point_2d[1]))
+    if box_2d is not None:
+        box = tuple(float(v) for v in box_2d)
+        out["box_2d"] = box
+        out["region_crop"] = crop_region(image, box)
+        out["region_numbers"] = box_numbers(box, np.asarray(K, dtype=np.float64), prior)
+    return out
