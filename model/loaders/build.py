@@ -215,3 +215,18 @@ def load_model(path: str | Path, dtype: torch.dtype = torch.float32) -> tuple[LL
     model = build_model(config, tokenizer, dtype)
     load_weights(model, path, state)
     return model, card
+
+
+def load_served_checkpoint(
+    path: Path, dtype: torch.dtype = torch.float32
+) -> tuple[LLMI3D, str, Path | None]:
+    """A checkpoint to serve → (model, its name, the region checkpoint its card names beside
+    it, if any)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    model, card = load_model(path, dtype)
+    name = card.get("name") or f"llmi3d-{model.config.name}"
+    region = card.get("region_checkpoint")
+    if region is not None and not isinstance(region, str):
+        raise ValueError(f"model card of {path}: 'region_checkpoint' must be a file name")
+    return model, str(name), None if region is None else path.parent / region

@@ -182,7 +182,7 @@ class Grounder:
         reader also gets the 2D detector, reading `detector_threads` windows of an image at once
         (`model.pipeline.detector.Detector`).
         """
-        from model.loaders.build import build_model, config_for_folder
+        from model.loaders.build import build_model, config_for_folder, load_served_checkpoint
         from model.loaders.llava import is_llava_folder
 
         path = Path(name_or_path)
@@ -191,7 +191,7 @@ class Grounder:
         storage = parse_dtype(dtype)
         region = None
         if (checkpoint := resolve_checkpoint(name_or_path)) is not None:
-            model, name, region = _load_checkpoint(checkpoint, storage)
+            model, name, region = load_served_checkpoint(checkpoint, storage)
         elif path.is_dir() and is_llava_folder(path):
             config = config_for_folder(path)
             with torch.random.fork_rng(devices=[]):
@@ -590,22 +590,6 @@ class Grounder:
 
 def _lhw(size: Sequence[float]) -> tuple[float, float, float]:
     return (float(size[0]), float(size[1]), float(size[2]))
-
-
-def _load_checkpoint(
-    path: Path, dtype: torch.dtype = torch.float32
-) -> tuple[LLMI3D, str, Path | None]:
-    """(model, its name, the region checkpoint its card names beside it, if any)."""
-    from model.loaders.build import load_model
-
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    model, card = load_model(path, dtype)
-    name = card.get("name") or f"llmi3d-{model.config.name}"
-    region = card.get("region_checkpoint")
-    if region is not None and not isinstance(region, str):
-        raise ValueError(f"model card of {path}: 'region_checkpoint' must be a file name")
-    return model, str(name), None if region is None else path.parent / region
 
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}

@@ -4,8 +4,8 @@ Every number is computed from the code that builds the model, never typed in: th
 built on the meta device (no memory) by the same loader code that reads a LLaVA-1.5-7B folder
 (model/loaders), parameters are counted per part, FLOPs are counted by `FlopCounterMode` on a
 meta forward/backward, and activation memory is the size of the tensors autograd saves
-(`saved_tensors_hooks`) in bfloat16. `python -m model.training.sizing` prints the tables that
-docs/SCALING.md embeds; tests/model/test_sizing.py checks they are the same.
+(`saved_tensors_hooks`) in bfloat16. `python -m model.training.scaling` prints the tables that
+docs/SCALING.md embeds; tests/model/test_scaling.py checks they are the same.
 
 What is assumed, not measured (the GPU specs and the utilisation) is in `GPUS` and `MFU`.
 """
