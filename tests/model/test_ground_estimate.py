@@ -1,4 +1,5 @@
-"""The camera's ground plane from objects standing on it (model/ground_estimate.py)."""
+"""The camera's ground plane from objects standing on it (model/geometry/ground_plane.py
+`estimate_ground`, model/pipeline/detector.py `ground_from_detections`)."""
 
 from __future__ import annotations
 
@@ -9,9 +10,9 @@ import pytest
 import torch
 
 from model import geometry
-from model.ground import normalise_plane
-from model.ground_estimate import GroundEstimate, estimate_from_detections, estimate_ground
-from model.size_priors import ALL_PRIORS
+from model.geometry.ground_plane import GroundEstimate, estimate_ground, normalise_plane
+from model.geometry.size_priors import ALL_PRIORS
+from model.pipeline.detector import Detection, ground_from_detections
 
 W, H = 1242, 375
 K = np.array([[721.5, 0.0, 609.6], [0.0, 721.5, 172.9], [0.0, 0.0, 1.0]])
@@ -112,16 +113,15 @@ def test_an_impossible_camera_is_refused() -> None:
 
 
 def test_detections_feed_the_estimate_without_vehicles_or_weak_scores() -> None:
-    from model.detector import Detection
 
     boxes = [standing_box(c, x, z, yaw, 1.65, 0.0) for c, x, z, yaw in SCENE]
     dets = [
         Detection(b, "Car" if c == "car" else "Person", c, 0.9)
         for b, (c, *_) in zip(boxes, SCENE, strict=True)
     ]
-    est = estimate_from_detections(dets, K, H, 0.5)
+    est = ground_from_detections(dets, K, H, 0.5)
     assert est is not None and est.height == pytest.approx(1.65, rel=0.05)
     weak = [Detection(d.box, d.label, d.category, 0.3) for d in dets]
-    assert estimate_from_detections(weak, K, H, 0.5) is None
+    assert ground_from_detections(weak, K, H, 0.5) is None
     vehicles = [Detection(d.box, "Vehicle", "car", 0.9) for d in dets]
-    assert estimate_from_detections(vehicles, K, H, 0.5) is None
+    assert ground_from_detections(vehicles, K, H, 0.5) is None

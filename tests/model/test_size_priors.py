@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from model.size_priors import (
+from model.geometry.size_priors import (
     ALL_PRIORS,
     DEFAULT_LOG_SPREAD,
     PLAUSIBLE_SPREADS,
