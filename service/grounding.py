@@ -44,7 +44,12 @@ from service.protocol import (
     Prompt,
     Timing,
 )
-from service.schemas import check_prompt_geometry, detection_from_prediction, resolve_camera
+from service.schemas import (
+    camera_with_estimate,
+    check_prompt_geometry,
+    detection_from_prediction,
+    resolve_camera,
+)
 from service.settings import Settings
 
 if TYPE_CHECKING:
@@ -456,7 +461,7 @@ class GroundingService:
             id=uuid.uuid4().hex,
             model=self.grounder.name,
             image=ImageInfo(width=ready.width, height=ready.height),
-            camera=ready.camera,
+            camera=camera_with_estimate(ready.camera, ready.prepared),
             answer=result.answer,
             detections=detections,
             timing_ms=Timing(

@@ -199,7 +199,8 @@ class Detection(BaseModel):
     corners_in_front: list[bool] | None = None
     # What set the box: "model" (the heads' geometry projection), "box_fit" (the translation
     # fitted to the prompt box), "region" (yaw and size read from the prompted region),
-    # "ground_plane" (the request's plane).
+    # "ground_plane" (the request's plane), "ground_plane_estimated" (the plane estimated from
+    # the image's ground-standing objects, `CameraOut.ground_plane_source`).
     depth_sources: list[str] = Field(default_factory=lambda: ["model"])
 
     @model_serializer(mode="wrap")
@@ -225,12 +226,17 @@ class CameraOut(BaseModel):
     # the request's plane as n · X = d with n the unit normal towards the ground: [n, -d];
     # left out of the response when the request gave none
     ground_plane: tuple[float, float, float, float] | None = None
+    # where that plane came from: "provided" (the request's), "estimated" (the camera's height
+    # and pitch estimated from the ground-standing objects the 2D detector found, when the
+    # request gave none: model/geometry/ground_plane.py); left out with the plane
+    ground_plane_source: Literal["provided", "estimated"] | None = None
 
     @model_serializer(mode="wrap")
     def _drop_no_plane(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
         data = handler(self)
         if self.ground_plane is None:
             data.pop("ground_plane", None)
+            data.pop("ground_plane_source", None)
         return data
 
 

@@ -64,6 +64,7 @@ __all__ = [
     "Rotation",
     "Size3D",
     "Timing",
+    "camera_with_estimate",
     "check_prompt_geometry",
     "detection_from_prediction",
     "resolve_camera",
@@ -141,7 +142,22 @@ def resolve_camera(camera: Camera | None, width: int, height: int) -> tuple[np.n
         except ValueError as exc:
             raise _field_error(["body", "camera", "ground_plane"], str(exc)) from None
         plane = (*(float(x) for x in normal), -float(distance))
-    return K, CameraOut(fx=fx, fy=fy, cx=cx, cy=cy, source=source, ground_plane=plane)
+    provided = None if plane is None else "provided"
+    return K, CameraOut(
+        fx=fx, fy=fy, cx=cx, cy=cy, source=source, ground_plane=plane, ground_plane_source=provided
+    )
+
+
+def camera_with_estimate(camera: CameraOut, prepared: Any) -> CameraOut:
+    """`camera` with the ground plane the model estimated for a request that gave none
+    (`PreparedInput.ground_estimate`), as [n, -d] with source "estimated"."""
+    estimate = getattr(prepared, "ground_estimate", None)
+    if camera.ground_plane is not None or estimate is None:
+        return camera
+    a, b, c, d = (float(v) for v in estimate.plane)  # already unit normal, d = -height
+    return camera.model_copy(
+        update={"ground_plane": (a, b, c, d), "ground_plane_source": "estimated"}
+    )
 
 
 def check_prompt_geometry(prompt: Prompt, width: int, height: int) -> None:

@@ -308,6 +308,7 @@ def test_a_ground_plane_moves_the_box_onto_it_and_is_echoed(
     assert r.status_code == 200, r.text
     out = r.json()
     assert out["camera"]["ground_plane"] == pytest.approx([0.0, 1.0, 0.0, -1.65])
+    assert out["camera"]["ground_plane_source"] == "provided"
     (det,) = out["detections"]
     ref = direct(tiny_grounder, kitti_png, kitti_K(), "the car", ground_plane=tuple(plane))
     np.testing.assert_allclose(det["box_3d"]["center"], ref.center, atol=1e-5)
@@ -318,6 +319,29 @@ def test_a_ground_plane_moves_the_box_onto_it_and_is_echoed(
     assert only_plane.status_code == 200, only_plane.text
     assert only_plane.json()["camera"]["source"] == "default_fov"
     assert only_plane.json()["camera"]["ground_plane"] == pytest.approx([0.0, 1.0, 0.0, -1.65])
+
+
+def test_an_estimated_plane_is_reported_with_its_source() -> None:
+    """A request without a plane whose image gave the model one (issue 24) gets it back as
+    the camera's plane, source "estimated"; a request's own plane is never replaced, and no
+    plane at all leaves both keys out."""
+    from types import SimpleNamespace
+
+    from model.geometry.ground_plane import GroundEstimate
+    from service.schemas import CameraOut, camera_with_estimate
+
+    camera = CameraOut(fx=700.0, fy=700.0, cx=600.0, cy=180.0, source="provided")
+    estimate = GroundEstimate(1.5, 0.05, ((1e-3, 0.0), (0.0, 1e-5)), 3)
+    out = camera_with_estimate(camera, SimpleNamespace(ground_estimate=estimate)).model_dump()
+    assert out["ground_plane_source"] == "estimated"
+    assert out["ground_plane"] == pytest.approx(estimate.plane)
+    given = camera.model_copy(
+        update={"ground_plane": (0.0, 1.0, 0.0, -1.65), "ground_plane_source": "provided"}
+    )
+    kept = camera_with_estimate(given, SimpleNamespace(ground_estimate=estimate)).model_dump()
+    assert kept["ground_plane_source"] == "provided" and kept["ground_plane"][3] == -1.65
+    bare = camera_with_estimate(camera, SimpleNamespace(ground_estimate=None)).model_dump()
+    assert "ground_plane" not in bare and "ground_plane_source" not in bare
 
 
 @pytest.mark.parametrize(
