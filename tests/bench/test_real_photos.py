@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from bench.real_photos import main, prior_baseline, unique_category
+from bench.real_photos import main, prior_baseline, rig_plane, unique_category
 from model.data import load_dataset
 from model.data.synthetic import generate_scene
 
@@ -89,13 +89,30 @@ def test_main_writes_rows_per_prompt_source_and_baseline(tmp_path: Path) -> None
         == 0
     )
     result = json.loads(out.read_text())
-    for kind in ("box", "point", "caption"):
+    for kind in ("box", "point", "caption", "box_plane", "box_estimated"):
         row = result["model_rows"][kind]
         assert row["n"] == result["n_objects"]
         assert set(row["per_source"]) == {"synthetic0", "synthetic1"}
         assert 0 <= row["box2d_iou_median"] <= 1
+        # every object is in one distance bin and one category row
+        for key in ("depth_by_distance", "depth_by_category"):
+            assert sum(b["n"] for b in row[key].values()) == result["n_objects"]
+    # no rig publishes a plane for these frames: the plane row is the plain box row
+    assert result["model_rows"]["box_plane"]["DepthError"] == pytest.approx(
+        result["model_rows"]["box"]["DepthError"]
+    )
+    assert "depth_by_distance" in result["baselines"]["prior@90"]
     assert result["model_rows"]["box"]["depth_sources"]
     assert result["baselines"]["best_prior"].startswith("prior@")
     assert len(log.read_text().splitlines()) == 1  # every look is on record
     assert cv2.imread(str(tmp_path / "p.png")) is not None
     assert np.isfinite(result["baselines"]["prior@90"]["DepthError"])
+
+
+def test_kitti_frames_get_their_rigs_plane_and_others_none() -> None:
+    from types import SimpleNamespace
+
+    kitti = SimpleNamespace(scene=SimpleNamespace(image_id="kitti/000003"))
+    indoor = SimpleNamespace(scene=SimpleNamespace(image_id="sunrgbd/000001"))
+    assert rig_plane(kitti) == (0.0, -1.0, 0.0, 1.65)  # type: ignore[arg-type]
+    assert rig_plane(indoor) is False  # type: ignore[arg-type]
