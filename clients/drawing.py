@@ -19,8 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from clients.box_geometry import camera_matrix, detection_corners_3d, project_points
 from clients.images import ColorOrder, opencv, to_rgb_array
-from clients.results import camera_matrix, detection_corners_3d, project_points
 from service.protocol import CameraOut, Detection
 
 # Edges as corner index pairs (DESIGN §3 corner order): the z−, z+ rectangles and 4 links.
