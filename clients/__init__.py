@@ -3,7 +3,8 @@
     from clients import GroundingClient, ChatSession, draw
 
 See `clients.sdk` (HTTP, sync + async), `clients.chat` (WebSocket VQA), `clients.results`
-(typed results and helpers; their numpy geometry in `clients.box_geometry`), `clients.drawing` (overlays), `clients.errors` (typed errors).
+(typed results and helpers; their numpy geometry in `clients.box_geometry`), `clients.drawing`
+(overlays), `clients.errors` (typed errors).
 """
 
 from clients.chat import ChatSession, DetectionEvent, Done, TextDelta
