@@ -153,7 +153,9 @@ def serving_work_ms(grounder: Any, jpeg: bytes, budget_s: float) -> dict[str, fl
     response geometry), run in-process on the benchmark's thread."""
     from model.inference import GroundingInput
     from service.images import decode_data_url, decode_image
-    from service.schemas import GroundRequest, detection_from_prediction, resolve_camera
+    from service.protocol import GroundRequest
+    from service.request_geometry import resolve_camera
+    from service.responses import detection_from_prediction
     from service.settings import Settings
 
     settings, body = Settings(), ground_body(jpeg)
@@ -454,7 +456,8 @@ if ls is not None:
         def decode_request(self, request):  # type: ignore[no-untyped-def]
             from model.inference import GroundingInput
             from service.images import decode_data_url, decode_image
-            from service.schemas import GroundRequest, check_prompt_geometry, resolve_camera
+            from service.protocol import GroundRequest
+            from service.request_geometry import check_prompt_geometry, resolve_camera
 
             body = GroundRequest.model_validate(request)
             pixels = decode_image(decode_data_url(body.image), self.settings)  # (H, W, 3)
@@ -478,7 +481,7 @@ if ls is not None:
             return list(output)
 
         def encode_response(self, output):  # type: ignore[no-untyped-def]
-            from service.schemas import detection_from_prediction
+            from service.responses import detection_from_prediction
 
             (_, K, width, height, include), box = output
             detection = detection_from_prediction(box, K, width, height, include)

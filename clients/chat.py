@@ -9,8 +9,9 @@
                 print(event.detection.depth)
         print(chat.history)  # [(question, answer), ...]
 
-The session speaks the ``/chat`` frames: ``session.update`` (image as a data URL + camera),
-``chat.message``, ``ground.request``, ``request.cancel``, ``ping``; it reads
+The session speaks the ``/chat`` frames of ``service/chat_protocol.py`` (the server's own
+models): ``session.update`` (image as a data URL + camera), ``chat.message``,
+``ground.request``, ``request.cancel``, ``ping``; it reads
 ``session.created``, ``session.updated``, ``response.text.delta``, ``response.detection``,
 ``response.done``, ``error`` and ``pong``. A background reader routes every server frame to
 the request it answers (by ``request_id``), so `cancel()` may be called from anywhere.
@@ -49,6 +50,14 @@ from clients.errors import (
 )
 from clients.images import ColorOrder, encode_image
 from clients.sdk import CameraLike, camera_payload
+from service.chat_protocol import (
+    ChatMessage,
+    ClientFrame,
+    GroundFrame,
+    Ping,
+    RequestCancel,
+    SessionUpdate,
+)
 from service.protocol import CameraOut, Detection, Problem
 
 logger = logging.getLogger(__name__)
@@ -124,6 +133,20 @@ def _close_code_error(code: int, reason: str) -> LLMI3DError:
         title=f"WebSocket closed ({code})", status=status, detail=reason, request_id=""
     )
     return cls(problem)
+
+
+def _prompt_fields(
+    text: str,
+    box: tuple[float, float, float, float] | None,
+    point: tuple[float, float] | None,
+) -> dict[str, Any]:
+    """A ``Prompt``'s fields as given: the text, and the box or point as floats."""
+    fields: dict[str, Any] = {"text": text}
+    if box is not None:
+        fields["box_2d"] = [float(v) for v in box]
+    if point is not None:
+        fields["point_2d"] = [float(v) for v in point]
+    return fields
 
 
 _CLOSED = object()  # sentinel a request's queue gets when the connection ends
@@ -217,13 +240,13 @@ class ChatSession:
         for queue in self._queues.values():
             queue.put_nowait(_CLOSED)
 
-    async def _send(self, frame: dict[str, Any]) -> None:
+    async def _send(self, frame: ClientFrame) -> None:
         if self._ws is None:
             raise LLMI3DError("the chat session is not connected (use `async with`)")
         if self._closed_error is not None:
             raise self._closed_error
         try:
-            await self._ws.send(json.dumps(frame))
+            await self._ws.send(json.dumps(frame.wire()))
         except websockets.ConnectionClosed as exc:
             raise _closed_error(exc) from exc
 
@@ -260,18 +283,19 @@ class ChatSession:
         Returns the camera the server resolved (``source`` says whether it is the default).
         """
         encoded = encode_image(image, color_order)
-        frame: dict[str, Any] = {"type": "session.update", "image": encoded.data_url()}
+        fields: dict[str, Any] = {"image": encoded.data_url()}
         if (camera_body := camera_payload(camera)) is not None:
-            frame["camera"] = camera_body
-        reply = await self._request(frame)
+            fields["camera"] = camera_body
+        reply = await self._request(SessionUpdate, **fields)
         self.history.clear()  # the server starts a new conversation with a new image
         self.camera = CameraOut.model_validate(reply["camera"])
         return self.camera
 
-    async def _request(self, frame: dict[str, Any]) -> dict[str, Any]:
+    async def _request(self, kind: type[ClientFrame], **fields: Any) -> dict[str, Any]:
+        """Send a ``kind`` frame with ``fields`` under a new request id; its one reply."""
         request_id, queue = self._open_request()
         try:
-            await self._send({**frame, "request_id": request_id})
+            await self._send(kind.unchecked(**fields, request_id=request_id))
             return await self._next(queue)
         finally:
             self._queues.pop(request_id, None)
@@ -288,16 +312,12 @@ class ChatSession:
             raise ValueError(f"text must be a non-blank string, got {text!r}")
         if self._active is not None:  # an abandoned stream: end it before a new question
             await self._end_abandoned()
-        frame: dict[str, Any] = {"type": "chat.message", "text": text}
-        if box is not None:
-            frame["box_2d"] = [float(v) for v in box]
-        if point is not None:
-            frame["point_2d"] = [float(v) for v in point]
+        prompt = _prompt_fields(text, box, point)
         request_id, queue = self._open_request()
         self._active = request_id
         finished = False
         try:
-            await self._send({**frame, "request_id": request_id})
+            await self._send(ChatMessage.unchecked(**prompt, request_id=request_id))
             while True:
                 event = self._event(await self._next(queue), request_id)
                 if event is None:
@@ -325,7 +345,7 @@ class ChatSession:
         queue = self._queues.get(request_id)
         try:
             with contextlib.suppress(ProblemError):  # 404: it had finished already
-                await self._send({"type": "request.cancel", "request_id": request_id})
+                await self._send(RequestCancel.unchecked(request_id=request_id))
                 while queue is not None:
                     if (await self._next(queue)).get("type") == "response.done":
                         break
@@ -355,7 +375,7 @@ class ChatSession:
         request_id = self._active
         if request_id is None:
             return False
-        await self._send({"type": "request.cancel", "request_id": request_id})
+        await self._send(RequestCancel.unchecked(request_id=request_id))
         return True
 
     async def ground(
@@ -366,16 +386,14 @@ class ChatSession:
         include: tuple[str, ...] = ("corners_2d", "corners_3d"),
     ) -> list[Detection]:
         """``ground.request`` on the session's image: the boxes, as ``POST /ground`` gives."""
-        prompt: dict[str, Any] = {"text": text}
-        if box is not None:
-            prompt["box_2d"] = [float(v) for v in box]
-        if point is not None:
-            prompt["point_2d"] = [float(v) for v in point]
+        prompt = _prompt_fields(text, box, point)
         request_id, queue = self._open_request()
         detections: list[Detection] = []
         try:
-            frame = {"type": "ground.request", "request_id": request_id, "prompt": prompt}
-            await self._send({**frame, "include": list(include)})
+            frame = GroundFrame.unchecked(
+                request_id=request_id, prompt=prompt, include=list(include)
+            )
+            await self._send(frame)
             while True:
                 event = self._event(await self._next(queue), request_id)
                 if isinstance(event, DetectionEvent):
@@ -389,7 +407,7 @@ class ChatSession:
         """Round trip of an application-level ``ping`` → ``pong``, in seconds."""
         loop = asyncio.get_running_loop()
         started = loop.time()
-        reply = await self._request({"type": "ping"})
+        reply = await self._request(Ping)
         if reply.get("type") != "pong":
             raise LLMI3DError(f"expected pong, got {reply.get('type')!r}")
         return loop.time() - started

@@ -32,11 +32,12 @@ import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable, Hashable
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol, cast
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
-from model.inference import StepEvent
+if TYPE_CHECKING:  # the engine handles the model's events; importing it would load torch
+    from model.inference import StepEvent
 
 logger = logging.getLogger(__name__)
 
@@ -137,13 +138,13 @@ class GenerationStream:
         if isinstance(item, BaseException):
             self._finished = True
             raise item
-        assert isinstance(item, StepEvent)
+        event = cast("StepEvent", item)  # the queue holds events, errors and _END only
         self.tokens += 1
         if self.first_token_at is None:
             self.first_token_at = time.perf_counter()
-        if item.done:
+        if event.done:
             self._finished = True
-        return item
+        return event
 
     # --- called from the worker thread -------------------------------------------------------
 

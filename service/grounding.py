@@ -21,7 +21,6 @@ import logging
 import time
 import uuid
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import anyio
@@ -32,176 +31,33 @@ from service.chat_engine import ChatEngine, GenerationError
 from service.clock import Clock, first_of
 from service.errors import ProblemError
 from service.fetch import fetch_image
-from service.images import PixelBudget, PixelLease, check_image_limits, decode_data_url
-from service.images import decode_leased as _decode_leased
+from service.images import PixelBudget, check_image_limits, decode_data_url
 from service.metrics import Metrics
-from service.protocol import (
-    Camera,
-    CameraOut,
-    GroundParams,
-    GroundResponse,
-    ImageInfo,
-    Prompt,
-    Timing,
+from service.preparation import (
+    History,
+    Prepared,
+    Result,
+    SessionImage,
+    decode_session_image,
+    model_prepare,
+    prepare_request,
 )
-from service.schemas import check_prompt_geometry, detection_from_prediction, resolve_camera
+from service.protocol import Camera, Detection, GroundParams, GroundResponse, Prompt
+from service.request_geometry import check_prompt_geometry
+from service.responses import detection_from_prediction, ground_response
 from service.settings import Settings
 
 if TYPE_CHECKING:
     from concurrent.futures import Executor
 
-    from model.inference import Box3DPrediction, Grounder, GroundingInput, PreparedInput
+    from model.inference import Box3DPrediction, Grounder, PreparedInput
     from service.worker import InferenceWorker
 
 logger = logging.getLogger(__name__)
 
-Prepare = Callable[["GroundingInput"], "PreparedInput"]
 OnText = Callable[[str], Awaitable[None]]
-History = tuple[tuple[str, str], ...]  # earlier (user, assistant) turns, oldest first
 
-
-@dataclass
-class SessionImage:
-    """A decoded image with its intrinsics, and the pixel lease it holds while kept."""
-
-    pixels: np.ndarray  # (H, W, 3) uint8 RGB
-    K: np.ndarray  # (3, 3) float64
-    camera: CameraOut
-    camera_in: Camera | None  # as the client sent it
-    lease: PixelLease | None = None
-
-    @property
-    def width(self) -> int:
-        return int(self.pixels.shape[1])
-
-    @property
-    def height(self) -> int:
-        return int(self.pixels.shape[0])
-
-    def release(self) -> None:
-        if self.lease is not None:
-            self.lease.release()
-
-
-@dataclass
-class Prepared:
-    """A request ready for the model, with what its response needs."""
-
-    prepared: PreparedInput
-    K: np.ndarray  # (3, 3) intrinsics of the uploaded image
-    camera: CameraOut
-    width: int
-    height: int
-    decode_s: float
-    preprocess_s: float  # decode + checks + Grounder.prepare
-    lease: PixelLease | None = field(default=None, compare=False)
-
-
-@dataclass(frozen=True)
-class Result:
-    """What the model produced for one request."""
-
-    answer: str | None  # VQA only
-    predictions: list[Box3DPrediction]
-    queue_s: float
-    model_s: float
-    batch_size: int
-
-
-# ---- preparation: blocking, in the thread pool or a pool process ---------------------------
-
-
-def grounding_input(
-    image: SessionImage, prompt: Prompt, task: str, history: History = ()
-) -> GroundingInput:
-    from model.inference import GroundingInput
-
-    return GroundingInput(
-        image=image.pixels,
-        K=image.K,
-        text=prompt.text,
-        box_2d=prompt.box_2d,
-        point_2d=prompt.point_2d,
-        task=task,  # type: ignore[arg-type]
-        history=history,
-        ground_plane=image.camera.ground_plane,
-    )
-
-
-def model_prepare(
-    prepare: Prepare, image: SessionImage, prompt: Prompt, task: str, history: History = ()
-) -> PreparedInput:
-    """``Grounder.prepare`` with as many of the latest ``history`` turns as the context takes
-    (the oldest go first); its ValueErrors are written for the client (400)."""
-    turns = history
-    while True:
-        try:
-            return prepare(grounding_input(image, prompt, task, turns))
-        except ValueError as exc:
-            if turns:  # most likely the context: drop the oldest turn, try again
-                turns = turns[1:]
-                continue
-            raise ProblemError(400, detail=str(exc)) from None
-
-
-def decode_session_image(
-    data: bytes | np.ndarray,
-    camera: Camera | None,
-    settings: Settings,
-    budget: PixelBudget | None,
-) -> SessionImage:
-    """Decode bytes (leasing the pixels) or take decoded pixels; resolve the camera for them."""
-    lease = None
-    if isinstance(data, np.ndarray):
-        pixels = data
-    else:
-        pixels, lease = _decode_leased(data, settings, budget)  # (H, W, 3) RGB
-    try:
-        height, width = pixels.shape[:2]
-        K, resolved = resolve_camera(camera, width, height)
-    except BaseException:
-        if lease is not None:
-            lease.release()
-        raise
-    return SessionImage(pixels, K, resolved, camera, lease)
-
-
-def prepare_request(
-    params: GroundParams,
-    image: bytes | SessionImage,
-    settings: Settings,
-    budget: PixelBudget | None,
-    *,
-    prepare: Prepare,
-    history: History = (),
-) -> Prepared:
-    """Decode (unless given a decoded image), resolve the camera, check the prompt, prepare
-    (with the conversation's earlier turns, as many as fit)."""
-    started = time.perf_counter()
-    if isinstance(image, SessionImage):
-        decoded, owned = image, False
-        if params.camera is not None:
-            decoded = decode_session_image(image.pixels, params.camera, settings, None)
-    else:
-        decoded, owned = decode_session_image(image, params.camera, settings, budget), True
-    decode_s = time.perf_counter() - started
-    try:
-        check_prompt_geometry(params.prompt, decoded.width, decoded.height)
-        prepared = model_prepare(prepare, decoded, params.prompt, params.task, history)
-    except BaseException:
-        if owned:
-            decoded.release()
-        raise
-    return Prepared(
-        prepared=prepared,
-        K=decoded.K,
-        camera=decoded.camera,
-        width=decoded.width,
-        height=decoded.height,
-        decode_s=decode_s,
-        preprocess_s=time.perf_counter() - started,
-        lease=decoded.lease if owned else None,
-    )
+__all__ = ["GroundingService", "History", "SessionImage", "ground_local", "load_grounder"]
 
 
 # ---- the service ---------------------------------------------------------------------------
@@ -436,7 +292,8 @@ class GroundingService:
     def response(
         self, params: GroundParams, ready: Prepared, result: Result, started: float
     ) -> GroundResponse:
-        """The ``/ground`` response body: geometry of every box from ``model/geometry.py``."""
+        """The ``/ground`` response body (``service/responses.py``: the one box-to-JSON
+        conversion); its stages go to the metrics."""
         finish = time.perf_counter()
         include = set(params.include)
         detections = [
@@ -449,21 +306,14 @@ class GroundingService:
             self.metrics.observe_stage("preprocess", ready.preprocess_s)
             self.metrics.observe_stage("postprocess", time.perf_counter() - finish)
             self.metrics.observe_stage("total", total)
-        return GroundResponse(
-            id=uuid.uuid4().hex,
-            model=self.grounder.name,
-            image=ImageInfo(width=ready.width, height=ready.height),
-            camera=ready.camera,
-            answer=result.answer,
-            detections=detections,
-            timing_ms=Timing(
-                queue=1000 * result.queue_s,
-                preprocess=1000 * ready.preprocess_s,
-                model=1000 * result.model_s,
-                total=1000 * total,
-            ),
-            batch_size=result.batch_size,
-        )
+        return ground_response(self.grounder.name, ready, result, detections, total)
+
+    def detection(
+        self, prediction: Box3DPrediction, image: SessionImage, include: set[str]
+    ) -> Detection:
+        """One streamed box (a chat answer's ``<pos>``) as the wire ``Detection``, by the same
+        conversion as ``response``; 422 when it is not finite for the image's intrinsics."""
+        return detection_from_prediction(prediction, image.K, image.width, image.height, include)
 
     async def ground(
         self,

@@ -8,7 +8,7 @@ each of N spawned processes holds the model's config and tokenizer (never its we
 and, when the model has one, its own copy of the 2D detector for caption and point prompts
 (model/detector.py, loaded from the same file, reading ``detector_threads`` windows of an image
 at once: a lone request's passes use the cores the other processes leave idle), and runs
-`service.grounding.prepare_request` (the caller takes its pixel lease). Only our own objects
+`service.preparation.prepare_request` (the caller takes its pixel lease). Only our own objects
 cross the process boundary: request parameters, image bytes, prepared arrays, and
 `ProblemError`s.
 """
@@ -19,6 +19,8 @@ import functools
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from typing import TYPE_CHECKING, Any
+
+from service.preparation import prepare_request
 
 if TYPE_CHECKING:
     from model.inference import GroundingInput, PreparedInput
@@ -64,8 +66,6 @@ def prepare_in_pool(item: GroundingInput) -> PreparedInput:
 def run_prepare_request(*args: Any) -> Any:
     """`prepare_request(params, image, settings, None, prepare=<this process's>)` in a pool
     process; the caller leased the pixels in the serving process, where the budget lives."""
-    from service.grounding import prepare_request
-
     return prepare_request(*args, None, prepare=prepare_in_pool)
 
 

@@ -5,7 +5,7 @@ Pydantic only: this module imports neither torch, FastAPI nor ``model``, so the 
 are strict about shape (unknown fields are a 422) and numbers (finite, positive focal lengths,
 non-degenerate boxes, no booleans or strings where a number belongs). Checks that need the image
 size or the model (principal point, prompt inside the image, a usable ground plane) are the
-server's: ``service/schemas.py``.
+server's: ``service/request_geometry.py``.
 """
 
 from __future__ import annotations

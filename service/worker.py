@@ -24,7 +24,6 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
-import torch
 
 from service.batcher import Batcher, Outcome, Slot, WorkItem, shutting_down
 from service.clock import Clock
@@ -196,6 +195,8 @@ class InferenceWorker:
         return busy
 
     def _run(self, warmup: bool) -> None:
+        import torch  # here, not on import: the routes import this module without the model
+
         self.thread_id = threading.get_ident()
         if self.settings.threads > 0:
             torch.set_num_threads(self.settings.threads)

@@ -7,7 +7,8 @@ import math
 import numpy as np
 
 from model.inference import Box3DPrediction
-from service.schemas import Detection, GroundResponse, detection_from_prediction
+from service.protocol import Detection, GroundResponse
+from service.responses import detection_from_prediction
 
 
 def yaw_rotation(ry: float) -> tuple[tuple[float, float, float], ...]:

@@ -39,7 +39,7 @@ from clients.chat import chat_url
 from clients.errors import parse_retry_after
 from clients.images import encode_image, to_rgb_array
 from clients.results import project_points
-from service.schemas import GroundResponse
+from service.protocol import GroundResponse
 from tests.service.servicekit import free_port
 
 IMAGE = np.full((48, 64, 3), 127, dtype=np.uint8)  # (H, W, 3)

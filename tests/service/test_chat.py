@@ -29,7 +29,7 @@ from websockets.exceptions import ConnectionClosed
 
 from model.inference import Box3DPrediction, Grounder, StepEvent
 from service.chat_engine import ChatEngine, ChatMetrics, GenerationError
-from service.schemas import Detection
+from service.protocol import Detection
 
 KITTI_CAMERA = KITTI_K
 MAX_NEW = 12  # chat_max_new_tokens of the test servers: answers stay short and fast

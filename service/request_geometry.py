@@ -1,78 +1,27 @@
-"""Server-side checks and geometry of the wire models (DESIGN sections 3 and 4).
+"""Checks of a request that need the image size (DESIGN sections 3 and 4), run once the header
+is read: the camera resolved for the image (``resolve_camera``: K, its echo, the ground plane)
+and the prompt inside the image (``check_prompt_geometry``).
 
-The models themselves live in ``service/protocol.py`` (no torch, no FastAPI; the SDK uses them)
-and are re-exported here. Checks that need the image size (principal point, prompt inside the
-image, a usable ground plane) run after the header is read: ``resolve_camera`` and
-``check_prompt_geometry``.
-``detection_from_prediction`` turns a model ``Box3DPrediction`` into the response's detection
-with ``model/geometry.py`` (corners, projections, clipped 2D box, quaternion).
+The wire models themselves (shape and number checks) are ``service/protocol.py``'s. Torch and
+the model's geometry load on the first ``resolve_camera`` call, not on import: the routes import
+the pipeline that calls this, and a server has loaded them with its model by then.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Literal
 
 import numpy as np
-import torch
 
-from model import geometry
-from model.ground import normalise_plane
 from service.errors import ProblemError
-from service.protocol import (
-    DEFAULT_FOV_DEG,
-    Box3D,
-    Camera,
-    CameraOut,
-    Detection,
-    GroundParams,
-    GroundRequest,
-    GroundResponse,
-    ImageInfo,
-    IncludeField,
-    Problem,
-    ProblemItem,
-    Prompt,
-    Rotation,
-    Size3D,
-    Timing,
-)
-
-if TYPE_CHECKING:
-    from model.inference import Box3DPrediction
+from service.protocol import DEFAULT_FOV_DEG, Camera, CameraOut, Prompt
 
 # A principal point may sit off-centre (crops), but not more than one image size outside it.
 PRINCIPAL_POINT_MARGIN = 1.0
 # Focal lengths outside [0.01, 1000] x the longer image side are FOVs of ~178 deg or ~0.06 deg:
 # nonsense that only makes the back-projection overflow.
 FOCAL_RANGE = (0.01, 1000.0)
-
-__all__ = [
-    "DEFAULT_FOV_DEG",
-    "Box3D",
-    "Camera",
-    "CameraOut",
-    "Detection",
-    "GroundParams",
-    "GroundRequest",
-    "GroundResponse",
-    "ImageInfo",
-    "IncludeField",
-    "Problem",
-    "ProblemItem",
-    "Prompt",
-    "Rotation",
-    "Size3D",
-    "Timing",
-    "check_prompt_geometry",
-    "detection_from_prediction",
-    "resolve_camera",
-]
-
-
-# --------------------------------------------------------------------------------------------
-# Checks that need the image size, and the prediction -> detection conversion
-# --------------------------------------------------------------------------------------------
 
 
 def _field_error(loc: list[str | int], msg: str) -> ProblemError:
@@ -89,6 +38,11 @@ def resolve_camera(camera: Camera | None, width: int, height: int) -> tuple[np.n
     The 422 names the field the client sent (``fx``, ``K``, ``fov_deg``, ``ground_plane``). The
     server's own default (60 deg, nothing sent) is never refused: a 1 x 16000 strip gets it too.
     """
+    import torch
+
+    from model import geometry
+    from model.ground import normalise_plane
+
     lo, hi = FOCAL_RANGE
     side = max(width, height)
     if camera is None or (camera.K is None and camera.fx is None):
@@ -160,53 +114,3 @@ def check_prompt_geometry(prompt: Prompt, width: int, height: int) -> None:
                 ["body", "prompt", "point_2d"],
                 f"point {list(prompt.point_2d)} is not inside the {width}x{height} image",
             )
-
-
-def _finite_or_none(values: torch.Tensor) -> list[float] | None:
-    return values.tolist() if bool(torch.isfinite(values).all()) else None
-
-
-def detection_from_prediction(
-    pred: Box3DPrediction, K: np.ndarray, width: int, height: int, include: set[str]
-) -> Detection:
-    """The response object for one predicted box, all geometry from ``model/geometry.py``.
-
-    K: (3, 3) intrinsics of the uploaded ``width x height`` image. ``include`` may hold
-    ``"corners_2d"`` (with ``corners_in_front``) and ``"corners_3d"``. Raises ``ProblemError``
-    422 if the box is not finite (only possible with extreme intrinsics).
-    """
-    center = torch.tensor(pred.center, dtype=torch.float64)  # (3,)
-    size = torch.tensor(pred.size, dtype=torch.float64)  # (3,) length, height, width
-    R = torch.tensor(pred.rotation, dtype=torch.float64)  # (3, 3)
-    Kt = torch.as_tensor(K, dtype=torch.float64)  # (3, 3)
-    values = (center, size, R, torch.tensor((*pred.center_2d, pred.depth), dtype=torch.float64))
-    if not all(bool(torch.isfinite(v).all()) for v in values):
-        raise ProblemError(422, detail="the predicted box is not finite for these intrinsics")
-    bbox = _finite_or_none(geometry.bbox_2d_from_box(center, size, R, Kt, width, height))  # (4,)
-    quaternion = geometry.matrix_to_quaternion(R)  # (4,) w, x, y, z
-    length, box_height, box_width = size.tolist()
-    extra: dict[str, Any] = {}
-    if include:  # the corners only when asked for: most requests are spared one box_corners
-        corners = geometry.box_corners(center, size, R)  # (8, 3)
-    if "corners_3d" in include:
-        extra["corners_3d"] = corners.tolist()
-    if "corners_2d" in include:
-        uv = geometry.project_points(corners, Kt)  # (8, 2)
-        finite = torch.isfinite(uv).all(dim=-1)  # (8,)
-        extra["corners_2d"] = [
-            point if ok else None for point, ok in zip(uv.tolist(), finite.tolist(), strict=True)
-        ]
-        extra["corners_in_front"] = geometry.corners_in_front(corners).tolist()
-    return Detection(
-        label=pred.label,
-        center_2d=pred.center_2d,
-        depth=pred.depth,
-        box_3d=Box3D(
-            center=pred.center,
-            size=Size3D(length=length, width=box_width, height=box_height),
-            rotation=Rotation(matrix=R.tolist(), quaternion_wxyz=quaternion.tolist()),
-        ),
-        bbox_2d=bbox,
-        depth_sources=list(pred.depth_sources),
-        **extra,
-    )
