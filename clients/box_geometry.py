@@ -1,6 +1,6 @@
 """The numpy geometry of a response's boxes, shared by the results and the overlays.
 
-The box geometry itself is the server's (`model/geometry.py`): a client reads the corners the
+The box geometry itself is the server's (`model/geometry/`): a client reads the corners the
 server computed (the SDK asks for them by default) and only projects points to clip drawn edges
 (DESIGN §3 conventions: camera frame X right, Y down, Z forward; pixels from the top-left).
 """

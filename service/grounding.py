@@ -50,7 +50,8 @@ from service.settings import Settings
 if TYPE_CHECKING:
     from concurrent.futures import Executor
 
-    from model.inference import Box3DPrediction, Grounder, PreparedInput
+    from model.network.inputs import PreparedInput
+    from model.pipeline.grounder import Box3DPrediction, Grounder
     from service.worker import InferenceWorker
 
 logger = logging.getLogger(__name__)
@@ -382,7 +383,7 @@ class GroundingService:
 def load_grounder(model: str) -> Grounder:
     """A registry name or checkpoint path (``Grounder.from_pretrained``), its 2D detector on
     the server's ``detector_threads`` (``LLMI3D_DETECTOR_THREADS``, else one per core)."""
-    from model.inference import Grounder
+    from model.pipeline.grounder import Grounder
 
     return Grounder.from_pretrained(model, detector_threads=Settings().detector_threads)
 

@@ -1,6 +1,6 @@
 """Boxes to JSON, for every transport (DESIGN sections 3 and 4): the model's
 ``Box3DPrediction`` becomes the wire ``Detection`` (corners, projections, clipped 2D box,
-quaternion, all from ``model/geometry.py``) and a prepared request's result the ``/ground``
+quaternion, all from ``model/geometry/camera.py``) and a prepared request's result the ``/ground``
 response body. ``POST /ground``, the WebSocket ``ground.request`` and ``chat.message``, the
 OpenAI-compatible endpoint and ``llmi3d ground`` all answer through ``GroundingService``, which
 calls these.
@@ -30,7 +30,7 @@ from service.protocol import (
 if TYPE_CHECKING:
     import torch
 
-    from model.inference import Box3DPrediction
+    from model.pipeline.grounder import Box3DPrediction
     from service.preparation import Prepared, Result
 
 
@@ -41,7 +41,7 @@ def _finite_or_none(values: torch.Tensor) -> list[float] | None:
 def detection_from_prediction(
     pred: Box3DPrediction, K: np.ndarray, width: int, height: int, include: set[str]
 ) -> Detection:
-    """The response object for one predicted box, all geometry from ``model/geometry.py``.
+    """The response object for one predicted box, all geometry from ``model/geometry/camera.py``.
 
     K: (3, 3) intrinsics of the uploaded ``width x height`` image. ``include`` may hold
     ``"corners_2d"`` (with ``corners_in_front``) and ``"corners_3d"``. Raises ``ProblemError``
