@@ -6,7 +6,8 @@ event loop's thread pool or in a process of the preprocessing pool (``service/pr
     conversation as the context takes)
 
 ``GroundingService`` (``service/grounding.py``) calls ``prepare_request`` here, and so does a
-pool process: the two share this one copy and neither imports the other.
+pool process (``service/preprocess.py``): one copy, and the pool never imports the service that
+submits to it (no import circle).
 """
 
 from __future__ import annotations
