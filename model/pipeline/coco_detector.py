@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import sys
 from collections.abc import Sequence
@@ -93,7 +94,9 @@ MIN_SCORE = 0.35  # NanoDet's own demo threshold; the prompt thresholds are the 
 MAX_DETECTIONS = 100
 MEAN_BGR = np.array([103.53, 116.28, 123.675], dtype=np.float32)
 STD_BGR = np.array([57.375, 57.12, 58.395], dtype=np.float32)
-CHUNK = 32  # windows per forward: a bound on memory (32 × 3 × 416² floats ≈ 66 MB of input)
+CHUNK = 16  # inputs per forward: a bound on memory
+MAX_PIXELS = 1248 * 384  # the most pixels a whole-image read has (KITTI's frame at its own size)
+MODES = ("native", "tiles")
 
 # The 80 COCO classes in the model's channel order.
 LABELS: tuple[str, ...] = (
@@ -285,14 +288,13 @@ def load_nanodet(folder: Path) -> NanoDet:
     return model.eval()
 
 
-def cell_centres() -> list[torch.Tensor]:
-    """Per stride, the (N, 2) cell centres (x, y) in input pixels, row-major."""
-    out = []
-    for stride in STRIDES:
-        side = INPUT_SIDE // stride
-        ys, xs = torch.meshgrid(torch.arange(side), torch.arange(side), indexing="ij")
-        out.append(torch.stack([xs, ys], dim=-1).reshape(-1, 2).float().add(0.5).mul(stride))
-    return out
+def cell_centres(height: int, width: int, stride: int) -> torch.Tensor:
+    """The (N, 2) cell centres (x, y) in input pixels of a height × width input's `stride`
+    level, row-major."""
+    ys, xs = torch.meshgrid(
+        torch.arange(height // stride), torch.arange(width // stride), indexing="ij"
+    )
+    return torch.stack([xs, ys], dim=-1).reshape(-1, 2).float().add(0.5).mul(stride)
 
 
 def decode_level(bins: torch.Tensor, centres: torch.Tensor, stride: int) -> torch.Tensor:
@@ -300,6 +302,14 @@ def decode_level(bins: torch.Tensor, centres: torch.Tensor, stride: int) -> torc
     probs = bins.unflatten(-1, (4, BINS)).softmax(-1)  # (..., N, 4, 11)
     distance = (probs * torch.arange(BINS, dtype=probs.dtype)).sum(-1) * stride  # l, t, r, b
     return torch.cat([centres - distance[..., :2], centres + distance[..., 2:]], dim=-1)
+
+
+def native_size(width: int, height: int) -> tuple[int, int]:
+    """The input (w, h) a whole image is read at: its own size (scaled down to at most
+    MAX_PIXELS), each side rounded to a multiple of 32 (the model's coarsest stride)."""
+    scale = min(1.0, math.sqrt(MAX_PIXELS / (width * height)))
+    return tuple(max(STRIDES[-1], round(side * scale / STRIDES[-1]) * STRIDES[-1])
+                 for side in (width, height))  # type: ignore[return-value]  # fmt: skip
 
 
 def default_dir() -> Path | None:
@@ -311,115 +321,141 @@ def default_dir() -> Path | None:
 
 
 @dataclass(frozen=True)
-class Window:
-    """One read of one image: `window` (x, y, w, h) scaled into the model's input."""
+class Read:
+    """One read of one image: `window` (x, y, w, h) resized to `size` (w, h) at the top left
+    of an input of `canvas` (w, h) (the rest padded with the mean colour)."""
 
     image: int  # index into the batch
     window: tuple[int, int, int, int]
-    scale: tuple[float, float]  # input pixels per image pixel along x, y
+    size: tuple[int, int]
+    canvas: tuple[int, int]
 
 
 class CocoDetector:
     """NanoDet (COCO-80) on CPU. `detect_batch` reads every window of every image in one
-    batched forward; `detect(image)` is `detect_batch([image])[0]`.
+    batched forward per input shape; `detect(image)` is `detect_batch([image])[0]`.
 
-    `letterbox`: fit a window into the input keeping its aspect (padding the rest with 0)
-    instead of stretching it; `per_class_nms`: suppress only within a class; `use_tiles`: read
-    the square tiles as well as the whole image (bench/detector_recall.py measures each)."""
+    The model is fully convolutional, so by default (`mode="native"`) an image is read once,
+    whole, at its own size rounded to multiples of 32 (`native_size`; KITTI's 1242×375 is
+    1248×384, 2.8 times a 416² input's pixels): a far car keeps its pixels without the seven
+    416² windows (whole image + square tiles) that `mode="tiles"` reads as model/detector.py
+    does. `letterbox`: in tiles mode, fit a window into 416² keeping its aspect instead of
+    stretching it; `per_class_nms`: suppress only within a class (bench/detector_recall.py
+    measures each)."""
 
     def __init__(
         self,
         folder: Path,
         min_score: float = MIN_SCORE,
+        mode: str = "native",
         letterbox: bool = False,
         per_class_nms: bool = True,
-        use_tiles: bool = True,
     ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         self.path = folder / MODEL_FILE
         self.model = load_nanodet(folder)
         self.min_score = min_score
+        self.mode = mode
         self.letterbox = letterbox
         self.per_class_nms = per_class_nms
-        self.use_tiles = use_tiles
-        self._centres = cell_centres()
 
-    def _input(self, image: np.ndarray, window: tuple[int, int, int, int]) -> tuple:
-        """The (416, 416, 3) float32 normalised BGR input for `window` of an RGB `image` (a
-        letterbox pads with the mean colour, 0) and its scale (x, y)."""
-        x, y, w, h = window
-        if self.letterbox:
-            fit = INPUT_SIDE / max(w, h)
-            size = (max(1, round(w * fit)), max(1, round(h * fit)))
-        else:
-            size = (INPUT_SIDE, INPUT_SIDE)
-        shrink = size[0] <= w and size[1] <= h
+    def reads(self, image: int, width: int, height: int) -> list[Read]:
+        """The reads of an image `width` × `height` (index `image` in its batch)."""
+        if self.mode == "native":
+            size = native_size(width, height)
+            return [Read(image, (0, 0, width, height), size, size)]
+        out = []
+        for window in tiles(width, height):
+            _, _, w, h = window
+            fit = INPUT_SIDE / max(w, h) if self.letterbox else 0.0
+            size = (
+                (max(1, round(w * fit)), max(1, round(h * fit)))
+                if self.letterbox
+                else (INPUT_SIDE, INPUT_SIDE)
+            )
+            out.append(Read(image, window, size, (INPUT_SIDE, INPUT_SIDE)))
+        return out
+
+    @staticmethod
+    def _input(image: np.ndarray, read: Read) -> np.ndarray:
+        """The (h, w, 3) float32 normalised BGR input of `read` from an RGB `image`."""
+        x, y, w, h = read.window
+        shrink = read.size[0] <= w and read.size[1] <= h
         pixels = cv2.resize(
             image[y : y + h, x : x + w],
-            size,
+            read.size,
             interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR,
         )
-        tensor = np.zeros((INPUT_SIDE, INPUT_SIDE, 3), dtype=np.float32)
-        tensor[: size[1], : size[0]] = (pixels[..., ::-1].astype(np.float32) - MEAN_BGR) / STD_BGR
-        return tensor, (size[0] / w, size[1] / h)
+        tensor = np.zeros((read.canvas[1], read.canvas[0], 3), dtype=np.float32)
+        tensor[: read.size[1], : read.size[0]] = (
+            pixels[..., ::-1].astype(np.float32) - MEAN_BGR
+        ) / STD_BGR
+        return tensor
 
-    def forward(self, batch: np.ndarray) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """(B, 416, 416, 3) float32 normalised BGR → per stride (scores (B, N, 80), boxes
-        (B, N, 4) in input pixels), run in chunks of CHUNK windows."""
-        parts: list[list[tuple[torch.Tensor, torch.Tensor]]] = []
+    def forward(self, batch: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, h, w, 3) float32 normalised BGR → scores (B, N, 80) and boxes (B, N, 4) in input
+        pixels over all three levels, run in chunks of CHUNK inputs."""
+        height, width = batch.shape[1:3]
+        centres = [cell_centres(height, width, stride) for stride in STRIDES]
+        scores, boxes = [], []
         with torch.inference_mode():
             for start in range(0, len(batch), CHUNK):
                 x = torch.from_numpy(batch[start : start + CHUNK]).permute(0, 3, 1, 2)
                 outputs = self.model(x.contiguous())
-                parts.append(
-                    [
-                        (scores, decode_level(bins, centres, stride))
-                        for (scores, bins), centres, stride in zip(
-                            outputs, self._centres, STRIDES, strict=True
-                        )
-                    ]
+                scores.append(torch.cat([s for s, _ in outputs], dim=1))
+                boxes.append(
+                    torch.cat(
+                        [
+                            decode_level(bins, c, stride)
+                            for (_, bins), c, stride in zip(outputs, centres, STRIDES, strict=True)
+                        ],
+                        dim=1,
+                    )
                 )
-        return [
-            (torch.cat([p[k][0] for p in parts]), torch.cat([p[k][1] for p in parts]))
-            for k in range(len(STRIDES))
-        ]
+        return torch.cat(scores), torch.cat(boxes)
 
     def read(
-        self, images: Sequence[np.ndarray], reads: Sequence[Window]
+        self, images: Sequence[np.ndarray], reads: Sequence[Read]
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        """Every window in `reads` in one batched forward: per window the boxes (M, 4) in its
-        image's pixels, classes (M,) and scores (M,) of the (cell, class) pairs scoring at least
-        `min_score` that no inner window edge cuts."""
-        inputs = [self._input(images[r.image], r.window) for r in reads]
-        levels = self.forward(np.stack([t for t, _ in inputs]))
-        scores = torch.cat([s for s, _ in levels], dim=1).numpy()  # (B, N, 80)
-        boxes = torch.cat([b for _, b in levels], dim=1).numpy()  # (B, N, 4)
-        out = []
-        for k, r in enumerate(reads):
-            cells, classes = np.nonzero(scores[k] >= self.min_score)
-            x, y, _, _ = r.window
-            sx, sy = inputs[k][1]
-            box = boxes[k][cells].astype(np.float64) / (sx, sy, sx, sy) + (x, y, x, y)
-            height, width = images[r.image].shape[:2]
-            whole = ~inner_edge_cut(box, r.window, (width, height))
-            out.append((box[whole], classes[whole], scores[k][cells, classes][whole]))
+        """Every read, batched by input shape (one forward per canvas): per read the boxes
+        (M, 4) in its image's pixels, classes (M,) and scores (M,) of the (cell, class) pairs
+        scoring at least `min_score` that no inner window edge cuts."""
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [None] * len(reads)  # type: ignore[list-item]
+        for canvas in dict.fromkeys(r.canvas for r in reads):
+            group = [k for k, r in enumerate(reads) if r.canvas == canvas]
+            scores, boxes = (
+                t.numpy()
+                for t in self.forward(np.stack([self._input(images[reads[k].image], reads[k])
+                                                for k in group]))
+            )  # fmt: skip
+            for row, k in enumerate(group):
+                r = reads[k]
+                cells, classes = np.nonzero(scores[row] >= self.min_score)
+                x, y, w, h = r.window
+                sx, sy = r.size[0] / w, r.size[1] / h
+                box = boxes[row][cells].astype(np.float64) / (sx, sy, sx, sy) + (x, y, x, y)
+                height, width = images[r.image].shape[:2]
+                whole = ~inner_edge_cut(box, r.window, (width, height))
+                out[k] = (box[whole], classes[whole], scores[row][cells, classes][whole])
         return out
 
     def detect_batch(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
-        """Objects in each (H, W, 3) uint8 RGB image, highest score first; all windows of all
-        images go through the model as one batch."""
+        """Objects in each (H, W, 3) uint8 RGB image, highest score first; the reads of all
+        images go through the model together (one forward per input shape)."""
         for image in images:
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(
                     f"image must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}"
                 )
+            if min(image.shape[:2]) < 1:
+                raise ValueError(f"image is empty: {image.shape}")
         reads = [
-            Window(i, window, (1.0, 1.0))
+            read
             for i, image in enumerate(images)
-            for window in self.windows(image.shape[1], image.shape[0])
+            for read in self.reads(i, image.shape[1], image.shape[0])
         ]
-        if not reads:
-            return []
-        passes = self.read(images, reads)
+        passes = self.read(images, reads) if reads else []
         out: list[list[Detection]] = []
         for i, image in enumerate(images):
             mine = [p for r, p in zip(reads, passes, strict=True) if r.image == i]
@@ -431,18 +467,13 @@ class CocoDetector:
         """Objects in an (H, W, 3) uint8 RGB image, highest score first."""
         return self.detect_batch([image])[0]
 
-    def windows(self, width: int, height: int) -> list[tuple[int, int, int, int]]:
-        """The windows an image is read in: the whole image, then (with `use_tiles`) the
-        square tiles of model/detector.py's `tiles`."""
-        return tiles(width, height) if self.use_tiles else [(0, 0, width, height)]
-
     def _merge(
         self, boxes: np.ndarray, classes: np.ndarray, scores: np.ndarray, width: int, height: int
     ) -> list[Detection]:
         boxes = np.clip(boxes, 0, (width, height, width, height))
         seen = np.all(boxes[:, 2:] - boxes[:, :2] >= 1.0, axis=1)  # at least a pixel inside
         boxes, classes, scores = boxes[seen], classes[seen], scores[seen]
-        if self.per_class_nms:  # each class apart: offset the classes' boxes beyond each other
+        if self.per_class_nms:  # each class apart: its boxes shifted beyond every other class's
             shift = (classes * (max(width, height) + 1.0))[:, None]
             kept = non_max_suppression(boxes + shift, scores, limit=MAX_DETECTIONS)
         else:
@@ -450,16 +481,19 @@ class CocoDetector:
         return [_detection(boxes[i], int(classes[i]), float(scores[i])) for i in kept]
 
     def refine(self, image: np.ndarray, found: Detection) -> Detection:
-        """`found` read again in a square window REFINE_ZOOM times its longest side around it
-        (model/detector.py's `Detector.refine`): the box of that window's detection of the same
-        class overlapping `found` most (IoU ≥ NMS_IOU) at the highest score; `found` itself when
-        there is none. The score stays `found`'s."""
+        """`found` read again in a square window REFINE_ZOOM times its longest side around it,
+        at 416² (model/detector.py's `Detector.refine`): the box of that window's detection of
+        the same class overlapping `found` most (IoU ≥ NMS_IOU) at the highest score; `found`
+        itself when there is none. The score stays `found`'s."""
         height, width = image.shape[:2]
         x1, y1, x2, y2 = found.box
         side = max(1, min(round(REFINE_ZOOM * max(x2 - x1, y2 - y1)), width, height))
         x = int(np.clip(round((x1 + x2 - side) / 2), 0, width - side))
         y = int(np.clip(round((y1 + y2 - side) / 2), 0, height - side))
-        ((boxes, classes, scores),) = self.read([image], [Window(0, (x, y, side, side), (1, 1))])
+        square = (INPUT_SIDE, INPUT_SIDE)
+        ((boxes, classes, scores),) = self.read(
+            [image], [Read(0, (x, y, side, side), square, square)]
+        )
         overlap = box_iou_2d(
             torch.from_numpy(boxes), torch.tensor(found.box, dtype=torch.float64)
         ).numpy()  # (M,)
@@ -529,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
     for node in graph["node"]:
         if node["op"] != "Const":
             shapes = [tensors[n].shape for n in node.get("input", []) if n in tensors]
-            print(node["name"], node["op"], node.get("input", []), shapes)
+            sys.stdout.write(f"{node['name']} {node['op']} {node.get('input', [])} {shapes}\n")
     return 0
 
 
