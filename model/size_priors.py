@@ -87,6 +87,18 @@ TYPICAL: dict[str, tuple[float, float, float]] = {
     "counter": (0.60, 0.90, 2.00),
     "stationery": (0.15, 0.02, 0.05),
     "pillar": (0.40, 1.80, 0.40),
+    # COCO categories the COCO detector finds (model/pipeline/coco_detector.py)
+    "traffic light": (0.30, 0.95, 0.35),
+    "stop sign": (0.05, 0.75, 0.75),
+    "fire hydrant": (0.35, 0.75, 0.35),
+    "bench": (0.55, 0.85, 1.60),
+    "backpack": (0.20, 0.45, 0.32),
+    "suitcase": (0.25, 0.65, 0.42),
+    "plant": (0.40, 0.60, 0.40),
+    "clock": (0.05, 0.30, 0.30),
+    "vase": (0.15, 0.30, 0.15),
+    "keyboard": (0.15, 0.03, 0.45),
+    "phone": (0.01, 0.15, 0.07),
 }
 ALL_PRIORS: dict[str, tuple[float, float, float]] = {**TYPICAL, **SIZE_PRIORS}
 
@@ -135,6 +147,13 @@ SYNONYMS: dict[str, str] = {
     "sneaker": "shoe",
     "desk lamp": "lamp",
     "floor lamp": "lamp",
+    "potted plant": "plant",
+    "houseplant": "plant",
+    "cell phone": "phone",
+    "mobile phone": "phone",
+    "smartphone": "phone",
+    "hydrant": "fire hydrant",
+    "stoplight": "traffic light",
 }
 _NAMES = sorted({*ALL_PRIORS, *SYNONYMS}, key=len, reverse=True)
 _PATTERN = re.compile(r"\b(" + "|".join(re.escape(n) for n in _NAMES) + r")(?:e?s)?\b")

@@ -118,7 +118,6 @@ COCO_NAMES: dict[str, str | None] = {
     "tv": "television",
     "mouse": None,  # a computer mouse: `canonical_category` has no such object
     "wine glass": "cup",
-    "potted plant": None,
 }
 
 
