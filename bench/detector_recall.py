@@ -6,7 +6,7 @@ a van or a truck any road vehicle (car, van, truck, bus) counts ("vehicle hits",
 the strict own-category recall); a cyclist is a person on a bicycle, so a pedestrian or bicycle
 box counts for it. `any` is recall with any detection of any class (localisation alone).
 
-Rows: the Open Images detector (model/detector.py, tiles, at its loaded min score); NanoDet
+Rows: the Open Images detector (model/pipeline/detector.py, tiles, at its loaded min score); NanoDet
 (model/pipeline/coco_detector.py) reading the whole frame once at its own size (`native`, with
 per-class and class-agnostic NMS) and reading 416² windows (`tiles`: the whole frame stretched or
 letterboxed, then square tiles); the union of the Open Images boxes with each NanoDet row's.
@@ -35,9 +35,9 @@ import cv2
 import numpy as np
 import torch
 
-from model.box_fit import box_iou_2d
-from model.detector import Detection, load_detector
+from model.geometry.box_fit import box_iou_2d
 from model.pipeline.coco_detector import CocoDetector, default_dir
+from model.pipeline.detector import Detection, load_detector
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ROAD_VEHICLES = frozenset({"car", "van", "truck", "bus"})

@@ -35,11 +35,11 @@ Decoding (Generalised Focal Loss, Li et al. 2020, as NanoDet uses it): per side 
 right, bottom) a softmax over the 11 bins, its expectation × stride is the distance from the
 cell centre ((col + 0.5) · s, (row + 0.5) · s) to that side.
 
-`CocoDetector` reads windows of an image as `model/detector.py` does (the whole image, then
+`CocoDetector` reads windows of an image as `model/pipeline/detector.py` does (the whole image, then
 square tiles of its short side along the long side; detections cut by an inner tile edge are
 dropped; all windows merged by NMS) and `detect_batch` runs ALL windows of ALL images as one
-batched forward. Its `Detection`s are model/detector.py's: `label` the COCO name, `category`
-the project's (`COCO_NAMES`, `model/size_priors.py` `canonical_category`).
+batched forward. Its `Detection`s are model/pipeline/detector.py's: `label` the COCO name,
+`category` the project's (`COCO_NAMES`, `model/geometry/size_priors.py` `canonical_category`).
 """
 
 from __future__ import annotations
@@ -60,9 +60,10 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from model.box_fit import box_iou_2d
-from model.checkpoint import sha256_file
-from model.detector import (
+from model.geometry.box_fit import box_iou_2d
+from model.geometry.size_priors import canonical_category
+from model.loaders.checkpoint import sha256_file
+from model.pipeline.detector import (
     NMS_IOU,
     REFINE_ZOOM,
     Detection,
@@ -70,7 +71,6 @@ from model.detector import (
     non_max_suppression,
     tiles,
 )
-from model.size_priors import canonical_category
 
 logger = logging.getLogger(__name__)
 
@@ -337,10 +337,10 @@ class CocoDetector:
     The model is fully convolutional, so by default (`mode="native"`) an image is read once,
     whole, at its own size rounded to multiples of 32 (`native_size`; KITTI's 1242×375 is
     1248×384, 2.8 times a 416² input's pixels): a far car keeps its pixels without the seven
-    416² windows (whole image + square tiles) that `mode="tiles"` reads as model/detector.py
-    does. `letterbox`: in tiles mode, fit a window into 416² keeping its aspect instead of
-    stretching it; `per_class_nms`: suppress only within a class (bench/detector_recall.py
-    measures each)."""
+    416² windows (whole image + square tiles) that `mode="tiles"` reads as
+    model/pipeline/detector.py does. `letterbox`: in tiles mode, fit a window into 416²
+    keeping its aspect instead of stretching it; `per_class_nms`: suppress only within a class
+    (bench/detector_recall.py measures each)."""
 
     def __init__(
         self,
@@ -481,9 +481,9 @@ class CocoDetector:
 
     def refine(self, image: np.ndarray, found: Detection) -> Detection:
         """`found` read again in a square window REFINE_ZOOM times its longest side around it,
-        at 416² (model/detector.py's `Detector.refine`): the box of that window's detection of
-        the same class overlapping `found` most (IoU ≥ NMS_IOU) at the highest score; `found`
-        itself when there is none. The score stays `found`'s."""
+        at 416² (model/pipeline/detector.py's `Detector.refine`): the box of that window's
+        detection of the same class overlapping `found` most (IoU ≥ NMS_IOU) at the highest
+        score; `found` itself when there is none. The score stays `found`'s."""
         height, width = image.shape[:2]
         x1, y1, x2, y2 = found.box
         side = max(1, min(round(REFINE_ZOOM * max(x2 - x1, y2 - y1)), width, height))

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from model.box_fit import box_iou_2d
+from model.geometry.box_fit import box_iou_2d
+from model.geometry.size_priors import ALL_PRIORS
 from model.pipeline.coco_detector import (
     BINS,
     INPUT_SIDE,
@@ -34,7 +35,6 @@ from model.pipeline.coco_detector import (
     project_category,
     read_graph_weights,
 )
-from model.size_priors import ALL_PRIORS
 from tests.shared_data import shared_data_dir
 
 REAL_DEV = shared_data_dir() / "real_dev"
