@@ -37,7 +37,7 @@ import torch
 
 from model.geometry.box_fit import box_iou_2d
 from model.pipeline.coco_detector import CocoDetector, default_dir
-from model.pipeline.detector import Detection, load_detector
+from model.pipeline.detector import Detection, default_path, load_detector
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ROAD_VEHICLES = frozenset({"car", "van", "truck", "bus"})
@@ -128,7 +128,7 @@ def main() -> int:
     folder = default_dir()
     if folder is None:
         sys.exit("no COCO detector: run `make setup`")
-    oi = load_detector()
+    oi = load_detector(default_path())  # the Open Images detector (no path: the COCO one)
     coco = {
         "nanodet_native": CocoDetector(folder),
         "nanodet_native_agnostic_nms": CocoDetector(folder, per_class_nms=False),

@@ -51,12 +51,23 @@ def main(argv: list[str] | None = None) -> int:
         return refine(image, found)
 
     detector.refine = counting_refine  # type: ignore[method-assign]
+    if hasattr(detector, "refine_batch"):  # the COCO detector refines a batch's boxes at once
+        refine_batch = detector.refine_batch
+
+        def counting_refine_batch(found):  # type: ignore[no-untyped-def]
+            nonlocal fired
+            fired += len(found)
+            return refine_batch(found)
+
+        detector.refine_batch = counting_refine_batch  # type: ignore[method-assign]
     rows = []
     for prompt in args.prompts:
         samples = eval_samples(args.data, prompt, {})
         for threshold in [None, *args.thresholds]:
             grounder.detector = None if threshold is None else detector
             detector.min_score = MIN_SCORE[prompt] = threshold or 0.0
+            if hasattr(detector, "prompt_min_score"):  # the COCO detector's own thresholds
+                detector.prompt_min_score = {**detector.prompt_min_score, prompt: threshold or 0.0}
             fired = 0
             with torch.inference_mode():
                 metrics = evaluate(grounder, samples, prompt)

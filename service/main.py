@@ -190,8 +190,13 @@ async def _load(app: FastAPI) -> None:
                 settings.preprocess_processes,
                 grounder.config.to_dict(),
                 grounder.tokenizer.to_dict(),
-                None if grounder.detector is None else str(grounder.detector.path),
+                # A batched detector runs in the worker over each batch (`Grounder.ground`):
+                # the pool only marks captions and points for it.
+                None
+                if grounder.detector is None or grounder.detects_in_batches
+                else str(grounder.detector.path),
                 settings.detector_threads,
+                grounder.detects_in_batches,
             )
             state.preprocess_pool = await anyio.to_thread.run_sync(start)
         start_service = functools.partial(

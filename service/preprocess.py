@@ -33,6 +33,7 @@ def _initialise(
     tokenizer: dict[str, Any],
     detector: str | None = None,
     detector_threads: int = 1,
+    detect_later: bool = False,
 ) -> None:
     global _prepare
     from pathlib import Path
@@ -56,6 +57,7 @@ def _initialise(
         config=LLMI3DConfig.from_dict(config),
         tokenizer=tokenizer_from_dict(tokenizer),
         detector=None if detector is None else Detector(Path(detector), parallel=detector_threads),
+        detect_later=detect_later,
     )
 
 
@@ -77,14 +79,17 @@ def start_pool(
     tokenizer: dict[str, Any],
     detector: str | None = None,
     detector_threads: int = 1,
+    detect_later: bool = False,
 ) -> ProcessPoolExecutor:
     """`detector`: the path of the serving model's 2D detector file, if it has one, read with
-    `detector_threads` windows at once in each process."""
+    `detector_threads` windows at once in each process; `detect_later`: the serving model
+    detects in batches (the COCO detector, `Grounder.ground`), so captions and points are only
+    marked `pending` here."""
     pool = ProcessPoolExecutor(
         max_workers=processes,
         mp_context=multiprocessing.get_context("spawn"),  # no fork of a process with threads
         initializer=_initialise,
-        initargs=(config, tokenizer, detector, detector_threads),
+        initargs=(config, tokenizer, detector, detector_threads, detect_later),
     )
     # Start the processes now (imports take seconds), not on the first request.
     for future in [pool.submit(int, 0) for _ in range(processes)]:

@@ -15,6 +15,17 @@ Task = Literal["ground", "vqa"]
 
 
 @dataclass(frozen=True, eq=False)
+class PendingDetection:
+    """A caption or point prompt whose 2D box the batch's detection step will look for
+    (`model/pipeline/processor.py` `detect_pending`, run by `Grounder.ground`): the original
+    image and the prompt."""
+
+    image: np.ndarray  # (H, W, 3) uint8 RGB
+    text: str
+    point_2d: tuple[float, float] | None
+
+
+@dataclass(frozen=True, eq=False)
 class TrainingTargets:
     """What `LLMI3D.loss` compares against, for one prepared input."""
 
@@ -56,6 +67,8 @@ class PreparedInput:
     # the
     # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
     detected: bool = False
+    # Set when the detector runs batched over a batch's prompts (`Grounder.ground`), not here.
+    pending: PendingDetection | None = None
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""

@@ -90,7 +90,11 @@ STEM = 32  # the stem's channels
 # Per CSP stage (strides 4, 8, 16, 32): its first conv's channels and its number of blocks.
 STAGES: tuple[tuple[int, int], ...] = ((32, 1), (64, 2), (128, 2), (256, 3))
 PAN_CHANNELS = 128
-MIN_SCORE = 0.35  # NanoDet's own demo threshold; the prompt thresholds are the caller's
+MIN_SCORE = 0.35  # NanoDet's own demo threshold
+# The least score a detection needs to stand for a prompt (model/pipeline/detector.py
+# `prompt_choice`): NanoDet's demo threshold for both kinds, not yet chosen on synthetic scenes
+# as the Open Images detector's were (bench/detector_threshold.py).
+PROMPT_MIN_SCORE: dict[str, float] = {"caption": 0.35, "point": 0.35}
 MAX_DETECTIONS = 100
 MEAN_BGR = np.array([103.53, 116.28, 123.675], dtype=np.float32)
 STD_BGR = np.array([57.375, 57.12, 58.395], dtype=np.float32)
@@ -355,6 +359,7 @@ class CocoDetector:
         self.path = folder / MODEL_FILE
         self.model = load_nanodet(folder)
         self.min_score = min_score
+        self.prompt_min_score = PROMPT_MIN_SCORE
         self.mode = mode
         self.letterbox = letterbox
         self.per_class_nms = per_class_nms
@@ -480,29 +485,45 @@ class CocoDetector:
         return [_detection(boxes[i], int(classes[i]), float(scores[i])) for i in kept]
 
     def refine(self, image: np.ndarray, found: Detection) -> Detection:
-        """`found` read again in a square window REFINE_ZOOM times its longest side around it,
-        at 416² (model/pipeline/detector.py's `Detector.refine`): the box of that window's
-        detection of the same class overlapping `found` most (IoU ≥ NMS_IOU) at the highest
-        score; `found` itself when there is none. The score stays `found`'s."""
-        height, width = image.shape[:2]
-        x1, y1, x2, y2 = found.box
-        side = max(1, min(round(REFINE_ZOOM * max(x2 - x1, y2 - y1)), width, height))
-        x = int(np.clip(round((x1 + x2 - side) / 2), 0, width - side))
-        y = int(np.clip(round((y1 + y2 - side) / 2), 0, height - side))
+        """`found` read again, zoomed (`refine_batch`)."""
+        return self.refine_batch([(image, found)])[0]
+
+    def refine_batch(self, found: Sequence[tuple[np.ndarray, Detection]]) -> list[Detection]:
+        """Each (image, detection) read again in a square window REFINE_ZOOM times the box's
+        longest side around it, at 416², all in one batched forward (model/pipeline/detector.py's
+        `Detector.refine`): the box of that window's detection of the same class overlapping the
+        found one most (IoU ≥ NMS_IOU) at the highest score; the found one itself when there is
+        none. The score stays the found one's."""
         square = (INPUT_SIDE, INPUT_SIDE)
-        ((boxes, classes, scores),) = self.read(
-            [image], [Read(0, (x, y, side, side), square, square)]
-        )
-        overlap = box_iou_2d(
-            torch.from_numpy(boxes), torch.tensor(found.box, dtype=torch.float64)
-        ).numpy()  # (M,)
-        candidates = np.flatnonzero((classes == LABELS.index(found.label)) & (overlap >= NMS_IOU))
-        if len(candidates) == 0:
-            return found
-        box = np.clip(boxes[candidates[np.argmax(scores[candidates])]], 0, (width, height) * 2)
-        if np.any(box[2:] - box[:2] < 1.0):
-            return found
-        return _detection(box, LABELS.index(found.label), found.score)
+        reads = []
+        for k, (image, detection) in enumerate(found):
+            height, width = image.shape[:2]
+            x1, y1, x2, y2 = detection.box
+            side = max(1, min(round(REFINE_ZOOM * max(x2 - x1, y2 - y1)), width, height))
+            x = int(np.clip(round((x1 + x2 - side) / 2), 0, width - side))
+            y = int(np.clip(round((y1 + y2 - side) / 2), 0, height - side))
+            reads.append(Read(k, (x, y, side, side), square, square))
+        images = [image for image, _ in found]
+        out = []
+        for (image, detection), (boxes, classes, scores) in zip(
+            found, self.read(images, reads) if reads else [], strict=True
+        ):
+            height, width = image.shape[:2]
+            overlap = box_iou_2d(
+                torch.from_numpy(boxes), torch.tensor(detection.box, dtype=torch.float64)
+            ).numpy()  # (M,)
+            same = classes == LABELS.index(detection.label)
+            candidates = np.flatnonzero(same & (overlap >= NMS_IOU))
+            box = (
+                np.clip(boxes[candidates[np.argmax(scores[candidates])]], 0, (width, height) * 2)
+                if len(candidates)
+                else None
+            )
+            if box is None or np.any(box[2:] - box[:2] < 1.0):
+                out.append(detection)
+            else:
+                out.append(_detection(box, LABELS.index(detection.label), detection.score))
+        return out
 
 
 def _detection(box: np.ndarray, label_index: int, score: float) -> Detection:

@@ -107,6 +107,12 @@ OPENIMAGES_NAMES: dict[str, str | None] = {
 }
 # The caption categories a "Vehicle" detection may be (Open Images' Vehicle holds them all).
 VEHICLES = frozenset({"car", "van", "truck", "bus", "tram", "trailer", "construction vehicle"})
+# The caption categories a detection of another category may be: neither label set has "van",
+# which detectors see as a car or a truck (model/pipeline/coco_detector.py).
+ALSO_MATCHES: dict[str, frozenset[str]] = {
+    "car": frozenset({"van"}),
+    "truck": frozenset({"van", "trailer", "construction vehicle"}),
+}
 
 INPUT_SIDE = 300
 # The least score a detection needs to stand for a prompt, per prompt kind, chosen on synthetic
@@ -134,7 +140,11 @@ class Detection:
         """Whether this detection can be an object of the caption's `category`."""
         if category is None:
             return False
-        return category == self.category or (self.label == "Vehicle" and category in VEHICLES)
+        return (
+            category == self.category
+            or (self.label == "Vehicle" and category in VEHICLES)
+            or category in ALSO_MATCHES.get(self.category or "", ())
+        )
 
     def contains(self, point: Sequence[float]) -> bool:
         x1, y1, x2, y2 = self.box
@@ -380,10 +390,20 @@ def _detection(box: np.ndarray, label_index: int, score: float) -> Detection:
     )
 
 
-def load_detector(path: Path | None = None, parallel: int = 1) -> Detector | None:
-    """The detector at `path` (default: `default_path()`) reading `parallel` windows at once
-    (`Detector`), or None with one log line saying why (then captions and points are grounded
-    without a 2D box, as before)."""
+def load_detector(path: Path | None = None, parallel: int = 1) -> Any:
+    """The 2D detector for caption and point prompts, or None with one log line saying why
+    (then captions and points are grounded without a 2D box, as before).
+
+    With no `path`: the COCO-80 detector (model/pipeline/coco_detector.py, batched; `parallel`
+    does not apply: it runs on the calling thread's torch threads) when `make setup` put its
+    files in place, else the Open Images one at `default_path()`. $LLMI3D_DETECTOR_PATH set
+    empty turns both off. With a `path`: the Open Images detector there, reading `parallel`
+    windows at once (`Detector`)."""
+    if path is None and default_path() is not None:
+        from model.pipeline.coco_detector import load_coco_detector
+
+        if (coco := load_coco_detector()) is not None:
+            return coco
     path = path or default_path()
     if path is None:
         logger.info("2D detector off (%s is empty): captions and points get no 2D box", ENV_PATH)
@@ -428,13 +448,21 @@ def choose_detection(
 def prompted_box(
     detector: Detector, image: np.ndarray, caption: str, point: Sequence[float] | None = None
 ) -> Detection | None:
-    """The 2D box a caption or point prompt means: detect, keep what scores at least the prompt
-    kind's `MIN_SCORE`, choose (`choose_detection`), refine."""
-    least = MIN_SCORE["caption" if point is None else "point"]
-    found = choose_detection(
-        [d for d in detector.detect(image) if d.score >= least], caption, point
-    )
+    """The 2D box a caption or point prompt means: detect, choose (`prompt_choice`), refine."""
+    found = prompt_choice(detector, detector.detect(image), caption, point)
     return None if found is None else detector.refine(image, found)
+
+
+def prompt_choice(
+    detector: Any, detections: Sequence[Detection], caption: str, point: Sequence[float] | None
+) -> Detection | None:
+    """Of an image's detections, the one a caption or point prompt means among those scoring
+    at least the prompt kind's least score (the detector's `prompt_min_score`, else
+    `MIN_SCORE`), or None (`choose_detection`)."""
+    least = getattr(detector, "prompt_min_score", MIN_SCORE)[
+        "caption" if point is None else "point"
+    ]
+    return choose_detection([d for d in detections if d.score >= least], caption, point)
 
 
 def unpack(package: Path, out: Path) -> Path:

@@ -55,7 +55,7 @@ from model.network.lora import merge_lora
 from model.network.text3d import parse_box_text
 from model.network.tokenizer import StreamDecoderLike, Tokenizer
 from model.pipeline.detector import Detector, load_detector
-from model.pipeline.processor import GroundingInput, prepare_input
+from model.pipeline.processor import GroundingInput, detect_pending, prepare_input
 from model.pipeline.region_reader import RegionModel, load_region
 
 logger = logging.getLogger(__name__)
@@ -238,8 +238,17 @@ class Grounder:
         self.config = new
 
     def prepare(self, item: GroundingInput) -> PreparedInput:
-        """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""
-        return prepare_input(item, self.config, self.tokenizer, self.detector)
+        """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe). A detector
+        that reads in batches (`detect_batch`: the COCO one) is left to `ground`, which looks
+        for all of a batch's caption and point boxes in one batched forward."""
+        later = self.detects_in_batches
+        detector = None if later else self.detector
+        return prepare_input(item, self.config, self.tokenizer, detector, detect_later=later)
+
+    @property
+    def detects_in_batches(self) -> bool:
+        """Whether `ground` runs the 2D detector over each batch (`detect_pending`)."""
+        return hasattr(self.detector, "detect_batch")
 
     # ------------------------------------------------------------------------- grounding
 
@@ -250,6 +259,7 @@ class Grounder:
         for item in batch:
             if item.task != "ground":
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
+        batch = detect_pending(batch, self.detector)
         if self.config.box_decoding == "text":
             return self._ground_text(batch)
         with self._inference():

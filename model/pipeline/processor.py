@@ -5,13 +5,16 @@ transformers' `processing_llava.py` beside `modeling_llava.py`).
 validates the prompt, draws the visual prompt (box / point) on a copy of the image, letterboxes
 it to the HR and LR canvases (cv2.INTER_AREA), maps K into the HR canvas, tokenizes the chat
 prompt and, for a caption or point with no box, asks the 2D detector for one
-(`model/pipeline/detector.py`). The preprocessing pool's processes run only this.
+(`model/pipeline/detector.py`), or with `detect_later` leaves that to `detect_pending`, which
+`Grounder.ground` runs over a whole batch: one batched detector forward for all its prompts
+(model/pipeline/coco_detector.py `detect_batch`). The preprocessing pool's processes run only
+`prepare_input`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -22,9 +25,9 @@ from model import geometry
 from model.geometry.ground_plane import normalise_plane
 from model.geometry.size_priors import size_prior
 from model.network.config import LLMI3DConfig
-from model.network.inputs import PreparedInput, Task
+from model.network.inputs import PendingDetection, PreparedInput, Task
 from model.network.tokenizer import Tokenizer
-from model.pipeline.detector import Detector, prompted_box
+from model.pipeline.detector import Detector, prompt_choice, prompted_box
 from model.pipeline.region_reader import box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
@@ -161,20 +164,28 @@ def prepare_input(
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
     detector: Detector | None = None,
+    detect_later: bool = False,
 ) -> PreparedInput:
     """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
 
     With a `detector`, a caption or point prompt to ground with no box gets the detector's box
-    for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry."""
+    for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry. With
+    `detect_later` (and no `detector`) such a prompt is marked `pending` instead, for
+    `detect_pending` to look for its box with the rest of its batch."""
     if item.task not in ("ground", "vqa"):
         raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
-    box, found = item.box_2d, None
+    box, found, pending = item.box_2d, None, None
     if detector is not None and item.task == "ground" and box is None:
         found = prompted_box(detector, item.image, item.text, item.point_2d)
         box = None if found is None else found.box
+    elif detect_later and item.task == "ground" and box is None:
+        point = (
+            None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
+        )
+        pending = PendingDetection(item.image, item.text, point)
     ids = prompt_ids(tokenizer, config, item.text, item.history)
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
@@ -196,8 +207,41 @@ def prepare_input(
         label=item.text,
         ground_plane=plane,
         detected=found is not None,
+        pending=pending,
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
+
+
+def detect_pending(batch: list[PreparedInput], detector: Any) -> list[PreparedInput]:
+    """`batch` with every `pending` prompt's 2D box looked for: ALL their images in one
+    `detector.detect_batch` call, the prompts' detections chosen (`prompt_choice`), the chosen
+    ones refined together (`refine_batch`), and each found box made the prompt's geometry as
+    `prepare_input` makes it. Without a detector the prompts stay boxless."""
+    waiting = [i for i, item in enumerate(batch) if item.pending is not None]
+    if not waiting:
+        return batch
+    out = list(batch)
+    if detector is None:
+        for i in waiting:
+            out[i] = replace(batch[i], pending=None)
+        return out
+    prompts = [batch[i].pending for i in waiting]
+    detections = detector.detect_batch([p.image for p in prompts])  # type: ignore[union-attr]
+    chosen = [
+        (k, found)
+        for k, (p, found_in) in enumerate(zip(prompts, detections, strict=True))
+        if (found := prompt_choice(detector, found_in, p.text, p.point_2d)) is not None  # type: ignore[union-attr]
+    ]
+    refined = detector.refine_batch([(prompts[k].image, found) for k, found in chosen])
+    boxes = {k: found.box for (k, _), found in zip(chosen, refined, strict=True)}
+    for k, i in enumerate(waiting):
+        p, item = prompts[k], batch[i]
+        if k not in boxes:
+            out[i] = replace(item, pending=None)
+            continue
+        geometry_ = _prompt_geometry(p.image, item.K_image, boxes[k], p.point_2d, p.text)
+        out[i] = replace(item, pending=None, detected=True, **geometry_)
+    return out
 
 
 def _prompt_geometry(

@@ -35,6 +35,10 @@ from model.pipeline.coco_detector import (
     project_category,
     read_graph_weights,
 )
+from model.pipeline.detector import Detection, choose_detection, prompted_box
+from model.pipeline.grounder import Grounder
+from model.pipeline.processor import GroundingInput, detect_pending
+from tests.model.test_inference import intrinsics
 from tests.shared_data import shared_data_dir
 
 REAL_DEV = shared_data_dir() / "real_dev"
@@ -265,3 +269,65 @@ def test_refine_keeps_a_car_on_its_car(detector: CocoDetector) -> None:
     assert refined.label == "car" and refined.score == car.score
     assert iou(refined.box, car.box) >= 0.5
     assert math.isfinite(sum(refined.box))
+
+
+# ---------------------------------------------------------------------------- the batched seam
+
+
+class CountingCoco(CocoDetector):
+    """The real COCO detector, counting its batched calls."""
+
+    def __init__(self) -> None:
+        super().__init__(model_dir())
+        self.detect_calls: list[int] = []
+        self.refine_calls: list[int] = []
+
+    def detect_batch(self, images):  # type: ignore[no-untyped-def]
+        self.detect_calls.append(len(images))
+        return super().detect_batch(images)
+
+    def refine_batch(self, found):  # type: ignore[no-untyped-def]
+        self.refine_calls.append(len(found))
+        return super().refine_batch(found)
+
+
+def test_a_batch_of_captions_is_detected_in_one_call_when_grounded() -> None:
+
+    frame = rgb(KITTI / "000007.png")
+    K = intrinsics(1242, 375, 721.5)
+    grounder = Grounder.from_pretrained("tiny")
+    coco = CountingCoco()
+    grounder.detector = coco  # type: ignore[assignment]
+    assert grounder.detects_in_batches
+    car = kitti_cars()[1]
+    point = ((car[0] + car[2]) / 2, (car[1] + car[3]) / 2)
+    prompts = [
+        GroundingInput(frame, K, "the car on the left"),
+        GroundingInput(frame, K, "that", None, point),
+        GroundingInput(frame, K, "the giraffe"),  # no such detection: stays boxless
+        GroundingInput(frame, K, "the car", (10.0, 10.0, 60.0, 40.0)),  # a box: no detection
+    ]
+    items = [grounder.prepare(p) for p in prompts]
+    assert [i.pending is not None for i in items] == [True, True, True, False]
+    assert not any(i.detected for i in items) and coco.detect_calls == []
+    predictions = grounder.ground(items)
+    assert coco.detect_calls == [3] and coco.refine_calls == [2]  # one batched call each
+    assert [p.depth_sources[-1] == "detector" for p in predictions] == [True, True, False, False]
+    # The same boxes as detecting each prompt alone (`prompted_box`, model/pipeline/detector.py).
+    resolved = detect_pending(items, coco)
+    for prompt, item in zip(prompts[:2], resolved[:2], strict=True):
+        alone = prompted_box(coco, frame, prompt.text, prompt.point_2d)
+        assert alone is not None and item.detected
+        np.testing.assert_allclose(item.box_2d, alone.box, atol=1e-4)
+    assert iou(resolved[1].box_2d, car) >= 0.5  # the point's car
+    assert resolved[2].box_2d is None and not resolved[2].detected
+    assert resolved[3].box_2d == (10.0, 10.0, 60.0, 40.0)
+
+
+def test_a_van_caption_takes_a_car_or_truck_detection() -> None:
+    car = Detection((0, 0, 10, 10), "car", "car", 0.6)
+    truck = Detection((20, 0, 40, 10), "truck", "truck", 0.7)
+    person = Detection((50, 0, 55, 10), "person", "pedestrian", 0.9)
+    assert choose_detection([car, truck, person], "the white van") is truck
+    assert choose_detection([car, person], "the van") is car
+    assert choose_detection([truck, person], "the car") is None
