@@ -45,12 +45,13 @@ batched forward. Its `Detection`s are model/pipeline/detector.py's: `label` the 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
 import os
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -353,9 +354,15 @@ class CocoDetector:
         mode: str = "native",
         letterbox: bool = False,
         per_class_nms: bool = True,
+        parallel: int | None = None,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if parallel is not None and parallel < 1:
+            raise ValueError(f"parallel must be >= 1, got {parallel}")
+        # Torch threads the forward runs on (None: the calling thread's setting), set around
+        # each forward and put back after it (the serving worker's model may use another count).
+        self.parallel = parallel
         self.path = folder / MODEL_FILE
         self.model = load_nanodet(folder)
         self.min_score = min_score
@@ -403,7 +410,10 @@ class CocoDetector:
         height, width = batch.shape[1:3]
         centres = [cell_centres(height, width, stride) for stride in STRIDES]
         scores, boxes = [], []
-        with torch.inference_mode():
+        threads = torch.get_num_threads()
+        if self.parallel is not None:
+            torch.set_num_threads(self.parallel)
+        with torch.inference_mode(), _restore_threads(threads):
             for start in range(0, len(batch), CHUNK):
                 x = torch.from_numpy(batch[start : start + CHUNK]).permute(0, 3, 1, 2)
                 outputs = self.model(x.contiguous())
@@ -526,6 +536,15 @@ class CocoDetector:
         return out
 
 
+@contextlib.contextmanager
+def _restore_threads(threads: int) -> Iterator[None]:
+    try:
+        yield
+    finally:
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+
+
 def _detection(box: np.ndarray, label_index: int, score: float) -> Detection:
     label = LABELS[label_index]
     return Detection(
@@ -536,8 +555,11 @@ def _detection(box: np.ndarray, label_index: int, score: float) -> Detection:
     )
 
 
-def load_coco_detector(folder: Path | None = None) -> CocoDetector | None:
-    """The detector in `folder` (default: `default_dir()`), or None with one log line why."""
+def load_coco_detector(
+    folder: Path | None = None, parallel: int | None = None
+) -> CocoDetector | None:
+    """The detector in `folder` (default: `default_dir()`) on `parallel` torch threads, or None
+    with one log line why."""
     folder = folder or default_dir()
     if folder is None:
         logger.info("COCO detector off (%s is empty)", ENV_PATH)
@@ -552,7 +574,7 @@ def load_coco_detector(folder: Path | None = None) -> CocoDetector | None:
         )
         return None
     try:
-        return CocoDetector(folder)
+        return CocoDetector(folder, parallel=parallel)
     except (ValueError, OSError, KeyError) as err:
         logger.warning("COCO detector not loaded (%s)", err)
         return None

@@ -394,15 +394,15 @@ def load_detector(path: Path | None = None, parallel: int = 1) -> Any:
     """The 2D detector for caption and point prompts, or None with one log line saying why
     (then captions and points are grounded without a 2D box, as before).
 
-    With no `path`: the COCO-80 detector (model/pipeline/coco_detector.py, batched; `parallel`
-    does not apply: it runs on the calling thread's torch threads) when `make setup` put its
-    files in place, else the Open Images one at `default_path()`. $LLMI3D_DETECTOR_PATH set
+    With no `path`: the COCO-80 detector (model/pipeline/coco_detector.py, batched, its forward
+    on `parallel` torch threads) when `make setup` put its files in place, else the Open Images
+    one at `default_path()`. $LLMI3D_DETECTOR_PATH set
     empty turns both off. With a `path`: the Open Images detector there, reading `parallel`
     windows at once (`Detector`)."""
     if path is None and default_path() is not None:
         from model.pipeline.coco_detector import load_coco_detector
 
-        if (coco := load_coco_detector()) is not None:
+        if (coco := load_coco_detector(parallel=parallel)) is not None:
             return coco
     path = path or default_path()
     if path is None:

@@ -93,6 +93,12 @@ def test_a_pool_process_prepares_with_the_serving_models_detector(
     assert item.detected and item.box_2d is not None
     preprocess._initialise(tiny.config.to_dict(), tiny.tokenizer.to_dict())
     assert not preprocess.prepare_in_pool(GroundingInput(rgb, K, "the car")).detected
+    # A serving model whose detector reads in batches (the COCO one) detects in its worker,
+    # over each batch (`Grounder.ground`): the pool only marks the caption for it.
+    preprocess._initialise(tiny.config.to_dict(), tiny.tokenizer.to_dict(), None, 1, True)
+    item = preprocess.prepare_in_pool(GroundingInput(rgb, K, "the car"))
+    assert item.pending is not None and item.pending.image is rgb
+    assert not item.detected and item.box_2d is None
 
 
 @pytest.mark.parametrize(
