@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -107,20 +108,27 @@ def evaluate(images, detect: Callable[[np.ndarray], list[Detection]]) -> dict:
     return out
 
 
-def median_ms(run: Callable[[], object], frames: int, repeats: int) -> float:
+def median_ms(run: Callable[[], object], frames: int, repeats: int) -> dict[str, float]:
+    """Per frame: the median and least wall time and the median CPU time of this process (on a
+    shared machine the wall time also holds the waits for a core)."""
     run()  # warm-up
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         run()
-        times.append((time.perf_counter() - start) * 1000 / frames)
-    return round(statistics.median(times), 1)
+        wall.append((time.perf_counter() - start) * 1000 / frames)
+        cpu.append((time.process_time() - start_cpu) * 1000 / frames)
+    return {
+        "wall_median": round(statistics.median(wall), 1),
+        "wall_min": round(min(wall), 1),
+        "cpu_median": round(statistics.median(cpu), 1),
+    }
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--data", type=Path, default=Path("../shared/data/real_dev/annotations.json"))
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--out", type=Path, default=RESULTS / "detector_recall.json")
     args = p.parse_args()
     torch.set_num_threads(1)
@@ -177,6 +185,7 @@ def main() -> int:
         "timing_kitti_frames": len(kitti),
         "timing": timing,
         "torch": torch.__version__,
+        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -116,6 +116,7 @@ LABELS: tuple[str, ...] = (
     "microwave", "oven", "toaster", "sink", "refrigerator", "book", "clock", "vase", "scissors",
     "teddy bear", "hair drier", "toothbrush",
 )  # fmt: skip
+RIDER_LABEL = "cyclist"  # a person on a bicycle or motorcycle (`riders`), not a COCO class
 # COCO names whose project name is not their own (None: no project category); the rest go
 # through `canonical_category` as they are ("person" → "pedestrian", "couch" → "sofa").
 COCO_NAMES: dict[str, str | None] = {
@@ -492,7 +493,8 @@ class CocoDetector:
             kept = non_max_suppression(boxes + shift, scores, limit=MAX_DETECTIONS)
         else:
             kept = non_max_suppression(boxes, scores, limit=MAX_DETECTIONS)
-        return [_detection(boxes[i], int(classes[i]), float(scores[i])) for i in kept]
+        found = [_detection(boxes[i], int(classes[i]), float(scores[i])) for i in kept]
+        return sorted(found + riders(found), key=lambda d: -d.score)
 
     def refine(self, image: np.ndarray, found: Detection) -> Detection:
         """`found` read again, zoomed (`refine_batch`)."""
@@ -522,6 +524,9 @@ class CocoDetector:
             overlap = box_iou_2d(
                 torch.from_numpy(boxes), torch.tensor(detection.box, dtype=torch.float64)
             ).numpy()  # (M,)
+            if detection.label not in LABELS:  # a composed one (`riders`): kept as it is
+                out.append(detection)
+                continue
             same = classes == LABELS.index(detection.label)
             candidates = np.flatnonzero(same & (overlap >= NMS_IOU))
             box = (
@@ -534,6 +539,28 @@ class CocoDetector:
             else:
                 out.append(_detection(box, LABELS.index(detection.label), detection.score))
         return out
+
+
+def riders(detections: Sequence[Detection]) -> list[Detection]:
+    """Cyclists composed from the detections: COCO has no cyclist, and a KITTI-style cyclist box
+    holds the rider and the bicycle. For each bicycle or motorcycle, the highest-scoring person
+    whose box's bottom lies within the vehicle's height and whose centre lies over its width:
+    their union, labelled "cyclist", at the lower of the two scores."""
+    people = [d for d in detections if d.label == "person"]
+    out = []
+    for bike in (d for d in detections if d.label in ("bicycle", "motorcycle")):
+        bx1, by1, bx2, by2 = bike.box
+        on = [
+            p for p in people
+            if bx1 <= (p.box[0] + p.box[2]) / 2 <= bx2 and by1 <= p.box[3] <= by2
+        ]  # fmt: skip
+        if not on:
+            continue
+        rider = max(on, key=lambda p: p.score)
+        box = (min(bx1, rider.box[0]), min(by1, rider.box[1]), max(bx2, rider.box[2]), by2)
+        score = min(bike.score, rider.score)
+        out.append(Detection(box, RIDER_LABEL, canonical_category(RIDER_LABEL), score))
+    return out
 
 
 @contextlib.contextmanager

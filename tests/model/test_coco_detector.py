@@ -34,6 +34,7 @@ from model.pipeline.coco_detector import (
     native_size,
     project_category,
     read_graph_weights,
+    riders,
 )
 from model.pipeline.detector import Detection, choose_detection, prompted_box
 from model.pipeline.grounder import Grounder
@@ -331,3 +332,14 @@ def test_a_van_caption_takes_a_car_or_truck_detection() -> None:
     assert choose_detection([car, truck, person], "the white van") is truck
     assert choose_detection([car, person], "the van") is car
     assert choose_detection([truck, person], "the car") is None
+
+
+def test_a_person_on_a_bicycle_is_also_a_cyclist() -> None:
+    bike = Detection((300, 220, 380, 330), "bicycle", "bicycle", 0.6)
+    rider = Detection((305, 150, 375, 300), "person", "pedestrian", 0.5)
+    walker = Detection((100, 150, 130, 300), "person", "pedestrian", 0.9)  # not on it
+    (cyclist,) = riders([bike, rider, walker])
+    assert cyclist.box == (300, 150, 380, 330) and cyclist.score == 0.5
+    assert cyclist.category == "cyclist" and cyclist.label == "cyclist"
+    assert riders([rider, walker]) == [] and riders([bike, walker]) == []
+    assert choose_detection([bike, rider, walker, cyclist], "the cyclist") is cyclist
