@@ -99,7 +99,11 @@ PROMPT_MIN_SCORE: dict[str, float] = {"caption": 0.35, "point": 0.35}
 MAX_DETECTIONS = 100
 MEAN_BGR = np.array([103.53, 116.28, 123.675], dtype=np.float32)
 STD_BGR = np.array([57.375, 57.12, 58.395], dtype=np.float32)
-CHUNK = 16  # inputs per forward: a bound on memory
+# The most input pixels one forward takes (more inputs run as further forwards): on CPU a
+# larger batch costs MORE per frame (bench/results/detector_recall.json: a KITTI frame 183 ms
+# CPU alone, 252 ms each in a batch of 8, one thread), so by default one KITTI frame's worth;
+# `chunk_pixels=None` puts every input of a call in one forward (for an accelerator).
+CHUNK_PIXELS = 1248 * 384
 MAX_PIXELS = 1248 * 384  # the most pixels a whole-image read has (KITTI's frame at its own size)
 MODES = ("native", "tiles")
 
@@ -356,6 +360,7 @@ class CocoDetector:
         letterbox: bool = False,
         per_class_nms: bool = True,
         parallel: int | None = None,
+        chunk_pixels: int | None = CHUNK_PIXELS,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
@@ -364,6 +369,7 @@ class CocoDetector:
         # Torch threads the forward runs on (None: the calling thread's setting), set around
         # each forward and put back after it (the serving worker's model may use another count).
         self.parallel = parallel
+        self.chunk_pixels = chunk_pixels
         self.path = folder / MODEL_FILE
         self.model = load_nanodet(folder)
         self.min_score = min_score
@@ -407,16 +413,20 @@ class CocoDetector:
 
     def forward(self, batch: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, h, w, 3) float32 normalised BGR → scores (B, N, 80) and boxes (B, N, 4) in input
-        pixels over all three levels, run in chunks of CHUNK inputs."""
+        pixels over all three levels, run in forwards of at most `chunk_pixels` input pixels
+        (at least one input each)."""
         height, width = batch.shape[1:3]
+        chunk = len(batch)
+        if self.chunk_pixels is not None:
+            chunk = max(1, self.chunk_pixels // (height * width))
         centres = [cell_centres(height, width, stride) for stride in STRIDES]
         scores, boxes = [], []
         threads = torch.get_num_threads()
         if self.parallel is not None:
             torch.set_num_threads(self.parallel)
         with torch.inference_mode(), _restore_threads(threads):
-            for start in range(0, len(batch), CHUNK):
-                x = torch.from_numpy(batch[start : start + CHUNK]).permute(0, 3, 1, 2)
+            for start in range(0, len(batch), chunk):
+                x = torch.from_numpy(batch[start : start + chunk]).permute(0, 3, 1, 2)
                 outputs = self.model(x.contiguous())
                 scores.append(torch.cat([s for s, _ in outputs], dim=1))
                 boxes.append(
