@@ -17,6 +17,19 @@ Task = Literal["ground", "vqa"]
 
 
 @dataclass(frozen=True, eq=False)
+class PendingDetection:
+    """A caption or point prompt whose 2D box the batch's detection step will look for
+    (`model/pipeline/processor.py` `detect_pending`, run by `Grounder.ground`): the original
+    image and the prompt."""
+
+    image: np.ndarray  # (H, W, 3) uint8 RGB
+    text: str
+    point_2d: tuple[float, float] | None
+    # False: a box prompt that only wants the image's ground plane from the detections
+    find_box: bool = True
+
+
+@dataclass(frozen=True, eq=False)
 class TrainingTargets:
     """What `LLMI3D.loss` compares against, for one prepared input."""
 
@@ -62,6 +75,8 @@ class PreparedInput:
     # request gave none (model/geometry/ground_plane.py `estimate_ground`); used as
     # `ground_plane` is, weighed by its own uncertainty.
     ground_estimate: GroundEstimate | None = None
+    # Set when the detector runs batched over a batch's prompts (`Grounder.ground`), not here.
+    pending: PendingDetection | None = None
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""

@@ -61,7 +61,12 @@ from model.network.lora import merge_lora
 from model.network.text3d import parse_box_text
 from model.network.tokenizer import StreamDecoderLike, Tokenizer
 from model.pipeline.detector import Detector, load_detector
-from model.pipeline.processor import ESTIMATE_GROUND_FOR_BOXES, GroundingInput, prepare_input
+from model.pipeline.processor import (
+    ESTIMATE_GROUND_FOR_BOXES,
+    GroundingInput,
+    detect_pending,
+    prepare_input,
+)
 from model.pipeline.region_reader import BINS, RegionModel, load_region, yaw_hypotheses
 
 logger = logging.getLogger(__name__)
@@ -98,6 +103,9 @@ class Box3DPrediction:
     # "detector": the box fitted was the 2D detector's for a caption or point
     # (model/pipeline/detector.py).
     depth_sources: tuple[str, ...] = ("model",)
+    # The camera's ground plane (a, b, c, d) estimated from the image's detections that moved
+    # this box (depth source "ground_plane_estimated"), else None.
+    estimated_plane: tuple[float, float, float, float] | None = None
 
 
 @dataclass
@@ -250,8 +258,19 @@ class Grounder:
         self.config = new
 
     def prepare(self, item: GroundingInput) -> PreparedInput:
-        """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""
-        return prepare_input(item, self.config, self.tokenizer, self.detector, self.estimate_ground)
+        """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe). A detector
+        that reads in batches (`detect_batch`: the COCO one) is left to `ground`, which looks
+        for all of a batch's caption and point boxes in one batched forward."""
+        later = self.detects_in_batches
+        detector = None if later else self.detector
+        return prepare_input(
+            item, self.config, self.tokenizer, detector, later, self.estimate_ground
+        )
+
+    @property
+    def detects_in_batches(self) -> bool:
+        """Whether `ground` runs the 2D detector over each batch (`detect_pending`)."""
+        return hasattr(self.detector, "detect_batch")
 
     # ------------------------------------------------------------------------- grounding
 
@@ -262,6 +281,7 @@ class Grounder:
         for item in batch:
             if item.task != "ground":
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
+        batch = detect_pending(batch, self.detector)
         if self.config.box_decoding == "text":
             return self._ground_text(batch)
         with self._inference():
@@ -432,6 +452,7 @@ class Grounder:
             # Scaling about the camera centre keeps the projection on the prompt box.
             center_i, size_i, on = _rest(item, center_i, size_i, fits.rotation[i])
             used = (*used, *on)
+            estimated = _estimated_plane(item, on)
             c = center_i.numpy()
             uv = geometry.project_points(center_i[None], K[i]).numpy()[0]
             out.append(
@@ -445,6 +466,7 @@ class Grounder:
                         tuple(float(r) for r in row) for row in fits.rotation[i].numpy()
                     ),  # type: ignore[arg-type]
                     depth_sources=used,
+                    estimated_plane=estimated,
                 )
             )
         return out
@@ -471,6 +493,7 @@ class Grounder:
             size=tuple(float(s) for s in size),  # type: ignore[arg-type]
             rotation=tuple(tuple(float(r) for r in row) for row in boxes["rotation"][i]),
             depth_sources=("model", *on),
+            estimated_plane=_estimated_plane(item, on),
         )
 
     def _ground_text(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
@@ -661,6 +684,15 @@ def _rest(
     plane = torch.tensor(est.plane, dtype=center.dtype)
     scale = ground_contact_scale(center, size, rotation, plane, sigma_angle=sigma)
     return *scale_boxes(center, size, scale), ("ground_plane_estimated",)
+
+
+def _estimated_plane(
+    item: PreparedInput, sources: tuple[str, ...]
+) -> tuple[float, float, float, float] | None:
+    """The estimated plane `_rest` moved a box onto (its `sources`), else None."""
+    if "ground_plane_estimated" not in sources or item.ground_estimate is None:
+        return None
+    return item.ground_estimate.plane
 
 
 def _lhw(size: Sequence[float]) -> tuple[float, float, float]:

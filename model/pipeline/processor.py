@@ -5,13 +5,16 @@ transformers' `processing_llava.py` beside `modeling_llava.py`).
 validates the prompt, draws the visual prompt (box / point) on a copy of the image, letterboxes
 it to the HR and LR canvases (cv2.INTER_AREA), maps K into the HR canvas, tokenizes the chat
 prompt and, for a caption or point with no box, asks the 2D detector for one
-(`model/pipeline/detector.py`). The preprocessing pool's processes run only this.
+(`model/pipeline/detector.py`), or with `detect_later` leaves that to `detect_pending`, which
+`Grounder.ground` runs over a whole batch: one batched detector forward for all its prompts
+(model/pipeline/coco_detector.py `detect_batch`). The preprocessing pool's processes run only
+`prepare_input`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -22,9 +25,15 @@ from model import geometry
 from model.geometry.ground_plane import normalise_plane
 from model.geometry.size_priors import size_prior
 from model.network.config import LLMI3DConfig
-from model.network.inputs import PreparedInput, Task
+from model.network.inputs import PendingDetection, PreparedInput, Task
 from model.network.tokenizer import Tokenizer
-from model.pipeline.detector import MIN_SCORE, Detector, ground_from_detections, prompted_box
+from model.pipeline.detector import (
+    Detector,
+    ground_from_detections,
+    ground_least_score,
+    prompt_choice,
+    prompted_box,
+)
 from model.pipeline.region_reader import box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
@@ -166,23 +175,26 @@ def prepare_input(
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
     detector: Detector | None = None,
+    detect_later: bool = False,
     estimate_ground: bool | None = None,
 ) -> PreparedInput:
     """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
 
     With a `detector`, a caption or point prompt to ground with no box gets the detector's box
-    for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry; with
-    no ground plane in the request, the detector's ground-standing objects estimate one
-    (`model.pipeline.detector.ground_from_detections`): always where the detector runs for the
-    prompt's box, for a box prompt only with `estimate_ground` (default
-    `ESTIMATE_GROUND_FOR_BOXES`)."""
+    for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry. With
+    `detect_later` (and no `detector`) such a prompt is marked `pending` instead, for
+    `detect_pending` to look for its box with the rest of its batch. With no ground plane in the
+    request, the detector's ground-standing objects estimate one
+    (`model.pipeline.detector.ground_from_detections`): wherever the detector runs for the
+    prompt's box (here or in `detect_pending`), and for a box prompt here with `estimate_ground`
+    (default `ESTIMATE_GROUND_FOR_BOXES`)."""
     if item.task not in ("ground", "vqa"):
         raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
     box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
-    box, found, estimate = item.box_2d, None, None
+    box, found, pending, estimate = item.box_2d, None, None, None
     height, width = item.image.shape[:2]
     unplaned = item.ground_plane is None
     wanted = box is None or (box_estimate and unplaned)
@@ -193,8 +205,13 @@ def prepare_input(
             box = None if found is None else found.box
         if unplaned:
             estimate = ground_from_detections(
-                detections, check_K(item.K), height, MIN_SCORE["caption"]
+                detections, check_K(item.K), height, ground_least_score(detector)
             )
+    elif detect_later and item.task == "ground" and wanted:
+        point = (
+            None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
+        )
+        pending = PendingDetection(item.image, item.text, point, find_box=box is None)
     ids = prompt_ids(tokenizer, config, item.text, item.history)
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
@@ -215,9 +232,51 @@ def prepare_input(
         label=item.text,
         ground_plane=plane,
         detected=found is not None,
+        pending=pending,
         ground_estimate=estimate,
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
+
+
+def detect_pending(batch: list[PreparedInput], detector: Any) -> list[PreparedInput]:
+    """`batch` with every `pending` prompt's 2D box looked for: ALL their images in one
+    `detector.detect_batch` call, the prompts' detections chosen (`prompt_choice`), the chosen
+    ones refined together (`refine_batch`), and each found box made the prompt's geometry as
+    `prepare_input` makes it, and each image's ground plane estimated from its detections where
+    the request gave none (`ground_from_detections`). Without a detector the prompts stay
+    boxless."""
+    waiting = [i for i, item in enumerate(batch) if item.pending is not None]
+    if not waiting:
+        return batch
+    out = list(batch)
+    if detector is None:
+        for i in waiting:
+            out[i] = replace(batch[i], pending=None)
+        return out
+    prompts = [batch[i].pending for i in waiting]
+    detections = detector.detect_batch([p.image for p in prompts])  # type: ignore[union-attr]
+    chosen = [
+        (k, found)
+        for k, (p, found_in) in enumerate(zip(prompts, detections, strict=True))
+        if p.find_box
+        and (found := prompt_choice(detector, found_in, p.text, p.point_2d)) is not None  # type: ignore[union-attr]
+    ]
+    refined = detector.refine_batch([(prompts[k].image, found) for k, found in chosen])
+    boxes = {k: found.box for (k, _), found in zip(chosen, refined, strict=True)}
+    least = ground_least_score(detector)
+    for k, i in enumerate(waiting):
+        p, item = prompts[k], batch[i]
+        estimate = None
+        if item.ground_plane is None:  # the image's detections give its ground plane too
+            estimate = ground_from_detections(
+                detections[k], item.K_image, item.image_size[1], least
+            )
+        if k not in boxes:  # no box found, or a box prompt's own box stands
+            out[i] = replace(item, pending=None, ground_estimate=estimate)
+            continue
+        geometry_ = _prompt_geometry(p.image, item.K_image, boxes[k], p.point_2d, p.text)
+        out[i] = replace(item, pending=None, detected=True, ground_estimate=estimate, **geometry_)
+    return out
 
 
 def _prompt_geometry(

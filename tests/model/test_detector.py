@@ -381,3 +381,39 @@ def test_a_box_prompt_without_a_plane_may_estimate_one_from_the_detections() -> 
     assert "ground_plane_estimated" in pred.depth_sources
     planed = dataclasses.replace(prompt, ground_plane=(0.0, -1.0, 0.0, 1.65))
     assert grounder.prepare(planed).ground_estimate is None and detector.calls == 1
+
+
+class FixedBatchDetector(FixedDetector):
+    """A `FixedDetector` that reads in batches, as the COCO detector does."""
+
+    def detect_batch(self, images: list[np.ndarray]) -> list[list[Detection]]:
+        return [self.detect(image) for image in images]
+
+    def refine_batch(self, found: list[tuple[np.ndarray, Detection]]) -> list[Detection]:
+        return [d for _, d in found]
+
+
+def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
+    """With a detector that reads in batches, the plane comes from the batch's detection step:
+    for a caption always, for a box prompt with `estimate_ground`; the caption's box and the
+    box prompt's own box are unchanged by it."""
+    from tests.model.test_ground_estimate import K as STREET_K
+    from tests.model.test_ground_estimate import standing_box
+
+    near = standing_box("car", -3.0, 10.0, 0.3, 1.65, 0.0)
+    far = standing_box("car", 3.0, 30.0, 1.2, 1.65, 0.0)
+    grounder = Grounder.from_pretrained("tiny")
+    detector = FixedBatchDetector([found(near, "Car", 0.9), found(far, "Car", 0.8)])
+    grounder.detector = detector  # type: ignore[assignment]
+    grounder.estimate_ground = True
+    street = image(375, 1242, 0)
+    items = [
+        grounder.prepare(GroundingInput(street, STREET_K, "the car")),
+        grounder.prepare(GroundingInput(street, STREET_K, "the car", box_2d=far)),
+    ]
+    assert detector.calls == 0 and all(i.pending is not None for i in items)
+    predictions = grounder.ground(items)
+    assert detector.calls == 2
+    for p in predictions:
+        assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
+        assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)  # the camera's height

@@ -327,20 +327,21 @@ def test_an_estimated_plane_is_reported_with_its_source() -> None:
     plane at all leaves both keys out."""
     from types import SimpleNamespace
 
-    from model.geometry.ground_plane import GroundEstimate
-    from service.schemas import CameraOut, camera_with_estimate
+    from service.protocol import CameraOut
+    from service.responses import camera_with_estimate
 
     camera = CameraOut(fx=700.0, fy=700.0, cx=600.0, cy=180.0, source="provided")
-    estimate = GroundEstimate(1.5, 0.05, ((1e-3, 0.0), (0.0, 1e-5)), 3)
-    out = camera_with_estimate(camera, SimpleNamespace(ground_estimate=estimate)).model_dump()
+    plane = (0.0, 0.999, 0.05, -1.5)
+    moved = [SimpleNamespace(estimated_plane=None), SimpleNamespace(estimated_plane=plane)]
+    out = camera_with_estimate(camera, moved).model_dump()
     assert out["ground_plane_source"] == "estimated"
-    assert out["ground_plane"] == pytest.approx(estimate.plane)
+    assert out["ground_plane"] == pytest.approx(plane)
     given = camera.model_copy(
         update={"ground_plane": (0.0, 1.0, 0.0, -1.65), "ground_plane_source": "provided"}
     )
-    kept = camera_with_estimate(given, SimpleNamespace(ground_estimate=estimate)).model_dump()
+    kept = camera_with_estimate(given, moved).model_dump()
     assert kept["ground_plane_source"] == "provided" and kept["ground_plane"][3] == -1.65
-    bare = camera_with_estimate(camera, SimpleNamespace(ground_estimate=None)).model_dump()
+    bare = camera_with_estimate(camera, moved[:1]).model_dump()
     assert "ground_plane" not in bare and "ground_plane_source" not in bare
 
 
