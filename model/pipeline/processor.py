@@ -39,7 +39,7 @@ from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt
 
 # A request without a ground plane gets one estimated from the 2D detector's ground-standing
 # objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
-# and point prompts); a box prompt only with this on: the detector pass triples its latency.
+# and point prompts); a box prompt only with this on: the detector pass makes it 3-5x slower.
 ESTIMATE_GROUND_FOR_BOXES = False
 
 
