@@ -1,0 +1,1 @@
+"""Text understanding: the sentence encoder, category nouns, captions (DESIGN section 9)."""
