@@ -172,6 +172,14 @@ EVERYDAY: dict[str, str] = {
     **dict.fromkeys(("hair dryer", "hairdryer"), "hair drier"),
 }  # fmt: skip
 
+# "a guy on a bike", "the woman riding the bicycle": a cyclist.
+EVERYDAY |= {
+    f"{rider} {on} {bike}": "cyclist"
+    for rider in ("person", "man", "woman", "guy", "kid", "child", "boy", "girl", "lady")
+    for on in ("on a", "on the", "on", "riding a", "riding the", "riding", "with a")
+    for bike in ("bike", "bicycle")
+}
+
 # COCO labels whose category is a size-prior name.
 COCO_TO_CATEGORY: dict[str, str] = {
     "person": "pedestrian",
