@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.size_priors import ALL_PRIORS, SYNONYMS
+from model.geometry.size_priors import ALL_PRIORS, SYNONYMS
 
 # The 80 COCO detection labels, as COCO spells them (the coco detector's label names).
 COCO_LABELS: tuple[str, ...] = (
