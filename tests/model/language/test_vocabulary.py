@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from model.pipeline.detector import LABELS, project_category
+from model.geometry.size_priors import ALL_PRIORS
 from model.language.vocabulary import (
     CATEGORIES,
     COCO_LABELS,
@@ -16,7 +16,7 @@ from model.language.vocabulary import (
     singular,
     words_of,
 )
-from model.geometry.size_priors import ALL_PRIORS
+from model.pipeline.detector import LABELS, project_category
 
 SYNONYMS = {
     "person": "pedestrian",
