@@ -81,8 +81,7 @@ class ReferringExpression:
             if self.ordinal == 1:
                 parts.append(f"{self.relation}most" if side else self.relation)
             else:
-                k = _ORDINAL_SUFFIX.get(self.ordinal % 10 if self.ordinal > 13 else 0, "th")
-                k = f"{self.ordinal}{_ORDINAL_SUFFIX.get(self.ordinal, k)}"
+                k = ordinal_word(self.ordinal)
                 parts.append(f"{k} from the {self.relation}" if side else f"{k} {self.relation}")
         if self.colour is not None:
             parts.append(self.colour)
@@ -91,7 +90,11 @@ class ReferringExpression:
         return ", ".join(parts) if parts else "the only one named"
 
 
-_ORDINAL_SUFFIX = {1: "st", 2: "nd", 3: "rd"}
+def ordinal_word(k: int) -> str:
+    """1 → "1st", 2 → "2nd", 11 → "11th", 22 → "22nd"."""
+    suffix = {1: "st", 2: "nd", 3: "rd"}.get(k % 10 if k % 100 not in (11, 12, 13) else 0, "th")
+    return f"{k}{suffix}"
+
 
 # --- lexicon -------------------------------------------------------------------------------------
 
