@@ -42,6 +42,7 @@ from service.protocol import (
     GroundResponse,
     ImageInfo,
     Prompt,
+    Resolution,
     Timing,
 )
 from service.schemas import check_prompt_geometry, detection_from_prediction, resolve_camera
@@ -442,10 +443,14 @@ class GroundingService:
         ``model/geometry/camera.py``."""
         finish = time.perf_counter()
         include = set(params.include)
+        # A caption's chosen box and the rest of its category; none when it was not found.
+        shown = [q for p in result.predictions if p.found for q in (p, *p.alternatives)]
         detections = [
-            detection_from_prediction(p, ready.K, ready.width, ready.height, include)
-            for p in result.predictions
+            detection_from_prediction(p, ready.K, ready.width, ready.height, include) for p in shown
         ]
+        resolution = next(
+            (Resolution(**p.resolution) for p in result.predictions if p.resolution), None
+        )
         total = self.clock() - started
         if self.metrics is not None:
             self.metrics.observe_stage("decode", ready.decode_s)
@@ -466,6 +471,7 @@ class GroundingService:
                 total=1000 * total,
             ),
             batch_size=result.batch_size,
+            resolution=resolution,
         )
 
     async def ground(

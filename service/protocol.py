@@ -241,15 +241,40 @@ class Timing(BaseModel):
     total: float  # arrival to response
 
 
+class Resolution(BaseModel):
+    """How a caption's object was chosen among the candidates of its category (DESIGN §9)."""
+
+    category: str | None  # the category the caption names (None: it names none)
+    relation: str  # what singled it out, in words: "nearest", "2nd from the left", ...
+    n_candidates: int  # how many of the category were found and grounded
+    reason: str | None = None  # why nothing was chosen (then `detections` is empty)
+    note: str | None = None  # how a tie or an unread colour was settled
+
+    @model_serializer(mode="wrap")
+    def _drop_none(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        return {k: v for k, v in handler(self).items() if v is not None or k == "category"}
+
+
 class GroundResponse(BaseModel):
     id: str
     model: str
     image: ImageInfo
     camera: CameraOut
     answer: str | None  # the VQA answer; None for task "ground"
+    # A caption resolved among candidates: the chosen one first, then the rest of its category.
     detections: list[Detection]
     timing_ms: Timing
     batch_size: int  # how many requests shared this one's forward pass
+    # For a caption the 2D detector found candidates for: how the first detection was chosen,
+    # or why there is none. Left out of other responses.
+    resolution: Resolution | None = None
+
+    @model_serializer(mode="wrap")
+    def _drop_no_resolution(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:
+        data = handler(self)
+        if self.resolution is None:
+            data.pop("resolution", None)
+        return data
 
 
 class ProblemItem(BaseModel):

@@ -7,7 +7,7 @@ training; `LLMI3D.collate` (model/network/llmi3d.py) batches them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -56,6 +56,10 @@ class PreparedInput:
     # the
     # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
     detected: bool = False
+    # A caption's candidates (model/pipeline/referring.py `ReferringPlan`: the detections of its
+    # categories, one box-prompt read of each); None for every other prompt. Typed loosely: the
+    # network room knows nothing of the pipeline's detector.
+    referring: Any = None
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""

@@ -56,6 +56,7 @@ from model.network.text3d import parse_box_text
 from model.network.tokenizer import StreamDecoderLike, Tokenizer
 from model.pipeline.detector import Detector, load_detector
 from model.pipeline.processor import GroundingInput, prepare_input
+from model.pipeline.referring import resolve_plan
 from model.pipeline.region_reader import RegionModel, load_region
 
 logger = logging.getLogger(__name__)
@@ -89,6 +90,13 @@ class Box3DPrediction:
     # "detector": the box fitted was the 2D detector's for a caption or point
     # (model/pipeline/detector.py).
     depth_sources: tuple[str, ...] = ("model",)
+    # A caption resolved among its candidates (model/pipeline/referring.py): how it was chosen
+    # (`Resolution.as_dict()`: category, relation, n_candidates, reason / note) and the other
+    # candidates of the category, grounded the same way, after this one. `found` False: the
+    # caption's object was not found (the resolution says why) and this box must not be shown.
+    resolution: dict[str, Any] | None = None
+    alternatives: tuple[Box3DPrediction, ...] = ()
+    found: bool = True
 
 
 @dataclass
@@ -244,12 +252,49 @@ class Grounder:
     # ------------------------------------------------------------------------- grounding
 
     def ground(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
-        """One box per input, in the original image's pixels and camera frame."""
+        """One box per input, in the original image's pixels and camera frame.
+
+        A caption with candidates (`PreparedInput.referring`) is grounded as its candidates'
+        box-prompt reads, in the same forward pass as the rest of the batch, and resolved
+        (`model.pipeline.referring.resolve_plan`): its box is the chosen candidate's, with the
+        others of the category as `alternatives` and the explanation as `resolution`."""
         if not batch:
             return []
         for item in batch:
             if item.task != "ground":
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
+        rows: list[PreparedInput] = []
+        spans: list[tuple[int, int]] = []
+        for item in batch:
+            reads = item.referring.reads if item.referring is not None else ()
+            spans.append((len(rows), len(reads) or 1))
+            rows += reads or (item,)
+        predictions = self._ground_rows(rows)
+        return [
+            self._resolved(item, predictions[start : start + n])
+            if item.referring is not None
+            else predictions[start]
+            for item, (start, n) in zip(batch, spans, strict=True)
+        ]
+
+    @staticmethod
+    def _resolved(item: PreparedInput, predictions: list[Box3DPrediction]) -> Box3DPrediction:
+        """A caption's box from its candidates' boxes (or, with none, its own marked not
+        found)."""
+        plan = item.referring
+        resolution, order = resolve_plan(plan, predictions if plan.reads else [])
+        explained = resolution.as_dict()
+        if not order:
+            return dataclasses.replace(
+                predictions[0], label=item.label, resolution=explained, found=False
+            )
+        chosen, *others = (predictions[i] for i in order)
+        return dataclasses.replace(
+            chosen, label=item.label, resolution=explained, alternatives=tuple(others)
+        )
+
+    def _ground_rows(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
+        """One box per prepared row (the forward pass, then the prompt geometry)."""
         if self.config.box_decoding == "text":
             return self._ground_text(batch)
         with self._inference():

@@ -10,6 +10,7 @@ prompt and, for a caption or point with no box, asks the 2D detector for one
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -21,10 +22,18 @@ import torch
 from model import geometry
 from model.geometry.ground_plane import normalise_plane
 from model.geometry.size_priors import size_prior
+from model.language.referring import parse_caption
 from model.network.config import LLMI3DConfig
 from model.network.inputs import PreparedInput, Task
 from model.network.tokenizer import Tokenizer
-from model.pipeline.detector import Detector, prompted_box
+from model.pipeline.detector import (
+    MIN_SCORE,
+    Detection,
+    Detector,
+    choose_detection,
+    prompted_box,
+)
+from model.pipeline.referring import ReferringPlan, plan_caption
 from model.pipeline.region_reader import box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
@@ -171,9 +180,12 @@ def prepare_input(
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
-    box, found = item.box_2d, None
+    box, found, plan = item.box_2d, None, None
     if detector is not None and item.task == "ground" and box is None:
-        found = prompted_box(detector, item.image, item.text, item.point_2d)
+        if item.point_2d is None:
+            found, plan = _caption_candidates(item, config, tokenizer, detector)
+        else:
+            found = prompted_box(detector, item.image, item.text, item.point_2d)
         box = None if found is None else found.box
     ids = prompt_ids(tokenizer, config, item.text, item.history)
     ids += _box_tail_ids(tokenizer, config, item.task)
@@ -196,8 +208,33 @@ def prepare_input(
         label=item.text,
         ground_plane=plane,
         detected=found is not None,
+        referring=plan,
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
+
+
+def _caption_candidates(
+    item: GroundingInput, config: LLMI3DConfig, tokenizer: Tokenizer, detector: Detector
+) -> tuple[Detection | None, ReferringPlan]:
+    """A caption's detections: the one today's rule picks (`choose_detection`: the top-scoring
+    of its category, refined) and the plan that grounds every candidate as a box prompt
+    (`model.pipeline.referring.plan_caption`). The detector reads the image once."""
+    detections = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["caption"]]
+    refined: dict[int, Detection] = {}
+
+    def refine(d: Detection) -> Detection:
+        if id(d) not in refined:
+            refined[id(d)] = detector.refine(item.image, d)
+        return refined[id(d)]
+
+    def read(d: Detection, text: str) -> PreparedInput:
+        boxed = dataclasses.replace(item, text=text, box_2d=d.box, point_2d=None, history=())
+        return dataclasses.replace(prepare_input(boxed, config, tokenizer), detected=True)
+
+    top = choose_detection(detections, item.text)
+    found = None if top is None else refine(top)
+    plan = plan_caption(parse_caption(item.text), detections, item.image, refine, read)
+    return found, plan
 
 
 def _prompt_geometry(

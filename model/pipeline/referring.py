@@ -22,19 +22,35 @@ of the one meant with an explanation (`Resolution`) that the response carries:
 
 Nothing of the category, an anchor not found, or a k-th beyond the candidates: no index and a
 `reason` — never a box from nowhere.
+
+In the pipeline (`plan_caption`, `resolve_plan`): the processor turns a caption into a
+`ReferringPlan` (the parsed caption, the detections of its categories and one box-prompt read
+of each, the detection's box as the prompt box); `Grounder.ground` grounds every read in the
+same batch as the other requests, resolves, and returns the chosen box with the others of the
+category after it and the explanation.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from model.language.colour import ColourReading, colour_distance
+from model.language.colour import ColourReading, colour_distance, crop_colour
 from model.language.referring import ReferringExpression, ordinal_word
-from model.language.vocabulary import same_category
+from model.language.vocabulary import category_of, same_category
+from model.network.inputs import PreparedInput
+from model.pipeline.detector import VEHICLES, Detection
+
+if TYPE_CHECKING:
+    from model.pipeline.grounder import Box3DPrediction
+
+# The most candidates one caption grounds (its categories' highest-scoring detections): each is
+# a box-prompt row of the model's batch.
+MAX_CANDIDATES = 12
 
 
 @dataclass(frozen=True)
@@ -228,3 +244,109 @@ def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) ->
         reason = f"a {k} {name} was asked for, {len(group)} found"
         return Resolution(None, category, relation, n, reason=reason, anchor_index=anchor_index)
     return Resolution(pick, category, relation, n, note=note, anchor_index=anchor_index)
+
+
+# --- the pipeline's plan ------------------------------------------------------------------------
+
+
+def detection_categories(detection: Detection) -> frozenset[str]:
+    """The categories a detection may be: its own, its label's in the caption vocabulary, and
+    any road vehicle for Open Images' "Vehicle"."""
+    names = {detection.category, category_of(detection.label, use_encoder=False)}
+    if detection.label == "Vehicle":
+        names |= VEHICLES
+    return frozenset(n for n in names if n is not None)
+
+
+def _categories_named(expression: ReferringExpression) -> list[str | None]:
+    """The caption's category and its anchors' (None: any)."""
+    out: list[str | None] = []
+    e: ReferringExpression | None = expression
+    while e is not None:
+        out.append(e.category)
+        e = e.anchor
+    return out
+
+
+def _colour_named(expression: ReferringExpression) -> bool:
+    e: ReferringExpression | None = expression
+    while e is not None:
+        if e.colour is not None:
+            return True
+        e = e.anchor
+    return False
+
+
+@dataclass(frozen=True, eq=False)
+class ReferringPlan:
+    """A caption's candidates: detection i is grounded by `reads[i]` (a box-prompt input)."""
+
+    expression: ReferringExpression
+    detections: tuple[Detection, ...]
+    reads: tuple[PreparedInput, ...]
+    colours: tuple[ColourReading | None, ...]
+
+
+def plan_caption(
+    expression: ReferringExpression,
+    detections: Sequence[Detection],
+    image: np.ndarray,
+    refine: Callable[[Detection], Detection],
+    read: Callable[[Detection, str], PreparedInput],
+) -> ReferringPlan:
+    """The detections of the caption's categories (and its anchors'), at most MAX_CANDIDATES
+    by score, each refined (`refine`), its crop's colour read when the caption names a colour,
+    and grounded by `read(detection, text)`: a box prompt on the detection's box, with the text
+    "the <category>" it was kept for."""
+    named = _categories_named(expression)
+    kept: list[tuple[Detection, str]] = []
+    for d in sorted(detections, key=lambda d: -d.score):
+        categories = detection_categories(d)
+        if not categories:
+            continue
+        for name in named:
+            if name is None or any(same_category(c, name) for c in categories):
+                kept.append((d, name or d.category or sorted(categories)[0]))
+                break
+        if len(kept) == MAX_CANDIDATES:
+            break
+    refined = [(refine(d), name) for d, name in kept]
+    colours = tuple(
+        crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in refined
+    )
+    return ReferringPlan(
+        expression=expression,
+        detections=tuple(d for d, _ in refined),
+        reads=tuple(read(d, f"the {name}") for d, name in refined),
+        colours=colours,
+    )
+
+
+def resolve_plan(
+    plan: ReferringPlan, predictions: Sequence[Box3DPrediction]
+) -> tuple[Resolution, list[int]]:
+    """The resolution of a plan whose reads were grounded as `predictions`, and the order of
+    the caption's category's candidates to return: the chosen first (empty when none is)."""
+    if len(predictions) != len(plan.reads):
+        raise ValueError(f"{len(predictions)} predictions for {len(plan.reads)} reads")
+    candidates = [
+        Candidate(
+            box_2d=d.box,
+            center=p.center,
+            size=p.size,
+            score=d.score,
+            categories=detection_categories(d),
+            colour=colour,
+        )
+        for d, p, colour in zip(plan.detections, predictions, plan.colours, strict=True)
+    ]
+    resolution = resolve(plan.expression, candidates)
+    if resolution.index is None:
+        return resolution, []
+    category = plan.expression.category
+    others = [
+        i
+        for i, c in enumerate(candidates)
+        if i != resolution.index and (category is None or c.is_a(category))
+    ]
+    return resolution, [resolution.index, *sorted(others, key=lambda i: -candidates[i].score)]

@@ -1,0 +1,144 @@
+"""Captions through the pipeline: every candidate of the category grounded as a box prompt in
+one batch, then resolved (model/pipeline/processor.py, grounder.py, referring.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.pipeline.detector import Detection, project_category
+from model.pipeline.grounder import Grounder
+from model.pipeline.processor import GroundingInput
+from model.pipeline.referring import MAX_CANDIDATES
+from tests.model.test_inference import image, intrinsics, projected_box_iou
+
+
+class FixedDetector:
+    """Stands in for `Detector`: the same detections for every image."""
+
+    def __init__(self, detections: list[Detection]) -> None:
+        self.detections = detections
+        self.refined = 0
+
+    def detect(self, image: np.ndarray) -> list[Detection]:
+        height, width = image.shape[:2]  # a real detector's boxes lie inside the image
+        return [d for d in self.detections if d.box[2] <= width and d.box[3] <= height]
+
+    def refine(self, image: np.ndarray, found: Detection) -> Detection:
+        self.refined += 1
+        return found
+
+
+def found(box: tuple, label: str, score: float) -> Detection:
+    return Detection(box=box, label=label, category=project_category(label), score=score)
+
+
+# Three cars left to right, near (large, low) to far (small, high); a person; a chair.
+LEFT, MIDDLE, RIGHT = (
+    (40.0, 200.0, 240.0, 330.0),
+    (300.0, 180.0, 380.0, 230.0),
+    (480.0, 170.0, 520.0, 195.0),
+)
+PERSON = (400.0, 150.0, 440.0, 300.0)
+DETECTIONS = [
+    found(MIDDLE, "Car", 0.9),
+    found(LEFT, "Car", 0.7),
+    found(RIGHT, "Vehicle", 0.6),
+    found(PERSON, "Person", 0.8),
+    found((0.0, 0.0, 30.0, 30.0), "Chair", 0.3),  # below the caption score: never a candidate
+]
+K = intrinsics(640, 480, 500.0)
+WH = (640, 480)
+
+
+@pytest.fixture(scope="module")
+def grounder() -> Grounder:
+    g = Grounder.from_pretrained("tiny")
+    g.detector = FixedDetector(DETECTIONS)  # type: ignore[assignment]
+    return g
+
+
+def ground(grounder: Grounder, caption: str):  # type: ignore[no-untyped-def]
+    item = grounder.prepare(GroundingInput(image(480, 640, 1), K, caption))
+    (pred,) = grounder.ground([item])
+    return item, pred
+
+
+def test_every_candidate_is_read_as_a_box_prompt(grounder: Grounder) -> None:
+    item, _ = ground(grounder, "the car on the far left")
+    plan = item.referring
+    assert [d.box for d in plan.detections] == [MIDDLE, LEFT, RIGHT]  # by score; no person
+    boxed = grounder.prepare(GroundingInput(image(480, 640, 1), K, "the car", box_2d=LEFT))
+    read = plan.reads[1]
+    assert read.detected and read.box_2d == LEFT
+    np.testing.assert_array_equal(read.hr_image, boxed.hr_image)  # the box prompt drawn
+    np.testing.assert_array_equal(read.token_ids, boxed.token_ids)
+    assert item.box_2d == MIDDLE  # the caption's own input keeps today's rule (top score)
+
+
+@pytest.mark.parametrize(
+    ("caption", "box", "relation"),
+    [
+        ("the car on the far left", LEFT, "leftmost"),
+        ("the rightmost car", RIGHT, "rightmost"),
+        ("the second vehicle from the left", MIDDLE, "2nd from the left"),
+        ("the person", PERSON, "the only one named"),
+    ],
+)
+def test_the_chosen_candidate_comes_first(
+    grounder: Grounder, caption: str, box: tuple, relation: str
+) -> None:
+    _, pred = ground(grounder, caption)
+    assert pred.found and pred.label == caption
+    overlaps = {b: projected_box_iou(pred, K, b, WH) for b in (LEFT, MIDDLE, RIGHT, PERSON)}
+    assert max(overlaps, key=overlaps.__getitem__) == box  # the chosen box's own read
+    assert pred.resolution["relation"] == relation
+    n = 1 if caption == "the person" else 3
+    assert pred.resolution["n_candidates"] == n and len(pred.alternatives) == n - 1
+    assert "detector" in pred.depth_sources and "box_fit" in pred.depth_sources
+
+
+def test_depth_relations_use_the_grounded_boxes(grounder: Grounder) -> None:
+    _, nearest = ground(grounder, "the closest car to the camera")
+    _, farthest = ground(grounder, "the car furthest away")
+    depths = [nearest.depth, *(a.depth for a in nearest.alternatives)]
+    assert nearest.depth == min(depths) and farthest.depth == max(depths)
+
+
+def test_an_object_not_found_is_marked_with_a_reason(grounder: Grounder) -> None:
+    _, pred = ground(grounder, "the truck")  # a "Vehicle" may be a truck: found
+    assert pred.found
+    _, pred = ground(grounder, "the dog")
+    assert not pred.found and pred.resolution["reason"] == "no dog was found"
+    _, pred = ground(grounder, "the fourth car from the left")
+    assert not pred.found and "4th car was asked for, 3 found" in pred.resolution["reason"]
+
+
+def test_a_batch_with_captions_equals_single_calls(grounder: Grounder) -> None:
+    inputs = [
+        GroundingInput(image(480, 640, 1), K, "the car on the right"),
+        GroundingInput(image(480, 640, 2), K, "the chair", box_2d=(10.0, 10.0, 90.0, 120.0)),
+        GroundingInput(image(480, 640, 1), K, "the nearest car"),
+    ]
+    prepared = [grounder.prepare(x) for x in inputs]
+    batched = grounder.ground(prepared)
+    singles = [grounder.ground([p])[0] for p in prepared]
+    for b, s in zip(batched, singles, strict=True):
+        np.testing.assert_allclose(b.center, s.center, atol=1e-4)
+        assert b.resolution == s.resolution
+    assert batched[1].resolution is None and not batched[1].alternatives
+
+
+def test_candidates_are_capped() -> None:
+    many = [found((10.0 * i, 100.0, 10.0 * i + 30, 140.0), "Car", 0.9 - i / 100) for i in range(20)]
+    g = Grounder.from_pretrained("tiny")
+    g.detector = FixedDetector(many)  # type: ignore[assignment]
+    item = g.prepare(GroundingInput(image(480, 640, 1), K, "the leftmost car"))
+    assert len(item.referring.reads) == MAX_CANDIDATES
+    assert g.detector.refined == MAX_CANDIDATES  # the top box's refinement is shared
+
+
+def test_points_and_box_prompts_make_no_plan(grounder: Grounder) -> None:
+    point = grounder.prepare(GroundingInput(image(480, 640, 1), K, "that", point_2d=(100, 250)))
+    box = grounder.prepare(GroundingInput(image(480, 640, 1), K, "car", box_2d=LEFT))
+    assert point.referring is None and box.referring is None
