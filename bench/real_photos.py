@@ -20,6 +20,18 @@ bench/results/real_photos_runs.jsonl, so the number of looks is on record.
 
 Writes bench/results/real_photos-MODEL.json and, with --picture, a figure of frames with the
 predicted (red) and true (green) boxes.
+
+`--prompt referring` (issue 23) grounds the captions of real_dev's `referring.json` ("the second
+car from the left") instead, each through the caption pipeline (every detection of the
+caption's category grounded as a box prompt, then resolved in 3D: model/pipeline/referring.py),
+and on the same objects reports: `referring`; `box` (their dataset 2D box as the prompt: the
+ceiling); `today` (the caption grounded on the top-scoring detection of its category, the rule
+before issue 23); `point` (their projected 3D centre); and the share of captions whose chosen
+detection is the right object (`right_object`: 2D IoU >= 0.5 with the dataset box), for
+`referring` and `today`, beside `candidate_recall` (some candidate is the right object).
+
+    python bench/real_photos.py --model default --prompt referring \
+        --data ../shared/data/real_dev/annotations.json      # referring.json beside it
 """
 
 from __future__ import annotations
@@ -176,6 +188,90 @@ def draw(
     cv2.imwrite(str(path), np.concatenate(rows, axis=0))
 
 
+def referring_samples(
+    samples: Sequence[GroundingSample], captions: Sequence[dict[str, Any]]
+) -> list[GroundingSample]:
+    """The sample of each `referring.json` caption (its image and object index), re-captioned."""
+    import dataclasses
+
+    by_key = {}
+    for s in samples:
+        j = next(j for j, o in enumerate(s.scene.objects) if o is s.object)
+        by_key[(s.scene.image_id.split("/", 1)[-1], j)] = s
+    return [
+        dataclasses.replace(by_key[(c["image"], int(c["index"]))], text=c["canonical"])
+        for c in captions
+    ]
+
+
+def _iou_2d(a: Sequence[float] | None, b: Sequence[float]) -> float:
+    if a is None:
+        return 0.0
+    from model.geometry.box_fit import box_iou_2d
+
+    return float(
+        box_iou_2d(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
+    )
+
+
+def referring(grounder: Any, samples: Sequence[GroundingSample]) -> dict[str, Any]:
+    """The `--prompt referring` rows (module docstring) for captioned `samples`."""
+    import dataclasses
+
+    from model.pipeline.referring import resolve_plan
+    from model.training.evaluate import grounding_input
+
+    if grounder.detector is None:
+        raise SystemExit("--prompt referring needs the 2D detector (`make setup`)")
+    chosen: list[Box3DPrediction | None] = []
+    today: list[Box3DPrediction | None] = []
+    rows_right, today_right, recall, explained = [], [], [], []
+    for s in samples:
+        item = grounder.prepare(grounding_input(s, "caption"))
+        truth = s.object.bbox_2d
+        (old,) = grounder.ground([dataclasses.replace(item, referring=None)])
+        today.append(old)
+        today_right.append(_iou_2d(item.box_2d, truth) >= 0.5)
+        plan = item.referring
+        reads = list(plan.reads) if plan is not None else []
+        predictions = grounder.ground(reads) if reads else []
+        resolution, order = resolve_plan(plan, predictions)
+        chosen.append(predictions[order[0]] if order else None)
+        box = plan.detections[order[0]].box if order else None
+        rows_right.append(_iou_2d(box, truth) >= 0.5)
+        recall.append(any(_iou_2d(d.box, truth) >= 0.5 for d in plan.detections))
+        explained.append(
+            {
+                "caption": s.text,
+                "image": s.scene.image_id,
+                **resolution.as_dict(),
+                "right_object": rows_right[-1],
+            }
+        )
+    boxes, _ = ground_batched(grounder, samples, "box")
+    points, _ = ground_batched(grounder, samples, "point")
+    rows = {
+        "referring": score(chosen, samples),
+        "box": score(boxes, [_with_box(s) for s in samples]),
+        "today": score(today, samples),
+        "point": score(points, samples),
+    }
+    shares = {
+        "right_object": {
+            "referring": float(np.mean(rows_right)),
+            "today": float(np.mean(today_right)),
+        },
+        "candidate_recall": float(np.mean(recall)),
+        "not_found": int(sum(c is None for c in chosen)),
+    }
+    ratios = {
+        "referring_over_box_acc25": rows["referring"]["Acc@0.25"]
+        / max(rows["box"]["Acc@0.25"], 1e-9),
+        "point_over_box_acc25": rows["point"]["Acc@0.25"] / max(rows["box"]["Acc@0.25"], 1e-9),
+    }
+    return {"rows": rows, "shares": shares, "ratios": ratios, "captions": explained}
+
+
 def main(argv: list[str] | None = None) -> int:
     from model.training.metrics import json_safe
     from model.training.run_setup import load_grounder
@@ -189,15 +285,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--region", help="a region reader checkpoint to use instead of the model card's")
     p.add_argument("--note", default="", help="why this run (kept in the run log)")
     p.add_argument("--log", default=str(RESULTS / "real_photos_runs.jsonl"), help="run log")
+    p.add_argument(
+        "--prompt",
+        choices=("all", "referring"),
+        default="all",
+        help="all: box, point and caption rows; referring: referring.json's captions (issue 23)",
+    )
     args = p.parse_args(argv)
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or 1)
     samples = list(load_dataset(f"real:{args.data}"))
     grounder = load_grounder(args.model)
     if args.region:
         from model.pipeline.region_reader import load_region
 
         grounder.region = load_region(args.region).to(grounder.device)
+    if args.prompt == "referring":
+        return _main_referring(args, grounder, samples)
     rows: dict[str, Any] = {}
     boxes: dict[str, list[Box3DPrediction]] = {}
     for kind in KINDS:
@@ -252,6 +355,40 @@ def main(argv: list[str] | None = None) -> int:
                 f"|dZ| {row['DepthError']:.2f} (med {row['DepthErrorMedian']:.2f})  "
                 f"yaw {row['YawErrorMedian']:.1f}°  IoU2D med {row['box2d_iou_median']:.2f}\n"
             )
+    return 0
+
+
+def _main_referring(args: argparse.Namespace, grounder: Any, samples: list[GroundingSample]) -> int:
+    from model.training.metrics import json_safe
+
+    captions = json.loads((Path(args.data).parent / "referring.json").read_text())["captions"]
+    result = {
+        "model": grounder.name,
+        "detector": grounder.detector.path.name if grounder.detector is not None else None,
+        "data": args.data,
+        "n_captions": len(captions),
+        **referring(grounder, referring_samples(samples, captions)),
+    }
+    name = Path(args.model).stem if args.model.endswith(".safetensors") else args.model
+    out = Path(args.out) if args.out else RESULTS / f"real_photos_referring-{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(json_safe(result), indent=2) + "\n")
+    log = {
+        "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "model": grounder.name,
+        "data": args.data,
+        "prompt": "referring",
+        "note": args.note,
+        "referring_acc25": result["rows"]["referring"]["Acc@0.25"],
+    }
+    with Path(args.log).open("a") as f:
+        f.write(json.dumps(log) + "\n")
+    for label, row in result["rows"].items():
+        sys.stdout.write(
+            f"{label:10s} Acc@0.25 {row['Acc@0.25']:.3f}  Acc@0.5 {row['Acc@0.5']:.3f}  "
+            f"|dZ| {row['DepthError']:.2f} (med {row['DepthErrorMedian']:.2f})  n {row['n']}\n"
+        )
+    sys.stdout.write(f"{json.dumps(result['shares'])}\n{json.dumps(result['ratios'])}\n")
     return 0
 
 

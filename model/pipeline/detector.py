@@ -412,17 +412,15 @@ def choose_detection(
 
     A caption: the highest-scoring detection of the caption's category. A point: the smallest
     detection that contains it (a point on a car in front of a bus is on the car), the highest
-    score among equals; of the caption's category when the caption names one (a "Table" box
-    around a point on a sofa is the wrong object's, and on synthetic scenes such boxes cost more
-    than they gave: bench/results/detector_threshold.json)."""
+    score among equals; of the caption's category first when the caption names one, else of
+    any class (issue 23: the point says which object; the detector may not know its class)."""
     category = canonical_category(caption)
     if point is None:
         matching = [d for d in detections if d.matches(category)]
         return max(matching, key=lambda d: d.score, default=None)
     around = [d for d in detections if d.contains(point)]
-    if category is not None:
-        around = [d for d in around if d.matches(category)]
-    return min(around, key=lambda d: (d.area, -d.score), default=None)
+    named = [d for d in around if d.matches(category)]
+    return min(named or around, key=lambda d: (d.area, -d.score), default=None)
 
 
 def prompted_box(

@@ -99,3 +99,39 @@ def test_main_writes_rows_per_prompt_source_and_baseline(tmp_path: Path) -> None
     assert len(log.read_text().splitlines()) == 1  # every look is on record
     assert cv2.imread(str(tmp_path / "p.png")) is not None
     assert np.isfinite(result["baselines"]["prior@90"]["DepthError"])
+
+
+def test_referring_rows_choose_among_detections(tmp_path: Path) -> None:
+    """`--prompt referring` on one scene whose detector finds every object at its true box:
+    the leftmost and rightmost objects are the right objects, and the box row is the ceiling."""
+    from bench.real_photos import referring, referring_samples
+    from model.pipeline.detector import Detection
+    from model.pipeline.grounder import Grounder
+
+    samples = list(load_dataset(f"real:{write_real_file(tmp_path, seeds=(3,))}"))
+    objects = samples[0].scene.objects
+    order = sorted(range(len(objects)), key=lambda j: objects[j].bbox_2d[0] + objects[j].bbox_2d[2])
+    captions = [
+        {"image": "scene_3.png", "index": order[0], "canonical": "the leftmost object"},
+        {"image": "scene_3.png", "index": order[-1], "canonical": "the rightmost one"},
+    ]
+
+    class TrueBoxes:  # the detector: every object, at its dataset box
+        def detect(self, image: np.ndarray) -> list[Detection]:
+            return [
+                Detection(tuple(float(v) for v in o.bbox_2d), "Box", "box", 0.9) for o in objects
+            ]
+
+        def refine(self, image: np.ndarray, found: Detection) -> Detection:
+            return found
+
+    grounder = Grounder.from_pretrained("tiny")
+    grounder.detector = TrueBoxes()  # type: ignore[assignment]
+    picked = referring_samples(samples, captions)
+    assert [s.text for s in picked] == ["the leftmost object", "the rightmost one"]
+    assert all(s.object is objects[c["index"]] for s, c in zip(picked, captions, strict=True))
+    result = referring(grounder, picked)
+    assert result["shares"]["right_object"]["referring"] == 1.0
+    assert result["shares"]["candidate_recall"] == 1.0
+    assert set(result["rows"]) == {"referring", "box", "today", "point"}
+    assert [c["relation"] for c in result["captions"]] == ["leftmost", "rightmost"]

@@ -164,7 +164,8 @@ def test_a_point_chooses_the_detection_around_it() -> None:
     assert choose_detection(detections, "table", (60, 60)).label == "Table"  # its category
     assert choose_detection(detections, "that", (60, 60)).label == "Bottle"  # the smallest
     assert choose_detection(detections, "that", (110, 110)).label == "Box"
-    assert choose_detection(detections, "the sofa", (60, 60)) is None  # none of its category
+    assert choose_detection(detections, "the box", (60, 60)).label == "Box"  # its category first
+    assert choose_detection(detections, "the sofa", (60, 60)).label == "Bottle"  # else any class
     assert choose_detection(detections, "the table", (300, 10)) is None  # in none
 
 
