@@ -364,7 +364,7 @@ def _main_referring(args: argparse.Namespace, grounder: Any, samples: list[Groun
     captions = json.loads((Path(args.data).parent / "referring.json").read_text())["captions"]
     result = {
         "model": grounder.name,
-        "detector": grounder.detector.path.name if grounder.detector is not None else None,
+        "detector": type(grounder.detector).__name__,
         "data": args.data,
         "n_captions": len(captions),
         **referring(grounder, referring_samples(samples, captions)),

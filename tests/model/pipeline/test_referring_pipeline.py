@@ -142,3 +142,18 @@ def test_points_and_box_prompts_make_no_plan(grounder: Grounder) -> None:
     point = grounder.prepare(GroundingInput(image(480, 640, 1), K, "that", point_2d=(100, 250)))
     box = grounder.prepare(GroundingInput(image(480, 640, 1), K, "car", box_2d=LEFT))
     assert point.referring is None and box.referring is None
+
+
+def test_colour_words_read_the_candidates_crops(grounder: Grounder) -> None:
+    painted = image(480, 640, 1)
+    for box, rgb in ((LEFT, (200, 30, 30)), (MIDDLE, (240, 240, 240)), (RIGHT, (240, 240, 240))):
+        x1, y1, x2, y2 = (int(v) for v in box)
+        painted[y1:y2, x1:x2] = rgb
+    for caption, box in (("the red car", LEFT), ("the white car on the right", RIGHT)):
+        item = grounder.prepare(GroundingInput(painted, K, caption))
+        assert [c.name for c in item.referring.colours] == ["white", "red", "white"]
+        (pred,) = grounder.ground([item])
+        overlaps = {b: projected_box_iou(pred, K, b, WH) for b in (LEFT, MIDDLE, RIGHT)}
+        assert max(overlaps, key=overlaps.__getitem__) == box, caption
+    plain = grounder.prepare(GroundingInput(painted, K, "the nearest car"))
+    assert plain.referring.colours == (None, None, None)  # no colour named: none read
