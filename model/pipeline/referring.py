@@ -38,7 +38,9 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+import torch
 
+from model.geometry.box_fit import box_iou_2d
 from model.language.colour import ColourReading, colour_distance, crop_colour
 from model.language.referring import ReferringExpression, ordinal_word
 from model.language.vocabulary import category_of, same_category
@@ -51,6 +53,10 @@ if TYPE_CHECKING:
 # The most candidates one caption grounds (its categories' highest-scoring detections): each is
 # a box-prompt row of the model's batch.
 MAX_CANDIDATES = 12
+# A detection overlapping a higher-scoring candidate this much is the same object under another
+# label (a detector that suppresses overlaps per class may call one vehicle "car" and "truck"):
+# it would count twice in "the second from the left".
+SAME_OBJECT_IOU = 0.7
 
 
 @dataclass(frozen=True)
@@ -295,14 +301,14 @@ def plan_caption(
     read: Callable[[Detection, str], PreparedInput],
 ) -> ReferringPlan:
     """The detections of the caption's categories (and its anchors'), at most MAX_CANDIDATES
-    by score, each refined (`refine`), its crop's colour read when the caption names a colour,
-    and grounded by `read(detection, text)`: a box prompt on the detection's box, with the text
-    "the <category>" it was kept for."""
+    by score, one per object (`SAME_OBJECT_IOU`), each refined (`refine`), its crop's colour
+    read when the caption names a colour, and grounded by `read(detection, text)`: a box
+    prompt on the detection's box, with the text "the <category>" it was kept for."""
     named = _categories_named(expression)
     kept: list[tuple[Detection, str]] = []
     for d in sorted(detections, key=lambda d: -d.score):
         categories = detection_categories(d)
-        if not categories:
+        if not categories or any(_iou(d.box, k.box) >= SAME_OBJECT_IOU for k, _ in kept):
             continue
         for name in named:
             if name is None or any(same_category(c, name) for c in categories):
@@ -319,6 +325,12 @@ def plan_caption(
         detections=tuple(d for d, _ in refined),
         reads=tuple(read(d, f"the {name}") for d, name in refined),
         colours=colours,
+    )
+
+
+def _iou(a: Sequence[float], b: Sequence[float]) -> float:
+    return float(
+        box_iou_2d(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
     )
 
 

@@ -27,4 +27,3 @@ def test_the_serving_path_imports_no_training_or_data_module() -> None:
     loaded = json.loads(out.stdout)
     assert "model.pipeline.grounder" in loaded and "model.geometry.box_fit" in loaded
     assert [m for m in loaded if m.startswith(("model.training", "model.data"))] == []
-

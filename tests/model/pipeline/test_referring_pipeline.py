@@ -157,3 +157,11 @@ def test_colour_words_read_the_candidates_crops(grounder: Grounder) -> None:
         assert max(overlaps, key=overlaps.__getitem__) == box, caption
     plain = grounder.prepare(GroundingInput(painted, K, "the nearest car"))
     assert plain.referring.colours == (None, None, None)  # no colour named: none read
+
+
+def test_one_object_under_two_labels_is_one_candidate() -> None:
+    twice = [found(LEFT, "Car", 0.8), found((42.0, 201.0, 241.0, 332.0), "Vehicle", 0.6)]
+    g = Grounder.from_pretrained("tiny")
+    g.detector = FixedDetector([*twice, found(RIGHT, "Car", 0.7)])  # type: ignore[assignment]
+    item = g.prepare(GroundingInput(image(480, 640, 1), K, "the second car from the left"))
+    assert [d.box for d in item.referring.detections] == [LEFT, RIGHT]
