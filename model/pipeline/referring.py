@@ -35,7 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -47,8 +47,16 @@ from model.language.vocabulary import category_of, same_category
 from model.network.inputs import PreparedInput
 from model.pipeline.detector import VEHICLES, Detection
 
-if TYPE_CHECKING:
-    from model.pipeline.grounder import Box3DPrediction
+
+class Grounded(Protocol):
+    """What resolution reads of a grounded read (`Box3DPrediction` has it)."""
+
+    @property
+    def center(self) -> tuple[float, float, float]: ...
+
+    @property
+    def size(self) -> tuple[float, float, float]: ...
+
 
 # The most candidates one caption grounds (its categories' highest-scoring detections): each is
 # a box-prompt row of the model's batch.
@@ -335,7 +343,7 @@ def _iou(a: Sequence[float], b: Sequence[float]) -> float:
 
 
 def resolve_plan(
-    plan: ReferringPlan, predictions: Sequence[Box3DPrediction]
+    plan: ReferringPlan, predictions: Sequence[Grounded]
 ) -> tuple[Resolution, list[int]]:
     """The resolution of a plan whose reads were grounded as `predictions`, and the order of
     the caption's category's candidates to return: the chosen first (empty when none is)."""
