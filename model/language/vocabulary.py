@@ -23,6 +23,8 @@ in bench/results/vocabulary_threshold.json.
 
 from __future__ import annotations
 
+import functools
+import logging
 import re
 import threading
 from dataclasses import dataclass
@@ -30,6 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.geometry.size_priors import ALL_PRIORS, SYNONYMS
+
+logger = logging.getLogger(__name__)
 
 # The 80 COCO detection labels, as COCO spells them (the coco detector's label names).
 COCO_LABELS: tuple[str, ...] = (
@@ -341,10 +345,24 @@ def category_of(noun: str, use_encoder: bool = True) -> str | None:
     for start in range(1, len(words)):  # English compounds end on their head noun
         if (category := lookup(" ".join(words[start:]))) is not None:
             return category  # "wine bottle" → bottle, "police car" → car
-    if not use_encoder:
+    if not use_encoder or not encoder_available():
         return None
     nearest, similarity = nearest_noun(noun)
     return NOUNS[nearest] if similarity >= ENCODER_THRESHOLD else None
+
+
+@functools.cache
+def encoder_available() -> bool:
+    """Whether the MiniLM encoder loads; without it (its package not installed, or files that
+    fail their SHA-256) unknown nouns stay unknown, said once in the log."""
+    from model.language.minilm import SentenceEncoder
+
+    try:
+        SentenceEncoder.load()
+    except (OSError, ValueError) as err:
+        logger.warning("MiniLM sentence encoder not loaded (%s): unknown nouns stay unknown", err)
+        return False
+    return True
 
 
 def same_category(detected: str | None, wanted: str | None) -> bool:
