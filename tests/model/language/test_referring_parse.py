@@ -177,3 +177,61 @@ def test_text_with_no_object_or_bad_input() -> None:
     assert parse_caption("x" * 5000).category is None  # long junk: no crash
     with pytest.raises(TypeError, match="must be a str"):
         parse_caption(None)  # type: ignore[arg-type]
+
+
+# Wordings of each real_dev relation that its templates never use, over nouns other than the
+# dataset's category names: every pair must parse to the same (relation, ordinal).
+TEMPLATES: dict[tuple[str, int], tuple[str, ...]] = {
+    ("nearest", 1): (
+        "the {} closest to the camera",
+        "the {} nearest to us",
+        "which {} is closest?",
+        "the {} in the foreground",
+        "the {} right in front of the camera",
+        "the closest {}",
+    ),
+    ("farthest", 1): (
+        "the {} furthest away",
+        "the most distant {}",
+        "the {} farthest from the camera",
+        "the {} way in the background",
+        "the {} that is furthest from us",
+    ),
+    ("left", 1): (
+        "the {} on the far left",
+        "the {} furthest to the left",
+        "the left-most {}",
+        "the {} at the very left",
+        "the {} on the left-hand side",
+    ),
+    ("right", 1): (
+        "the {} on the far right",
+        "the {} furthest to the right",
+        "the right-most {}",
+        "the {} at the right edge of the picture",
+    ),
+    ("left", 2): (
+        "the 2nd {} from the left",
+        "the {} second from left",
+        "counting from the left, the second {}",
+        "the second leftmost {}",
+    ),
+    ("right", 3): (
+        "the 3rd {} from the right",
+        "the {} third from the right",
+        "starting from the right, the third {}",
+    ),
+}
+NOUNS = {"automobile": "car", "lorry": "truck", "woman": "pedestrian", "minivan": "van"}
+NOUNS |= {"bike rider": "cyclist", "bedside table": "night stand", "couch": "sofa"}
+
+
+@pytest.mark.parametrize(("relation", "templates"), TEMPLATES.items())
+def test_relation_wordings_over_other_nouns(relation: tuple[str, int], templates: tuple) -> None:  # type: ignore[type-arg]
+    for template in templates:
+        for noun, category in NOUNS.items():
+            e = parse_caption(template.format(noun))
+            assert (e.category, e.relation, e.ordinal) == (category, *relation), template.format(
+                noun
+            )
+            assert e.anchor is None
