@@ -11,7 +11,7 @@ prompt and, for a caption or point with no box, asks the 2D detector for one
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -216,15 +216,30 @@ def prepare_input(
 def _caption_candidates(
     item: GroundingInput, config: LLMI3DConfig, tokenizer: Tokenizer, detector: Detector
 ) -> tuple[Detection | None, ReferringPlan]:
-    """A caption's detections: the one today's rule picks (`choose_detection`: the top-scoring
-    of its category, refined) and the plan that grounds every candidate as a box prompt
-    (`model.pipeline.referring.plan_caption`). The detector reads the image once."""
+    """`caption_candidates` of the detector's detections of `item`'s image (one read)."""
     detections = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["caption"]]
+    return caption_candidates(
+        item, detections, lambda d: detector.refine(item.image, d), config, tokenizer
+    )
+
+
+def caption_candidates(
+    item: GroundingInput,
+    detections: Sequence[Detection],
+    refine: Callable[[Detection], Detection],
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+) -> tuple[Detection | None, ReferringPlan]:
+    """A caption's detections (those above the caption score): the one today's rule picks
+    (`choose_detection`: the top-scoring of its category, refined) and the plan that grounds
+    every candidate as a box prompt (`model.pipeline.referring.plan_caption`); each detection
+    is refined at most once. A detector that reads a whole batch at once gives its detections
+    of the image here too."""
     refined: dict[int, Detection] = {}
 
-    def refine(d: Detection) -> Detection:
+    def refine_once(d: Detection) -> Detection:
         if id(d) not in refined:
-            refined[id(d)] = detector.refine(item.image, d)
+            refined[id(d)] = refine(d)
         return refined[id(d)]
 
     def read(d: Detection, text: str) -> PreparedInput:
@@ -232,8 +247,8 @@ def _caption_candidates(
         return dataclasses.replace(prepare_input(boxed, config, tokenizer), detected=True)
 
     top = choose_detection(detections, item.text)
-    found = None if top is None else refine(top)
-    plan = plan_caption(parse_caption(item.text), detections, item.image, refine, read)
+    found = None if top is None else refine_once(top)
+    plan = plan_caption(parse_caption(item.text), detections, item.image, refine_once, read)
     return found, plan
 
 
