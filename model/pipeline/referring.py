@@ -313,6 +313,9 @@ def plan_caption(
     read when the caption names a colour, and grounded by `read(detection, text)`: a box
     prompt on the detection's box, with the text "the <category>" it was kept for."""
     named = _categories_named(expression)
+    says = expression.relation or expression.colour or expression.anchor
+    if expression.category is None and not says:  # "friendship": nothing to look for
+        named = []
     kept: list[tuple[Detection, str]] = []
     for d in sorted(detections, key=lambda d: -d.score):
         categories = detection_categories(d)

@@ -165,3 +165,11 @@ def test_one_object_under_two_labels_is_one_candidate() -> None:
     g.detector = FixedDetector([*twice, found(RIGHT, "Car", 0.7)])  # type: ignore[assignment]
     item = g.prepare(GroundingInput(image(480, 640, 1), K, "the second car from the left"))
     assert [d.box for d in item.referring.detections] == [LEFT, RIGHT]
+
+
+def test_a_caption_that_names_nothing_grounds_no_candidate(grounder: Grounder) -> None:
+    item, pred = ground(grounder, "friendship")
+    assert item.referring.reads == ()
+    assert not pred.found and "names no object" in pred.resolution["reason"]
+    item, pred = ground(grounder, "the one on the far left")  # no category, a relation: all
+    assert len(item.referring.reads) == 4 and pred.found
