@@ -20,7 +20,8 @@ from pathlib import Path
 
 import torch
 
-from model.pipeline.detector import MIN_SCORE, load_detector
+from model.pipeline.detector import MIN_SCORE
+from model.pipeline.detectors import load_detector
 from model.training.evaluate import evaluate
 from model.training.metrics import json_safe
 from model.training.run_setup import eval_samples, load_grounder

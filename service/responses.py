@@ -24,6 +24,7 @@ from service.protocol import (
     Detection,
     GroundResponse,
     ImageInfo,
+    Resolution,
     Rotation,
     Size3D,
     Timing,
@@ -107,10 +108,16 @@ def camera_with_estimate(camera: CameraOut, predictions: Sequence[Any]) -> Camer
 
 
 def ground_response(
-    model: str, ready: Prepared, result: Result, detections: list[Detection], total_s: float
+    model: str,
+    ready: Prepared,
+    result: Result,
+    detections: list[Detection],
+    total_s: float,
+    resolution: dict[str, Any] | None = None,
 ) -> GroundResponse:
     """The ``/ground`` response body of one request, its timings in milliseconds;
-    ``detections``: its boxes through ``detection_from_prediction``."""
+    ``detections``: its boxes through ``detection_from_prediction``; ``resolution``: how a
+    caption's first box was chosen (``Box3DPrediction.resolution``), or why there is none."""
     return GroundResponse(
         id=uuid.uuid4().hex,
         model=model,
@@ -125,4 +132,5 @@ def ground_response(
             total=1000 * total_s,
         ),
         batch_size=result.batch_size,
+        resolution=None if resolution is None else Resolution(**resolution),
     )

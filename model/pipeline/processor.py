@@ -13,7 +13,8 @@ prompt and, for a caption or point with no box, asks the 2D detector for one
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -22,18 +23,23 @@ import numpy as np
 import torch
 
 from model import geometry
-from model.geometry.ground_plane import normalise_plane
+from model.geometry.ground_plane import GroundEstimate, normalise_plane
 from model.geometry.size_priors import size_prior
+from model.language.referring import parse_caption
 from model.network.config import LLMI3DConfig
 from model.network.inputs import PendingDetection, PreparedInput, Task
 from model.network.tokenizer import Tokenizer
 from model.pipeline.detector import (
+    MIN_SCORE,
+    Detection,
     Detector,
+    choose_detection,
     ground_from_detections,
     ground_least_score,
     prompt_choice,
     prompted_box,
 )
+from model.pipeline.referring import ReferringPlan, keep_candidates, plan_caption
 from model.pipeline.region_reader import box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
@@ -194,19 +200,24 @@ def prepare_input(
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
     box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
-    box, found, pending, estimate = item.box_2d, None, None, None
+    box, found, pending, plan, estimate = item.box_2d, None, None, None, None
     height, width = item.image.shape[:2]
     unplaned = item.ground_plane is None
     wanted = box is None or (box_estimate and unplaned)
     if detector is not None and item.task == "ground" and wanted:
-        detections = detector.detect(item.image)
-        if box is None:
-            found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
-            box = None if found is None else found.box
+        detections = detector.detect(item.image)  # read once: the box and the ground
         if unplaned:
             estimate = ground_from_detections(
                 detections, check_K(item.K), height, ground_least_score(detector)
             )
+        if box is None:
+            if item.point_2d is None:
+                found, plan = _caption_candidates(
+                    item, config, tokenizer, detector, detections, estimate
+                )
+            else:
+                found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
+            box = None if found is None else found.box
     elif detect_later and item.task == "ground" and wanted:
         point = (
             None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
@@ -233,18 +244,23 @@ def prepare_input(
         ground_plane=plane,
         detected=found is not None,
         pending=pending,
+        referring=plan,
         ground_estimate=estimate,
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
 
 
-def detect_pending(batch: list[PreparedInput], detector: Any) -> list[PreparedInput]:
-    """`batch` with every `pending` prompt's 2D box looked for: ALL their images in one
-    `detector.detect_batch` call, the prompts' detections chosen (`prompt_choice`), the chosen
-    ones refined together (`refine_batch`), and each found box made the prompt's geometry as
-    `prepare_input` makes it, and each image's ground plane estimated from its detections where
-    the request gave none (`ground_from_detections`). Without a detector the prompts stay
-    boxless."""
+def detect_pending(
+    batch: list[PreparedInput], detector: Any, config: LLMI3DConfig, tokenizer: Tokenizer
+) -> list[PreparedInput]:
+    """`batch` with every `pending` prompt's 2D box looked for, in two batched detector calls:
+    ALL their images in one `detector.detect_batch`, then every box to read again (a point
+    prompt's chosen detection, `prompt_choice`; a caption's candidates, `keep_candidates`, and
+    its top detection) in one `refine_batch`. A caption is then planned as `prepare_input`
+    plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
+    `prepare_input` makes it; where the request gave no ground plane, each image's detections
+    also estimate it (`ground_from_detections`), for a box prompt that waits only for that
+    (`PendingDetection.find_box` False) too. Without a detector the prompts stay boxless."""
     waiting = [i for i, item in enumerate(batch) if item.pending is not None]
     if not waiting:
         return batch
@@ -253,30 +269,119 @@ def detect_pending(batch: list[PreparedInput], detector: Any) -> list[PreparedIn
         for i in waiting:
             out[i] = replace(batch[i], pending=None)
         return out
-    prompts = [batch[i].pending for i in waiting]
-    detections = detector.detect_batch([p.image for p in prompts])  # type: ignore[union-attr]
-    chosen = [
-        (k, found)
-        for k, (p, found_in) in enumerate(zip(prompts, detections, strict=True))
-        if p.find_box
-        and (found := prompt_choice(detector, found_in, p.text, p.point_2d)) is not None  # type: ignore[union-attr]
-    ]
-    refined = detector.refine_batch([(prompts[k].image, found) for k, found in chosen])
-    boxes = {k: found.box for (k, _), found in zip(chosen, refined, strict=True)}
-    least = ground_least_score(detector)
+    prompts = [p for i in waiting if (p := batch[i].pending) is not None]
+    detections = detector.detect_batch([p.image for p in prompts])
+    least = getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
+    scored: dict[int, list[Detection]] = {}
+    to_refine: dict[int, tuple[np.ndarray, Detection]] = {}
+    for k, p in enumerate(prompts):
+        if not p.find_box:  # a box prompt: its own box stands
+            continue
+        if p.point_2d is not None:
+            found = prompt_choice(detector, detections[k], p.text, p.point_2d)
+            wanted = [] if found is None else [found]
+        else:
+            scored[k] = [d for d in detections[k] if d.score >= least]
+            top = choose_detection(scored[k], p.text)
+            kept = keep_candidates(parse_caption(p.text), scored[k])
+            wanted = [d for d, _ in kept] + ([] if top is None else [top])
+        for d in wanted:
+            to_refine[id(d)] = (p.image, d)
+    refined = dict(zip(to_refine, detector.refine_batch(list(to_refine.values())), strict=True))
+
+    def already(found: Sequence[Detection]) -> list[Detection]:
+        return [refined[id(d)] for d in found]
+
+    ground_least = ground_least_score(detector)
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
-        estimate = None
+        plan, box, estimate = None, None, None
         if item.ground_plane is None:  # the image's detections give its ground plane too
             estimate = ground_from_detections(
-                detections[k], item.K_image, item.image_size[1], least
+                detections[k], item.K_image, item.image_size[1], ground_least
             )
-        if k not in boxes:  # no box found, or a box prompt's own box stands
+        if not p.find_box:
             out[i] = replace(item, pending=None, ground_estimate=estimate)
             continue
-        geometry_ = _prompt_geometry(p.image, item.K_image, boxes[k], p.point_2d, p.text)
-        out[i] = replace(item, pending=None, detected=True, ground_estimate=estimate, **geometry_)
+        if p.point_2d is None:
+            caption = GroundingInput(
+                image=p.image,
+                K=item.K_image,
+                text=p.text,
+                ground_plane=None if item.ground_plane is None else tuple(item.ground_plane),
+            )
+            top, plan = caption_candidates(caption, scored[k], already, config, tokenizer, estimate)
+            box = None if top is None else top.box
+        elif (found := prompt_choice(detector, detections[k], p.text, p.point_2d)) is not None:
+            box = refined[id(found)].box
+        if box is None:
+            out[i] = replace(item, pending=None, referring=plan, ground_estimate=estimate)
+            continue
+        geometry_ = _prompt_geometry(p.image, item.K_image, box, p.point_2d, p.text)
+        out[i] = replace(
+            item,
+            pending=None,
+            detected=True,
+            referring=plan,
+            ground_estimate=estimate,
+            **geometry_,
+        )
     return out
+
+
+def _caption_candidates(
+    item: GroundingInput,
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+    detector: Detector,
+    found_in: Sequence[Detection] | None = None,
+    estimate: GroundEstimate | None = None,
+) -> tuple[Detection | None, ReferringPlan]:
+    """`caption_candidates` of the detector's detections of `item`'s image (one read, or
+    `found_in` where the image was read already)."""
+    found_in = detector.detect(item.image) if found_in is None else found_in
+    detections = [d for d in found_in if d.score >= MIN_SCORE["caption"]]
+    return caption_candidates(
+        item,
+        detections,
+        lambda found: [detector.refine(item.image, d) for d in found],
+        config,
+        tokenizer,
+        estimate,
+    )
+
+
+def caption_candidates(
+    item: GroundingInput,
+    detections: Sequence[Detection],
+    refine: Callable[[Sequence[Detection]], list[Detection]],
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+    estimate: GroundEstimate | None = None,
+) -> tuple[Detection | None, ReferringPlan]:
+    """A caption's detections (those above the caption score): the one today's rule picks
+    (`choose_detection`: the top-scoring of its category, refined) and the plan that grounds
+    every candidate as a box prompt (`model.pipeline.referring.plan_caption`); `refine` reads a
+    list of detections again (zoomed) in one call, and each detection is refined at most once.
+    A detector that reads a whole batch at once gives its detections of the image here too;
+    `estimate` is the image's estimated ground plane, which every candidate's box then uses."""
+    top = choose_detection(detections, item.text)
+    memo: dict[int, Detection] = {}
+
+    def refine_all(found: Sequence[Detection]) -> list[Detection]:
+        """Refine what is not refined yet in one call, the top detection with the first."""
+        new = {id(d): d for d in (*found, *(() if top is None else (top,))) if id(d) not in memo}
+        memo.update(zip(new, refine(list(new.values())), strict=True))
+        return [memo[id(d)] for d in found]
+
+    def read(d: Detection, text: str) -> PreparedInput:
+        boxed = dataclasses.replace(item, text=text, box_2d=d.box, point_2d=None, history=())
+        prepared = prepare_input(boxed, config, tokenizer)
+        return dataclasses.replace(prepared, detected=True, ground_estimate=estimate)
+
+    plan = plan_caption(parse_caption(item.text), detections, item.image, refine_all, read)
+    found = None if top is None else refine_all([top])[0]
+    return found, plan
 
 
 def _prompt_geometry(

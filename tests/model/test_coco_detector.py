@@ -312,14 +312,17 @@ def test_a_batch_of_captions_is_detected_in_one_call_when_grounded() -> None:
     assert [i.pending is not None for i in items] == [True, True, True, False]
     assert not any(i.detected for i in items) and coco.detect_calls == []
     predictions = grounder.ground(items)
-    assert coco.detect_calls == [3] and coco.refine_calls == [2]  # one batched call each
+    # One batched call each: every image read once, every box to read again (the point's
+    # detection, the caption's candidates and its top one) zoomed in one call.
+    assert coco.detect_calls == [3] and len(coco.refine_calls) == 1 and coco.refine_calls[0] >= 2
     assert [p.depth_sources[-1] == "detector" for p in predictions] == [True, True, False, False]
     # The same boxes as detecting each prompt alone (`prompted_box`, model/pipeline/detector.py).
-    resolved = detect_pending(items, coco)
+    resolved = detect_pending(items, coco, grounder.config, grounder.tokenizer)
     for prompt, item in zip(prompts[:2], resolved[:2], strict=True):
         alone = prompted_box(coco, frame, prompt.text, prompt.point_2d)
         assert alone is not None and item.detected
         np.testing.assert_allclose(item.box_2d, alone.box, atol=1e-4)
+    assert resolved[0].referring is not None and len(resolved[0].referring.reads) >= 2
     assert iou(resolved[1].box_2d, car) >= 0.5  # the point's car
     assert resolved[2].box_2d is None and not resolved[2].detected
     assert resolved[3].box_2d == (10.0, 10.0, 60.0, 40.0)
