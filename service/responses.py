@@ -12,6 +12,7 @@ pipeline that calls this, and a server has loaded them with its model by then.
 from __future__ import annotations
 
 import uuid
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -19,6 +20,7 @@ import numpy as np
 from service.errors import ProblemError
 from service.protocol import (
     Box3D,
+    CameraOut,
     Detection,
     GroundResponse,
     ImageInfo,
@@ -89,6 +91,22 @@ def detection_from_prediction(
     )
 
 
+def camera_with_estimate(camera: CameraOut, predictions: Sequence[Any]) -> CameraOut:
+    """`camera` with the ground plane the model estimated for a request that gave none (the
+    first `Box3DPrediction.estimated_plane` among `predictions`), as [n, -d] (the estimate's
+    normal is already the unit one towards the ground) with source "estimated"."""
+    if camera.ground_plane is not None:
+        return camera
+    for p in predictions:
+        plane = getattr(p, "estimated_plane", None)
+        if plane is not None:
+            a, b, c, d = (float(v) for v in plane)
+            return camera.model_copy(
+                update={"ground_plane": (a, b, c, d), "ground_plane_source": "estimated"}
+            )
+    return camera
+
+
 def ground_response(
     model: str,
     ready: Prepared,
@@ -104,7 +122,7 @@ def ground_response(
         id=uuid.uuid4().hex,
         model=model,
         image=ImageInfo(width=ready.width, height=ready.height),
-        camera=ready.camera,
+        camera=camera_with_estimate(ready.camera, result.predictions),
         answer=result.answer,
         detections=detections,
         timing_ms=Timing(

@@ -34,12 +34,19 @@ from model.pipeline.detector import (
     Detection,
     Detector,
     choose_detection,
+    ground_from_detections,
+    ground_least_score,
     prompt_choice,
     prompted_box,
 )
 from model.pipeline.referring import ReferringPlan, keep_candidates, plan_caption
 from model.pipeline.region_reader import box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
+
+# A request without a ground plane gets one estimated from the 2D detector's ground-standing
+# objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
+# and point prompts); a box prompt only with this on: the detector pass triples its latency.
+ESTIMATE_GROUND_FOR_BOXES = False
 
 
 @dataclass(frozen=True)
@@ -175,35 +182,49 @@ def prepare_input(
     tokenizer: Tokenizer,
     detector: Detector | None = None,
     detect_later: bool = False,
+    estimate_ground: bool | None = None,
 ) -> PreparedInput:
     """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
 
     With a `detector`, a caption or point prompt to ground with no box gets the detector's box
     for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry. With
     `detect_later` (and no `detector`) such a prompt is marked `pending` instead, for
-    `detect_pending` to look for its box with the rest of its batch."""
+    `detect_pending` to look for its box with the rest of its batch. With no ground plane in the
+    request, the detector's ground-standing objects estimate one
+    (`model.pipeline.detector.ground_from_detections`): wherever the detector runs for the
+    prompt's box (here or in `detect_pending`), and for a box prompt here with `estimate_ground`
+    (default `ESTIMATE_GROUND_FOR_BOXES`)."""
     if item.task not in ("ground", "vqa"):
         raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
-    box, found, pending, plan = item.box_2d, None, None, None
-    if detector is not None and item.task == "ground" and box is None:
-        if item.point_2d is None:
-            found, plan = _caption_candidates(item, config, tokenizer, detector)
-        else:
-            found = prompted_box(detector, item.image, item.text, item.point_2d)
-        box = None if found is None else found.box
-    elif detect_later and item.task == "ground" and box is None:
+    box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
+    box, found, pending, plan, estimate = item.box_2d, None, None, None, None
+    height, width = item.image.shape[:2]
+    unplaned = item.ground_plane is None
+    wanted = box is None or (box_estimate and unplaned)
+    if detector is not None and item.task == "ground" and wanted:
+        detections = detector.detect(item.image)
+        if box is None and item.point_2d is None:
+            found, plan = _caption_candidates(item, config, tokenizer, detector, detections)
+        elif box is None:
+            found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
+        if box is None:
+            box = None if found is None else found.box
+        if unplaned:
+            estimate = ground_from_detections(
+                detections, check_K(item.K), height, ground_least_score(detector)
+            )
+    elif detect_later and item.task == "ground" and wanted:
         point = (
             None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
         )
-        pending = PendingDetection(item.image, item.text, point)
+        pending = PendingDetection(item.image, item.text, point, find_box=box is None)
     ids = prompt_ids(tokenizer, config, item.text, item.history)
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
     check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
-    height, width = item.image.shape[:2]
     plane = None
     if item.ground_plane is not None:
         plane = np.asarray(item.ground_plane, dtype=np.float64)
@@ -222,6 +243,7 @@ def prepare_input(
         detected=found is not None,
         pending=pending,
         referring=plan,
+        ground_estimate=estimate,
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
 
@@ -233,8 +255,10 @@ def detect_pending(
     ALL their images in one `detector.detect_batch`, then every box to read again (a point
     prompt's chosen detection, `prompt_choice`; a caption's candidates, `keep_candidates`, and
     its top detection) in one `refine_batch`. A caption is then planned as `prepare_input`
-    plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
-    `prepare_input` makes it. Without a detector the prompts stay boxless."""
+    plans it (`caption_candidates`), each found box becomes the prompt's geometry as
+    `prepare_input` makes it, and each image's ground plane is estimated from its detections
+    where the request gave none (`ground_from_detections`). A box prompt pending only for that
+    estimate (`find_box` False) keeps its own box. Without a detector the prompts stay boxless."""
     waiting = [i for i, item in enumerate(batch) if item.pending is not None]
     if not waiting:
         return batch
@@ -249,7 +273,9 @@ def detect_pending(
     scored: dict[int, list[Detection]] = {}
     to_refine: dict[int, tuple[np.ndarray, Detection]] = {}
     for k, p in enumerate(prompts):
-        if p.point_2d is not None:
+        if not p.find_box:
+            wanted = []
+        elif p.point_2d is not None:
             found = prompt_choice(detector, detections[k], p.text, p.point_2d)
             wanted = [] if found is None else [found]
         else:
@@ -266,8 +292,14 @@ def detect_pending(
 
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
-        plan, box = None, None
-        if p.point_2d is None:
+        plan, box, estimate = None, None, None
+        if item.ground_plane is None:  # the image's detections give its ground plane too
+            estimate = ground_from_detections(
+                detections[k], item.K_image, item.image_size[1], ground_least_score(detector)
+            )
+        if not p.find_box:  # a box prompt's own box stands
+            pass
+        elif p.point_2d is None:
             caption = GroundingInput(
                 image=p.image,
                 K=item.K_image,
@@ -279,21 +311,32 @@ def detect_pending(
         elif (found := prompt_choice(detector, detections[k], p.text, p.point_2d)) is not None:
             box = refined[id(found)].box
         if box is None:
-            out[i] = replace(item, pending=None, referring=plan)
+            out[i] = replace(item, pending=None, referring=plan, ground_estimate=estimate)
             continue
         geometry_ = _prompt_geometry(p.image, item.K_image, box, p.point_2d, p.text)
-        out[i] = replace(item, pending=None, detected=True, referring=plan, **geometry_)
+        out[i] = replace(
+            item,
+            pending=None,
+            detected=True,
+            referring=plan,
+            ground_estimate=estimate,
+            **geometry_,
+        )
     return out
 
 
 def _caption_candidates(
-    item: GroundingInput, config: LLMI3DConfig, tokenizer: Tokenizer, detector: Detector
+    item: GroundingInput,
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+    detector: Detector,
+    detections: Sequence[Detection],
 ) -> tuple[Detection | None, ReferringPlan]:
-    """`caption_candidates` of the detector's detections of `item`'s image (one read)."""
-    detections = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["caption"]]
+    """`caption_candidates` of the detector's `detections` of `item`'s image."""
+    least = getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
     return caption_candidates(
         item,
-        detections,
+        [d for d in detections if d.score >= least],
         lambda found: [detector.refine(item.image, d) for d in found],
         config,
         tokenizer,
