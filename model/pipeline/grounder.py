@@ -105,9 +105,6 @@ class Box3DPrediction:
     # "detector": the box fitted was the 2D detector's for a caption or point
     # (model/pipeline/detector.py).
     depth_sources: tuple[str, ...] = ("model",)
-    # The camera's ground plane (a, b, c, d) estimated from the image's detections that moved
-    # this box (depth source "ground_plane_estimated"), else None.
-    estimated_plane: tuple[float, float, float, float] | None = None
     # A caption resolved among its candidates (model/pipeline/referring.py): how it was chosen
     # (`Resolution.as_dict()`: category, relation, n_candidates, reason / note) and the other
     # candidates of the category, grounded the same way, after this one. `found` False: the
@@ -115,6 +112,9 @@ class Box3DPrediction:
     resolution: dict[str, Any] | None = None
     alternatives: tuple[Box3DPrediction, ...] = ()
     found: bool = True
+    # The camera's ground plane (a, b, c, d) estimated from the image's detections that moved
+    # this box (depth source "ground_plane_estimated"), else None.
+    estimated_plane: tuple[float, float, float, float] | None = None
 
 
 @dataclass
@@ -300,6 +300,10 @@ class Grounder:
         spans: list[tuple[int, int]] = []
         for item in batch:
             reads = item.referring.reads if item.referring is not None else ()
+            if item.ground_estimate is not None:  # the caption's image's plane, for each read
+                reads = tuple(
+                    dataclasses.replace(r, ground_estimate=item.ground_estimate) for r in reads
+                )
             spans.append((len(rows), len(reads) or 1))
             rows += reads or (item,)
         predictions = self._ground_rows(rows)

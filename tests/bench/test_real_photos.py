@@ -109,15 +109,6 @@ def test_main_writes_rows_per_prompt_source_and_baseline(tmp_path: Path) -> None
     assert np.isfinite(result["baselines"]["prior@90"]["DepthError"])
 
 
-def test_kitti_frames_get_their_rigs_plane_and_others_none() -> None:
-    from types import SimpleNamespace
-
-    kitti = SimpleNamespace(scene=SimpleNamespace(image_id="kitti/000003"))
-    indoor = SimpleNamespace(scene=SimpleNamespace(image_id="sunrgbd/000001"))
-    assert rig_plane(kitti) == (0.0, -1.0, 0.0, 1.65)  # type: ignore[arg-type]
-    assert rig_plane(indoor) is False  # type: ignore[arg-type]
-
-
 def test_referring_rows_choose_among_detections(tmp_path: Path) -> None:
     """`--prompt referring` on one scene whose detector finds every object at its true box:
     the leftmost and rightmost objects are the right objects, and the box row is the ceiling."""
@@ -152,3 +143,12 @@ def test_referring_rows_choose_among_detections(tmp_path: Path) -> None:
     assert result["shares"]["candidate_recall"] == 1.0
     assert set(result["rows"]) == {"referring", "box", "today", "point"}
     assert [c["relation"] for c in result["captions"]] == ["leftmost", "rightmost"]
+
+
+def test_kitti_frames_get_their_rigs_plane_and_others_none() -> None:
+    from types import SimpleNamespace
+
+    kitti = SimpleNamespace(scene=SimpleNamespace(image_id="kitti/000003"))
+    indoor = SimpleNamespace(scene=SimpleNamespace(image_id="sunrgbd/000001"))
+    assert rig_plane(kitti) == (0.0, -1.0, 0.0, 1.65)  # type: ignore[arg-type]
+    assert rig_plane(indoor) is False  # type: ignore[arg-type]
