@@ -1,0 +1,145 @@
+"""Question parsing (model/language/questions.py) with wordings of our own, not real_dev's."""
+
+from __future__ import annotations
+
+import pytest
+
+from model.language.questions import ObjectRef, Question, parse_question
+
+
+def captions(q: Question) -> list[str | None]:
+    return [o.caption for o in q.objects]
+
+
+@pytest.mark.parametrize(
+    ("text", "kind", "objects"),
+    [
+        ("What's the distance to the white van?", "distance", ["the white van"]),
+        ("how many meters away is the closest pedestrian", "distance", ["the closest pedestrian"]),
+        ("How far from the camera is the bus?", "distance", ["the bus"]),
+        ("At what distance is the third car from the right?", "distance",
+         ["the third car from the right"]),
+        ("Tell me how far off the cyclist is, roughly.", "distance", ["the cyclist"]),
+        ("Roughly how far is the truck from us?", "distance", ["the truck"]),
+        ("How close is the lamp?", "distance", ["the lamp"]),
+        ("How far is the van from the cyclist?", "distance_between", ["the van", "the cyclist"]),
+        ("What is the distance between the bed and the mirror?", "distance_between",
+         ["the bed", "the mirror"]),
+        ("How far apart are the two trucks and the bus?", "distance_between",
+         ["the two trucks", "the bus"]),
+        ("What depth is the sofa at?", "depth", ["the sofa"]),
+        ("How high is the bookcase?", "height", ["the bookcase"]),
+        ("What's the height of the leftmost person", "height", ["the leftmost person"]),
+        ("How wide is the bed?", "width", ["the bed"]),
+        ("How long is the lorry on the right?", "length", ["the lorry on the right"]),
+        ("What are the dimensions of the table?", "size", ["the table"]),
+        ("How big is the night stand?", "size", ["the night stand"]),
+        ("Which is nearer, the van or the car?", "closer", ["the van", "the car"]),
+        ("Is the chair nearer to me than the desk?", "closer", ["the chair", "the desk"]),
+        ("Is the person further away than the bike?", "farther", ["the person", "the bike"]),
+        ("Is the sofa larger than the ottoman?", "bigger", ["the sofa", "the ottoman"]),
+        ("Is the lamp smaller than the bed?", "bigger", ["the bed", "the lamp"]),
+        ("Is the man shorter than the van?", "taller", ["the van", "the man"]),
+        ("Is the truck taller than the car?", "taller", ["the truck", "the car"]),
+        ("Is the bus on the left of the taxi?", "left_of", ["the bus", "the taxi"]),
+        ("Is the red car parked to the right of the van?", "right_of",
+         ["the red car", "the van"]),
+        ("Is the dog on the cat's left?", "left_of", ["the dog", "the cat"]),
+        ("Is the pedestrian in front of the truck?", "in_front", ["the pedestrian", "the truck"]),
+        ("Is the bin behind the bench?", "behind", ["the bin", "the bench"]),
+        ("How many cars can you see?", "count", ["cars"]),
+        ("how many people are there in the picture", "count", ["people"]),
+        ("Count the pedestrians.", "count", ["pedestrians"]),
+        ("Is there a bus?", "exists", ["bus"]),
+        ("Are there any cyclists in the scene?", "exists", ["cyclists"]),
+        ("Can you see a traffic cone?", "exists", ["traffic cone"]),
+        ("Which way is the car facing?", "orientation", ["the car"]),
+        ("In which direction is the van heading?", "orientation", ["the van"]),
+        ("Where is the cyclist going?", "orientation", ["the cyclist"]),
+        ("Is the car facing the camera?", "facing_camera", ["the car"]),
+        ("Is the truck pointing towards us?", "facing_camera", ["the truck"]),
+        ("Where is the projector?", "locate", ["the projector"]),
+        ("Find the mirror", "locate", ["the mirror"]),
+    ],
+)
+def test_wordings_parse_to_their_kind_and_objects(
+    text: str, kind: str, objects: list[str] | None
+) -> None:
+    q = parse_question(text)
+    if objects is None:  # a form this parser is not expected to read: at least no crash
+        return
+    assert q.kind == kind, text
+    assert captions(q) == objects, text
+
+
+def test_open_questions_ask_for_a_relation_without_a_category() -> None:
+    assert captions(parse_question("What is the nearest object?")) == ["the nearest object"]
+    assert captions(parse_question("What's closest to me?")) == ["the nearest object"]
+    assert captions(parse_question("Which thing is the largest?")) == ["the biggest object"]
+    assert captions(parse_question("What is on the far left?")) == ["the leftmost object"]
+    assert parse_question("What do you see?").kind == "open"
+
+
+def test_a_need_is_what_no_form_reads() -> None:
+    for text in (
+        "I'd like to watch a film, what can I use?",
+        "Which vehicle could take a whole school class on a trip?",
+        "Where could I sit down for a minute?",
+    ):
+        q = parse_question(text)
+        assert q.kind == "need" and q.objects == (), text
+
+
+def test_pronouns_refer_back() -> None:
+    q = parse_question("And how tall is it?")
+    assert q.kind == "height" and q.objects == (ObjectRef(pronoun="it"),)
+    q = parse_question("how far away is that one")
+    assert q.objects == (ObjectRef(pronoun="it"),)
+    q = parse_question("Is the other one closer than the bus?")
+    assert q.kind == "closer"
+    assert q.objects == (ObjectRef(pronoun="other"), ObjectRef(caption="the bus"))
+
+
+def test_the_one_behind_it_is_a_relation_to_the_earlier_object() -> None:
+    q = parse_question("How far away is the one behind it?")
+    assert q.kind == "distance"
+    assert q.objects == (ObjectRef(pronoun="it", relation="behind"),)
+    q = parse_question("how tall is the car to the left of it")
+    assert q.objects == (ObjectRef(caption="the car", pronoun="it", relation="left_of"),)
+
+
+def test_an_ellipsis_repeats_the_previous_question_about_a_new_object() -> None:
+    first = parse_question("How far away is the nearest car?")
+    q = parse_question("What about the one behind it?", previous=first)
+    assert q.kind == "distance" and q.elliptical
+    assert q.objects == (ObjectRef(pronoun="it", relation="behind"),)
+    q = parse_question("and the van?", previous=first)
+    assert q.kind == "distance" and captions(q) == ["the van"]
+    pair = parse_question("Is the car left of the truck?")
+    q = parse_question("How about the bus?", previous=pair)
+    assert q.kind == "left_of" and captions(q) == ["the bus", "the truck"]
+    # with nothing before it, an ellipsis is no question about the scene
+    assert parse_question("and the van?").kind == "need"
+
+
+def test_tails_and_leads_do_not_stick_to_the_object() -> None:
+    q = parse_question("So, how far away is the bus from here, approximately?")
+    assert captions(q) == ["the bus"]
+    q = parse_question("Could you tell me how tall the lamp is?")
+    assert q.kind == "height" and captions(q) == ["the lamp"]
+
+
+@pytest.mark.parametrize("bad", ["", "   ", "?!"])
+def test_an_empty_question_is_refused(bad: str) -> None:
+    with pytest.raises(ValueError, match="empty"):
+        parse_question(bad)
+
+
+def test_a_question_that_is_not_text_is_refused() -> None:
+    with pytest.raises(ValueError, match="str"):
+        parse_question(42)  # type: ignore[arg-type]
+
+
+def test_object_refs_need_words_or_a_pronoun() -> None:
+    with pytest.raises(ValueError):
+        ObjectRef()
