@@ -222,6 +222,8 @@ _BE = r"(?:is|are|was|'s|s)"
 _FAR = r"(?:far(?: away| off| out)?|distant)"
 _CLOSER = r"(?:closer|nearer|more near|less far)"
 _FARTHER = r"(?:farther|further|more distant|less close)(?: away| off| back)?"
+# "from the left" ends an ordinal ("the second car from the left"), it names no second object.
+_NOT_OBJECT = rf"(?:{_CAMERA}|the (?:left|right|front|back|far left|far right)(?: side| end)?)"
 _TO_CAMERA = r"(?:\s+(?:to|from)\s+" + _CAMERA + r")?"
 _BIGGER = r"(?:bigger|larger|greater|huger|more massive)"
 _SMALLER = r"(?:smaller|tinier|littler|less big)"
@@ -240,8 +242,8 @@ _FORMS: list[tuple[str, str]] = [
     ("distance_between", rf"(?:the )?(?:distance|space|gap) between {_O} and {_P}"),
     ("distance_between", rf"how {_FAR} apart {_BE} {_O} and {_P}"),
     ("distance_between", rf"how many {_METRES} (?:apart )?{_BE} {_O} (?:from|and) {_P}(?: apart)?"),
-    ("distance_between", rf"how {_FAR} {_BE} {_O} (?:from|to) (?!{_CAMERA}$){_P}"),
-    ("distance_between", rf"what {_BE} the distance (?:from|of) {_O} to (?!{_CAMERA}$){_P}"),
+    ("distance_between", rf"how {_FAR} {_BE} {_O} (?:from|to) (?!{_NOT_OBJECT}$){_P}"),
+    ("distance_between", rf"what {_BE} the distance (?:from|of) {_O} to (?!{_NOT_OBJECT}$){_P}"),
     # -- comparisons asked as a choice
     ("closer", rf"which {_BE} {_CLOSER}{_TO_CAMERA},? {_O},? or {_P}"),
     ("farther", rf"which {_BE} {_FARTHER}{_TO_CAMERA},? {_O},? or {_P}"),

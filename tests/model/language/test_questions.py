@@ -22,6 +22,7 @@ def captions(q: Question) -> list[str | None]:
         ("Tell me how far off the cyclist is, roughly.", "distance", ["the cyclist"]),
         ("Roughly how far is the truck from us?", "distance", ["the truck"]),
         ("How close is the lamp?", "distance", ["the lamp"]),
+        ("How far is the third van from the right?", "distance", ["the third van from the right"]),
         ("How far is the van from the cyclist?", "distance_between", ["the van", "the cyclist"]),
         ("What is the distance between the bed and the mirror?", "distance_between",
          ["the bed", "the mirror"]),
