@@ -29,6 +29,7 @@ previous question's kind about new objects: `Question.elliptical` is set and `pa
 takes the previous `Question` to fill it in.
 """
 
+# ruff: noqa: E501  (the question forms below are a table: one regular expression a row)
 from __future__ import annotations
 
 import re
@@ -143,9 +144,7 @@ _TAIL = re.compile(
     r"(?:,?\s*(?:please|roughly|approximately|about|exactly|in (?:metres|meters|m)|"
     r"in total|right now|at the moment|in this (?:image|picture|photo|scene|frame|view)|"
     r"in the (?:image|picture|photo|scene|frame|view)|here|there|from (?:here|there)|"
-    r"do you think|would you say|would you guess|from "
-    + _CAMERA
-    + r"|away|off|approx))+$"
+    r"do you think|would you say|would you guess|from " + _CAMERA + r"|away|off|approx))+$"
 )
 _LEAD = re.compile(
     r"^(?:(?:and|so|ok|okay|now|then|well|also|hey|please|tell me|can you tell me|could you "
@@ -238,7 +237,10 @@ _THAT_VERB = r"(?:is|are|does|do|can|could|would|will)"
 
 _FORMS: list[tuple[str, str]] = [
     # -- two objects: distance between
-    ("distance_between", rf"(?:what|how much) {_BE} the (?:distance|space|gap|separation) between {_O} and {_P}"),
+    (
+        "distance_between",
+        rf"(?:what|how much) {_BE} the (?:distance|space|gap|separation) between {_O} and {_P}",
+    ),
     ("distance_between", rf"(?:the )?(?:distance|space|gap) between {_O} and {_P}"),
     ("distance_between", rf"how {_FAR} apart {_BE} {_O} and {_P}"),
     ("distance_between", rf"how many {_METRES} (?:apart )?{_BE} {_O} (?:from|and) {_P}(?: apart)?"),
@@ -260,29 +262,56 @@ _FORMS: list[tuple[str, str]] = [
     ("shorter", rf"(?:is|are) {_O} {_SHORTER} than {_P}"),
     ("in_front", rf"(?:is|are) {_O} {_FRONT} {_P}"),
     ("behind", rf"(?:is|are) {_O} {_BEHIND} {_P}"),
-    ("left_of", rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting )?{_LEFT} {_P}"),
-    ("right_of", rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting )?{_RIGHT} {_P}"),
+    (
+        "left_of",
+        rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting )?{_LEFT} {_P}",
+    ),
+    (
+        "right_of",
+        rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting )?{_RIGHT} {_P}",
+    ),
     ("left_of", rf"(?:is|are) {_O} on {_P}'s left(?: side| hand side)?"),
     ("right_of", rf"(?:is|are) {_O} on {_P}'s right(?: side| hand side)?"),
     ("left_of", rf"does {_O} (?:stand|sit|lie|appear) {_LEFT} {_P}"),
     ("right_of", rf"does {_O} (?:stand|sit|lie|appear) {_RIGHT} {_P}"),
     # -- orientation
-    ("facing_camera", rf"(?:is|are) {_O} (?:facing|pointing|turned|oriented|looking|headed|heading) (?:towards? |at )?{_CAMERA}"),
+    (
+        "facing_camera",
+        rf"(?:is|are) {_O} (?:facing|pointing|turned|oriented|looking|headed|heading) (?:towards? |at )?{_CAMERA}",
+    ),
     ("facing_camera", rf"(?:does|do) {_O} (?:face|point (?:at|towards?)|look at) {_CAMERA}"),
-    ("facing_camera", rf"(?:is|are) {_O} (?:facing|pointing|turned|heading|driving) (?:away|away from {_CAMERA})"),
-    ("orientation", rf"(?:which|what) (?:way|direction) {_THAT_VERB} {_O} (?:facing|face|pointing|point|heading|head|headed|going|looking|look|driving|drive|oriented|turned|moving|move)(?: in| to| towards?)?"),
-    ("orientation", rf"(?:in )?(?:which|what) direction {_BE} {_O} (?:facing|pointing|heading|headed|going|oriented|turned|moving)"),
-    ("orientation", rf"where {_BE} {_O} (?:heading|headed|facing|pointing|going|looking)(?: to| towards?)?"),
+    (
+        "facing_camera",
+        rf"(?:is|are) {_O} (?:facing|pointing|turned|heading|driving) (?:away|away from {_CAMERA})",
+    ),
+    (
+        "orientation",
+        rf"(?:which|what) (?:way|direction) {_THAT_VERB} {_O} (?:facing|face|pointing|point|heading|head|headed|going|looking|look|driving|drive|oriented|turned|moving|move)(?: in| to| towards?)?",
+    ),
+    (
+        "orientation",
+        rf"(?:in )?(?:which|what) direction {_BE} {_O} (?:facing|pointing|heading|headed|going|oriented|turned|moving)",
+    ),
+    (
+        "orientation",
+        rf"where {_BE} {_O} (?:heading|headed|facing|pointing|going|looking)(?: to| towards?)?",
+    ),
     ("orientation", rf"how {_BE} {_O} (?:oriented|turned|rotated|angled|positioned)"),
     ("orientation", rf"what {_BE} the (?:orientation|heading|direction|yaw|rotation) of {_O}"),
     ("orientation", rf"what {_BE} {_O}'s? (?:orientation|heading|direction|yaw|rotation)"),
     # -- one object: distance
     ("distance", rf"how {_FAR} {_BE} {_O}(?: from {_CAMERA})?"),
     ("distance", rf"how {_FAR} (?:from {_CAMERA} )?{_BE} {_O}"),
-    ("distance", rf"how {_FAR} {_THAT_VERB} (?:i|we) (?:have to|need to )?(?:go|walk|drive|travel) to (?:reach |get to )?{_O}"),
+    (
+        "distance",
+        rf"how {_FAR} {_THAT_VERB} (?:i|we) (?:have to|need to )?(?:go|walk|drive|travel) to (?:reach |get to )?{_O}",
+    ),
     ("distance", rf"how many {_METRES} (?:away |off |from {_CAMERA} )?{_BE} {_O}"),
     ("distance", rf"how many {_METRES} (?:is it |are there )?(?:to|until) {_O}"),
-    ("distance", rf"(?:what|how much) {_BE} the (?:distance|range) (?:to|of|from {_CAMERA} to|for) {_O}"),
+    (
+        "distance",
+        rf"(?:what|how much) {_BE} the (?:distance|range) (?:to|of|from {_CAMERA} to|for) {_O}",
+    ),
     ("distance", rf"what {_BE} {_O}'s? (?:distance|range)"),
     ("distance", rf"(?:at )?what (?:distance|range) {_BE} {_O}(?: at)?"),
     ("distance", rf"(?:the )?(?:distance|range) (?:to|of) {_O}"),
@@ -315,22 +344,43 @@ _FORMS: list[tuple[str, str]] = [
     ("size", rf"(?:the )?(?:size|dimensions?) of {_O}"),
     ("size", rf"how (?:big|large) (?:does|do) {_O} (?:look|seem|measure)"),
     # -- counting and existence
-    ("count", rf"how many {_O} (?:are|is) (?:there|here|visible|in (?:the|this) \w+|in view|present)(?: in (?:the|this) \w+)?"),
-    ("count", rf"how many {_O} (?:can|do) (?:you|i|we) (?:see|count|spot|find)(?: in (?:the|this) \w+)?"),
+    (
+        "count",
+        rf"how many {_O} (?:are|is) (?:there|here|visible|in (?:the|this) \w+|in view|present)(?: in (?:the|this) \w+)?",
+    ),
+    (
+        "count",
+        rf"how many {_O} (?:can|do) (?:you|i|we) (?:see|count|spot|find)(?: in (?:the|this) \w+)?",
+    ),
     ("count", rf"how many {_O} (?:does|do) (?:the|this) \w+ (?:show|contain|have)"),
     ("count", rf"(?:what is the )?number of {_O}"),
     ("count", rf"count (?:the|all the|all) {_O}"),
     ("count", rf"how many {_O}"),
     ("exists", rf"(?:is|are) there (?:any |an? |some )?{_O}"),
     ("exists", rf"(?:do|can) (?:you|i|we) see (?:any |an? |some )?{_O}"),
-    ("exists", rf"(?:does|do) (?:the|this) \w+ (?:show|contain|have|include) (?:any |an? |some )?{_O}"),
+    (
+        "exists",
+        rf"(?:does|do) (?:the|this) \w+ (?:show|contain|have|include) (?:any |an? |some )?{_O}",
+    ),
     ("exists", rf"(?:is|are) (?:any |an? |some )?{_O} (?:visible|present|in view|in sight)"),
     ("exists", rf"any {_O}"),
     # -- open questions (before locate: "what is on the left")
-    ("open", rf"(?:what|which) (?:is|are) (?P<a>(?:the )?(?:nearest|closest|farthest|furthest|biggest|largest|smallest|tallest|leftmost|rightmost|highest|lowest)(?: \w+)?)"),
-    ("open", rf"(?:what|which) (?:object|thing) (?:is|are) (?:the )?(?P<a>nearest|closest|farthest|furthest|biggest|largest|smallest|tallest|leftmost|rightmost)(?: to {_CAMERA})?"),
-    ("open", rf"what (?:is|are) (?P<a>(?:on|to|at) the (?:far )?(?:left|right)|in the (?:middle|center|centre)|in front of {_CAMERA}|closest to {_CAMERA}|nearest to {_CAMERA})"),
-    ("open", r"what (?:do|can) you see|what (?:is|are) (?:there|in (?:the|this) \w+)|what objects? (?:are|is) (?:there|here|visible)|describe (?:the|this) (?:scene|image|picture|photo)"),
+    (
+        "open",
+        r"(?:what|which) (?:is|are) (?P<a>(?:the )?(?:nearest|closest|farthest|furthest|biggest|largest|smallest|tallest|leftmost|rightmost|highest|lowest)(?: \w+)?)",
+    ),
+    (
+        "open",
+        rf"(?:what|which) (?:object|thing) (?:is|are) (?:the )?(?P<a>nearest|closest|farthest|furthest|biggest|largest|smallest|tallest|leftmost|rightmost)(?: to {_CAMERA})?",
+    ),
+    (
+        "open",
+        rf"what (?:is|are) (?P<a>(?:on|to|at) the (?:far )?(?:left|right)|in the (?:middle|center|centre)|in front of {_CAMERA}|closest to {_CAMERA}|nearest to {_CAMERA})",
+    ),
+    (
+        "open",
+        r"what (?:do|can) you see|what (?:is|are) (?:there|in (?:the|this) \w+)|what objects? (?:are|is) (?:there|here|visible)|describe (?:the|this) (?:scene|image|picture|photo)",
+    ),
     # -- locate
     ("locate", rf"where {_BE} {_O}(?: located| standing| parked| placed| positioned| sitting)?"),
     ("locate", rf"where (?:can|do) (?:i|you|we) (?:see|find) {_O}"),
@@ -409,11 +459,10 @@ def _looks_plural(words: str) -> bool:
 
 
 def _elliptical(previous: Question, words: str, text: str) -> Question:
-    """"And the van?": the previous question about new objects. A one-object question takes
+    """ "And the van?": the previous question about new objects. A one-object question takes
     the new object; a two-object one replaces the first (the one the previous question was
     about) and keeps the second."""
     new = object_ref(words)
     objects = previous.objects
     replaced = (new,) if len(objects) < 2 else (new, *objects[1:])
     return replace(previous, objects=replaced, text=text, elliptical=True)
-
