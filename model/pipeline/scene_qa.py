@@ -1,0 +1,413 @@
+"""Questions about a photograph answered from 3D boxes of its objects (DESIGN section 9, issue 25).
+
+The shipped default's LLM was never taught to answer questions, so its VQA answers come from this
+structured answerer instead (the model card's `vqa_answers: "structured"`; a checkpoint trained
+for VQA says `"generated"` and keeps the LLM's own words). Three steps, split so that a server
+runs the middle one on its inference worker, batched with other requests:
+
+    plan(item)            CPU: the question (and the conversation's earlier questions) parsed
+                          (model/language/questions.py), a need matched to categories
+                          (model/language/needs.py), the 2D detector run, and every detection
+                          of a category the conversation names prepared as a box prompt
+    Grounder.ground(...)  one 3D box per prepared detection (the box-prompt pipeline)
+    finish(plan, boxes)   CPU: each object the question names resolved among those boxes,
+                          "it" / "the other one" / "the one behind it" to the earlier turns'
+                          objects, and the answer written (model/pipeline/answers.py)
+
+`answer(item)` runs the three in one thread (the CLI, benches, tests). The same question with the
+same history gets the same answer through every transport: the history is plain text turns, and
+the earlier turns' objects are found again by resolving the earlier questions on this image.
+
+Captions are resolved by `resolve_caption` below: the category the caption names (model/language/
+vocabulary.py) and one relation to the camera or the image (nearest / farthest, leftmost /
+rightmost / the k-th from a side, biggest / smallest / tallest, in the middle). It is the seam
+for the caption resolver of model/pipeline/referring.py (issue 23), which will replace it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from model.box_fit import box_iou_2d
+from model.detector import MIN_SCORE, VEHICLES, Detection
+from model.inference import Box3DPrediction, GroundingInput, PreparedInput
+from model.language.questions import ObjectRef, Question, parse_question
+from model.language.vocabulary import category_of, find_nouns, same_category, words_of
+from model.pipeline.answers import (
+    UNANSWERABLE,
+    Answer,
+    Found,
+    NotFound,
+    Referent,
+    compose,
+    distance,
+    not_found,
+    volume,
+)
+
+if TYPE_CHECKING:
+    from model.inference import Grounder
+    from model.language.needs import NeedMatcher
+
+# A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
+CYCLIST_IOU = 0.2
+# Words that name any object ("what is the nearest object?").
+_ANY = {"object", "objects", "thing", "things", "one", "ones", "item", "items"}
+_ORDINALS = {
+    "first": 1,
+    "second": 2,
+    "third": 3,
+    "fourth": 4,
+    "fifth": 5,
+    "sixth": 6,
+    "1st": 1,
+    "2nd": 2,
+    "3rd": 3,
+    "4th": 4,
+    "5th": 5,
+    "6th": 6,
+}
+_ORDINAL = re.compile(
+    r"\b(?P<k>" + "|".join(_ORDINALS) + r")\b(?:\s+\w+){0,3}?\s+from\s+the\s+(?P<side>left|right)"
+)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A detected object: its 2D detection, its project category, and (once grounded) its box."""
+
+    detection: Detection
+    category: str | None
+    box: Box3DPrediction | None = None
+
+    @property
+    def u(self) -> float:
+        """Horizontal centre of the 2D box, image pixels."""
+        return (self.detection.box[0] + self.detection.box[2]) / 2
+
+
+@dataclass(frozen=True)
+class Turn:
+    """One question of the conversation, parsed, with the categories its objects name."""
+
+    question: Question
+    categories: tuple[str | None, ...]  # what its named objects may be (None: any object)
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """What `plan` found: the conversation's questions, the candidates to ground and their
+    prepared box prompts (one per candidate, in order)."""
+
+    turns: tuple[Turn, ...]  # the earlier questions, then this one
+    candidates: tuple[Candidate, ...]
+    inputs: tuple[PreparedInput, ...]
+    image_size: tuple[int, int]  # (width, height)
+    need_use: str | None = None  # for a need: what the chosen category is for
+    need_category: str | None = None
+    reason: str | None = None  # set when the question cannot be answered at all
+
+    @property
+    def question(self) -> Question:
+        return self.turns[-1].question
+
+
+def caption_category(caption: str | None) -> str | None:
+    """The category a caption names ("the second car from the left" → car); None for "object"
+    or no caption."""
+    if caption is None:
+        return None
+    words = words_of(caption)
+    nouns = find_nouns(words)
+    if nouns:
+        return nouns[0].category
+    content = [w for w in words if w not in _ANY and w not in ("the", "a", "an")]
+    if not content or set(words) & _ANY:
+        return None
+    return category_of(content[-1])
+
+
+def noun_as_said(caption: str | None) -> str:
+    """The caption's noun phrase as the user said it ("any buses" → "buses")."""
+    if caption is None:
+        return "object"
+    nouns = find_nouns(words_of(caption))
+    return nouns[0].text if nouns else caption.removeprefix("the ").strip() or "object"
+
+
+def is_category(candidate: Candidate, category: str | None) -> bool:
+    """Whether a detected candidate can be an object of `category` (None: any object)."""
+    if category is None:
+        return True
+    if candidate.category == category:
+        return True
+    if candidate.detection.label in ("Vehicle", "Car") and category in VEHICLES:
+        return True  # the detector does not tell a car from a van, a truck or a bus
+    return same_category(candidate.category, category)
+
+
+def candidates_of(detections: Sequence[Detection]) -> list[Candidate]:
+    """The detections as candidates; a person riding a detected bicycle is a cyclist."""
+    bikes = [d for d in detections if d.category == "bicycle"]
+    out = []
+    for d in detections:
+        category = d.category
+        if category == "pedestrian" and bikes:
+            overlap = box_iou_2d(
+                torch.tensor([d.box], dtype=torch.float64),
+                torch.tensor([b.box for b in bikes], dtype=torch.float64),
+            )
+            if float(overlap.max()) >= CYCLIST_IOU:
+                category = "cyclist"
+        out.append(Candidate(d, category))
+    return out
+
+
+def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate | None:
+    """The candidate a caption names among grounded `candidates` of its category (see the
+    module docstring), or None when there is none."""
+    category = caption_category(caption)
+    pool = [c for c in candidates if c.box is not None and is_category(c, category)]
+    if not pool:
+        return None
+    if category in VEHICLES - {"car"}:  # "the van": a detection the detector called a vehicle
+        labelled = [c for c in pool if c.detection.label == "Vehicle"]
+        pool = labelled or pool
+    said = " ".join(words_of(caption))
+    ordinal = _ORDINAL.search(said)
+    if ordinal is not None:
+        k = _ORDINALS[ordinal.group("k")]
+        ranked = sorted(pool, key=lambda c: c.u, reverse=ordinal.group("side") == "right")
+        return ranked[k - 1] if k <= len(ranked) else None
+    relations = (
+        (r"\b(nearest|closest|nearer|closer)\b", lambda c: distance(c.box)),
+        (r"\b(farthest|furthest|farther|further|most distant)\b", lambda c: -distance(c.box)),
+        (r"\b(leftmost|left)\b", lambda c: c.u),
+        (r"\b(rightmost|right)\b", lambda c: -c.u),
+        (r"\b(biggest|largest|bigger|larger)\b", lambda c: -volume(c.box)),
+        (r"\b(smallest|smaller|tiniest)\b", lambda c: volume(c.box)),
+        (r"\b(tallest|taller|highest)\b", lambda c: -c.box.size[1]),
+        (r"\b(shortest|shorter|lowest)\b", lambda c: c.box.size[1]),
+    )
+    for pattern, key in relations:
+        if re.search(pattern, said):
+            return min(pool, key=key)  # type: ignore[arg-type]
+    return max(pool, key=lambda c: c.detection.score)
+
+
+def _name(candidate: Candidate) -> str:
+    return f"the {candidate.category or candidate.detection.label.lower()}"
+
+
+class SceneQA:
+    """The structured answerer over one `Grounder` (its 2D detector and box-prompt pipeline)."""
+
+    def __init__(self, grounder: Grounder, needs: NeedMatcher | None = None) -> None:
+        if grounder.detector is None:
+            raise ValueError("the structured answerer needs the grounder's 2D detector")
+        self.grounder = grounder
+        self._needs = needs
+
+    @property
+    def needs(self) -> NeedMatcher:
+        if self._needs is None:
+            from model.language.needs import NeedMatcher
+
+            self._needs = NeedMatcher.load()
+        return self._needs
+
+    # ---- 1. plan (CPU) ----
+
+    def plan(self, item: GroundingInput) -> Plan:
+        """Parse the conversation, detect, prepare every candidate the conversation names."""
+        turns = self.turns([q for q, _ in item.history] + [item.text])
+        detector = self.grounder.detector
+        assert detector is not None
+        found = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["caption"]]
+        candidates = candidates_of(found)
+        height, width = item.image.shape[:2]
+        need_use = need_category = reason = None
+        wanted: set[str | None] = {c for t in turns for c in t.categories}
+        if turns[-1].question.kind == "need":
+            present = sorted({c.category for c in candidates if c.category is not None})
+            chosen = self.needs.choose(item.text, present)
+            if chosen is None:
+                reason = self._no_need(item.text)
+            else:
+                need_category, need_use = chosen.category, chosen.use
+                wanted.add(chosen.category)
+        keep = [c for c in candidates if any(is_category(c, w) for w in wanted)]
+        inputs = tuple(
+            self.grounder.prepare(
+                GroundingInput(
+                    image=item.image,
+                    K=item.K,
+                    text=c.category or c.detection.label.lower(),
+                    box_2d=c.detection.box,
+                    ground_plane=item.ground_plane,
+                )
+            )
+            for c in keep
+        )
+        return Plan(
+            turns=tuple(turns),
+            candidates=tuple(keep),
+            inputs=inputs,
+            image_size=(width, height),
+            need_use=need_use,
+            need_category=need_category,
+            reason=reason,
+        )
+
+    def _no_need(self, text: str) -> str:
+        """Why a question no form reads gets no object: no need at all, or none in view."""
+        if self.needs.match(text):
+            best = self.needs.match(text)[0]
+            return not_found(best.category)
+        return UNANSWERABLE
+
+    @staticmethod
+    def turns(questions: Sequence[str]) -> list[Turn]:
+        """Each question parsed with the one before it (for ellipses), with its categories;
+        a pronoun's category is the one its antecedent names."""
+        out: list[Turn] = []
+        previous: Question | None = None
+        for text in questions:
+            try:
+                question = parse_question(text, previous)
+            except ValueError:
+                continue
+            categories = tuple(
+                caption_category(o.caption) for o in question.objects if o.caption is not None
+            )
+            out.append(Turn(question, categories))
+            if question.kind != "need":
+                previous = question
+        if not out:
+            raise ValueError("the question is empty")
+        return out
+
+    # ---- 3. finish (CPU) ----
+
+    def finish(self, plan: Plan, boxes: Sequence[Box3DPrediction]) -> Answer:
+        """The answer from the candidates' 3D boxes (one per `plan.inputs`, in order)."""
+        if len(boxes) != len(plan.candidates):
+            raise ValueError(f"{len(boxes)} boxes for {len(plan.candidates)} candidates")
+        grounded = [
+            dataclasses.replace(c, box=dataclasses.replace(b, label=c.category or b.label))
+            for c, b in zip(plan.candidates, boxes, strict=True)
+        ]
+        if plan.reason is not None:
+            return Answer(plan.reason)
+        focus: list[Candidate] = []  # the last turn's objects, for "it" / "the other one"
+        for turn in plan.turns[:-1]:
+            focus = self._focus(turn, plan, grounded, focus)
+        question = plan.question
+        if question.kind == "need":
+            pool = [c for c in grounded if is_category(c, plan.need_category)]
+            if not pool:
+                return Answer(not_found(plan.need_category or "object"))
+            chosen = min(pool, key=lambda c: -c.detection.score)
+            found = Found(_name(chosen), chosen.box, chosen.category)  # type: ignore[arg-type]
+            return compose(question, [found], use=plan.need_use)
+        if question.kind in ("count", "exists"):
+            (ref,) = question.objects
+            category = caption_category(ref.caption)
+            if ref.caption is None and focus:
+                category = focus[0].category
+            group = [c.box for c in grounded if is_category(c, category) and c.box is not None]
+            return compose(question, [], group=group, noun=noun_as_said(ref.caption))
+        referents: list[Referent] = []
+        for ref in question.objects:
+            chosen = self._resolve(ref, grounded, focus)
+            if chosen is None or chosen.box is None:
+                referents.append(self._missing(ref, focus))
+                continue
+            name = ref.caption if ref.caption and ref.pronoun is None else _name(chosen)
+            if question.kind == "open":
+                name = ref.caption or "the object"
+            referents.append(Found(name, chosen.box, chosen.category))
+        return compose(question, referents)
+
+    def _focus(
+        self,
+        turn: Turn,
+        plan: Plan,
+        grounded: Sequence[Candidate],
+        focus: list[Candidate],
+    ) -> list[Candidate]:
+        """The objects an earlier turn was about (nearest first for a count), which "it" and
+        "the other one" of the next turn refer to; the focus before it when it named none."""
+        q = turn.question
+        if q.kind == "need":
+            return focus
+        if q.kind in ("count", "exists"):
+            category = turn.categories[0] if turn.categories else None
+            group = [c for c in grounded if is_category(c, category)]
+            return sorted(group, key=lambda c: distance(c.box)) or focus  # type: ignore[arg-type]
+        resolved = [self._resolve(o, grounded, focus) for o in q.objects]
+        kept = [r for r in resolved if r is not None]
+        return kept if len(kept) == len(resolved) and kept else focus
+
+    def _resolve(
+        self, ref: ObjectRef, grounded: Sequence[Candidate], focus: Sequence[Candidate]
+    ) -> Candidate | None:
+        if ref.pronoun is None:
+            assert ref.caption is not None
+            return resolve_caption(ref.caption, grounded)
+        if not focus:
+            return None
+        anchor = focus[0]
+        if ref.pronoun == "other":
+            if len(focus) > 1:
+                return focus[1]
+            others = [c for c in grounded if c is not anchor and is_category(c, anchor.category)]
+            return min(others, key=lambda c: distance(c.box), default=None)  # type: ignore[arg-type]
+        if ref.relation is None:
+            return anchor
+        category = caption_category(ref.caption) if ref.caption else anchor.category
+        pool = [c for c in grounded if c is not anchor and is_category(c, category)]
+        assert anchor.box is not None
+        a = np.asarray(anchor.box.center)
+        side = {
+            "behind": lambda c: c.box.center[2] > a[2],
+            "in_front": lambda c: c.box.center[2] < a[2],
+            "left_of": lambda c: c.box.center[0] < a[0],
+            "right_of": lambda c: c.box.center[0] > a[0],
+            "next_to": lambda c: True,
+        }[ref.relation]
+        pool = [c for c in pool if c.box is not None and side(c)]
+        return min(
+            pool, key=lambda c: float(np.linalg.norm(np.subtract(c.box.center, a))), default=None
+        )  # type: ignore[union-attr]
+
+    @staticmethod
+    def _missing(ref: ObjectRef, focus: Sequence[Candidate]) -> NotFound:
+        if ref.pronoun is not None and not focus:
+            return NotFound(
+                "it", "I do not know which object you mean: ask about an object by name first."
+            )
+        if ref.pronoun == "other":
+            return NotFound("the other one", "I could not find another one in the image.")
+        if ref.relation is not None:
+            where = ref.relation.replace("_", " ")
+            where = {"in front": "in front of", "left of": "left of", "right of": "right of"}.get(
+                where, where
+            )
+            return NotFound("that one", f"I could not find anything {where} it in the image.")
+        return NotFound(ref.caption or "it", not_found(noun_as_said(ref.caption)))
+
+    # ---- all three ----
+
+    def answer(self, item: GroundingInput) -> Answer:
+        """`plan`, the grounder's batched box prompts, `finish`, in this thread."""
+        plan = self.plan(item)
+        boxes = self.grounder.ground(list(plan.inputs)) if plan.inputs else []
+        return self.finish(plan, boxes)
