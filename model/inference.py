@@ -71,6 +71,7 @@ SIGMA_DEPTH_TRUSTED = 0.15
 MIN_PROMPT_IOU = 0.5
 SIGMA_WIDTH = 0.3  # the box width is fitted loosely: it depends on the yaw (model/box_fit.py)
 Task = Literal["ground", "vqa"]
+VQA_ANSWERS = ("structured", "generated")
 
 
 @dataclass(frozen=True)
@@ -568,6 +569,10 @@ class Grounder:
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
         self.dtype = parse_dtype(dtype)
+        # How VQA answers are written (the model card's `vqa_answers`): "generated" by the LLM,
+        # or "structured" from the 3D boxes of the objects the question names
+        # (model/pipeline/scene_qa.py; needs the 2D detector).
+        self.vqa_answers: str = "generated"
 
     @contextlib.contextmanager
     def _inference(self) -> Iterator[None]:
@@ -600,9 +605,9 @@ class Grounder:
         name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
         storage = parse_dtype(dtype)
-        region = None
+        region, answers = None, None
         if (checkpoint := resolve_checkpoint(name_or_path)) is not None:
-            model, name, region = _load_checkpoint(checkpoint, storage)
+            model, name, region, answers = _load_checkpoint(checkpoint, storage)
         elif path.is_dir() and is_llava_folder(path):
             config = config_for_folder(path)
             with torch.random.fork_rng(devices=[]):
@@ -632,6 +637,8 @@ class Grounder:
         if region is not None:
             grounder.region = load_region(region).to(grounder.device)
             grounder.detector = load_detector(parallel=detector_threads)
+        if answers == "structured" and grounder.detector is not None:
+            grounder.vqa_answers = "structured"
         return grounder
 
     # ------------------------------------------------------------------------- preparation
@@ -1012,8 +1019,9 @@ def _lhw(size: Sequence[float]) -> tuple[float, float, float]:
 
 def _load_checkpoint(
     path: Path, dtype: torch.dtype = torch.float32
-) -> tuple[LLMI3D, str, Path | None]:
-    """(model, its name, the region checkpoint its card names beside it, if any)."""
+) -> tuple[LLMI3D, str, Path | None, str | None]:
+    """(model, its name, the region checkpoint its card names beside it, if any, and how its
+    VQA answers are written: the card's `vqa_answers`, "structured" or "generated")."""
     from model.loaders.build import load_model
 
     if not path.is_file():
@@ -1023,7 +1031,10 @@ def _load_checkpoint(
     region = card.get("region_checkpoint")
     if region is not None and not isinstance(region, str):
         raise ValueError(f"model card of {path}: 'region_checkpoint' must be a file name")
-    return model, str(name), None if region is None else path.parent / region
+    answers = card.get("vqa_answers")
+    if answers not in (None, *VQA_ANSWERS):
+        raise ValueError(f"model card of {path}: 'vqa_answers' must be one of {VQA_ANSWERS}")
+    return model, str(name), None if region is None else path.parent / region, answers
 
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}

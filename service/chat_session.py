@@ -58,7 +58,7 @@ from service.chat_protocol import (
 from service.clock import first_of
 from service.errors import ProblemError, from_validation_error, problem_json
 from service.grounding import GroundingService, SessionImage
-from service.protocol import Camera, GroundParams, ImageInfo
+from service.protocol import Camera, GroundParams, ImageInfo, Prompt
 from service.settings import Settings
 
 if TYPE_CHECKING:
@@ -310,6 +310,10 @@ class ChatSession:
             if self.hub.closing:
                 problem = ProblemError(503, detail="the server is shutting down")
                 raise FrameError(problem, request_id)
+            if self.service.structured_vqa:  # answered from the 3D boxes, as over /ground
+                self._check_chat(frame, request_id)
+                self._spawn("chat", request_id, self._answer(frame, request_id))
+                return
             prepared = await self._prepare_chat(frame, request_id)
             # Submitted here, not in the task: a request.cancel read next always finds it.
             stream = self.hub.engine.submit(prepared, self.key(request_id))
@@ -335,6 +339,69 @@ class ChatSession:
         await self.send(SessionUpdatedFrame(request_id=rid, image=image_info, camera=camera))
 
     # ---- chat.message ----
+
+    def _check_chat(self, frame: ChatMessage, request_id: str) -> SessionImage:
+        """The session's image for a chat.message: 409 while an answer streams, 400 with no
+        image yet, 413 for a question over the limit."""
+        if any(running.kind == "chat" for running in self.running.values()):
+            problem = ProblemError(
+                409, detail="an answer is still streaming: wait for it or cancel it first"
+            )
+            raise FrameError(problem, request_id)
+        if self.image is None:
+            problem = ProblemError(
+                400, detail="send session.update with an image before chat.message"
+            )
+            raise FrameError(problem, request_id)
+        try:
+            self.service.check_text(frame.text)
+        except ProblemError as problem:
+            raise FrameError(problem, request_id) from None
+        return self.image
+
+    async def _answer(self, frame: ChatMessage, rid: str) -> None:
+        """A structured answer (``GroundingService.ground`` task "vqa" with this session's
+        history, as /ground and /v1/chat/completions): its text, its boxes, done."""
+        image, started = self.image, self.clock()
+        assert image is not None  # _check_chat
+        prompt = Prompt(text=frame.text, box_2d=frame.box_2d, point_2d=frame.point_2d)
+        params = GroundParams(prompt=prompt, task="vqa", include=frame.include)
+        running = self.running[rid]
+
+        async def on_text(delta: str) -> None:
+            await self.send(TextDeltaFrame(request_id=rid, delta=delta))
+
+        try:
+            response = await self.service.ground(
+                params,
+                image,
+                started=started,
+                is_cancelled=lambda: running.cancelled,
+                request_id=rid,
+                on_text=on_text,
+                history=tuple(self.history),
+            )
+        except ProblemError as problem:
+            await self.send_error(problem, rid)
+            return
+        for detection in response.detections:
+            await self.send(DetectionFrame(request_id=rid, detection=detection))
+        answer, timing = response.answer or "", response.timing_ms
+        self.history.append((frame.text, answer))
+        await self.send(
+            DoneFrame(
+                request_id=rid,
+                status="completed",
+                answer=answer,
+                usage=Usage(tokens=0, ttft_ms=None),  # written from the boxes, not decoded
+                batch_size=response.batch_size,
+                timing_ms=DoneTiming(
+                    queue=round(timing.queue, 3),
+                    model=round(timing.model, 3),
+                    total=round(timing.total, 3),
+                ),
+            )
+        )
 
     async def _prepare_chat(self, frame: ChatMessage, request_id: str) -> PreparedInput:
         if any(running.kind == "chat" for running in self.running.values()):
@@ -507,10 +574,11 @@ class ChatSession:
             problem = ProblemError(404, detail=f"no running request with id {request_id!r}")
             raise FrameError(problem, request_id)
         running.cancelled = True
-        if running.kind == "chat":
+        if running.kind == "chat" and not self.service.structured_vqa:
             self.hub.engine.cancel(self.key(request_id))  # it ends; it sends the done frame
             return
-        running.task.cancel()  # ground: the worker drops the item if it has not run yet
+        running.task.cancel()  # ground (or a structured answer): the worker drops what has
+        # not run yet
         with contextlib.suppress(asyncio.CancelledError):
             await running.task
         await self.send(DoneFrame(request_id=request_id, status="cancelled", answer=None))

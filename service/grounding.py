@@ -51,6 +51,7 @@ if TYPE_CHECKING:
     from concurrent.futures import Executor
 
     from model.inference import Box3DPrediction, Grounder, PreparedInput
+    from model.pipeline.scene_qa import Plan, SceneQA
     from service.worker import InferenceWorker
 
 logger = logging.getLogger(__name__)
@@ -89,6 +90,18 @@ class GroundingService:
         self.in_flight = 0  # requests inside ground() (event loop only)
         limit = settings.max_prompt_chars
         self.max_prompt_chars = max_prompt_chars or min(limit, grounder.config.max_text_bytes)
+        # VQA answered from the 3D boxes (model/pipeline/scene_qa.py) when the model card says
+        # "structured"; otherwise the chat engine generates the LLM's answer.
+        self.scene_qa: SceneQA | None = None
+        if getattr(grounder, "vqa_answers", "generated") == "structured":
+            from model.pipeline.scene_qa import SceneQA
+
+            self.scene_qa = SceneQA(grounder)
+
+    @property
+    def structured_vqa(self) -> bool:
+        """Whether VQA answers come from the 3D boxes (the same over every transport)."""
+        return self.scene_qa is not None
 
     @classmethod
     def start(
@@ -174,8 +187,12 @@ class GroundingService:
     ) -> Prepared:
         """Decode + checks + ``Grounder.prepare``, off the event loop: in this process's thread
         pool, or in the process pool when there is one and other requests are in flight (a
-        lone request skips the pickling round trip; under load the pool frees this GIL)."""
-        if self.pool is None or isinstance(image, SessionImage) or history or self.in_flight <= 1:
+        lone request skips the pickling round trip; under load the pool frees this GIL).
+        A structured VQA question is planned (``SceneQA.plan``: parse, detect, box prompts)."""
+        structured = params.task == "vqa" and self.scene_qa is not None
+        local = self.pool is None or isinstance(image, SessionImage) or history or structured
+        if local or self.in_flight <= 1:
+            prepare = self.scene_qa.plan if structured else self.grounder.prepare  # type: ignore[union-attr]
             return await anyio.to_thread.run_sync(
                 functools.partial(
                     prepare_request,
@@ -183,7 +200,7 @@ class GroundingService:
                     image,
                     self.settings,
                     self.budget,
-                    prepare=self.grounder.prepare,
+                    prepare=prepare,
                     history=history,
                 )
             )
@@ -225,6 +242,8 @@ class GroundingService:
         """The model's answer for a prepared request: the batcher (ground; in ``slot`` when
         one was reserved before preparing) or the engine (vqa, its text deltas to ``on_text``
         as they are decoded)."""
+        if params.task == "vqa" and self.scene_qa is not None:
+            return await self._answer(ready.prepared, deadline, is_cancelled, on_text, request_id)
         if params.task == "vqa":
             return await self._generate(ready.prepared, deadline, is_cancelled, on_text)
         slot = slot or self.worker.check_capacity()
@@ -233,6 +252,30 @@ class GroundingService:
         )
         outcome: Outcome = await self._await(future, deadline)
         return Result(None, [outcome.value], outcome.queue_s, outcome.model_s, outcome.batch_size)
+
+    async def _answer(
+        self,
+        plan: Plan,
+        deadline: float,
+        is_cancelled: Callable[[], bool],
+        on_text: OnText | None,
+        request_id: str,
+    ) -> Result:
+        """A structured VQA answer: every candidate's box prompt through the batcher (batched
+        with other requests), then the answer written from the boxes, sent as one text delta."""
+        assert self.scene_qa is not None
+        started = time.perf_counter()
+        futures = [
+            self.worker.submit_ground(item, deadline, is_cancelled, request_id=request_id)
+            for item in plan.inputs
+        ]
+        outcomes: list[Outcome] = [await self._await(f, deadline) for f in futures]
+        answer = self.scene_qa.finish(plan, [o.value for o in outcomes])
+        if on_text is not None:
+            await on_text(answer.text)
+        queue_s = max((o.queue_s for o in outcomes), default=0.0)
+        batch = max((o.batch_size for o in outcomes), default=0)
+        return Result(answer.text, list(answer.used), queue_s, time.perf_counter() - started, batch)
 
     async def _generate(
         self,

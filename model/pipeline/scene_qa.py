@@ -51,6 +51,7 @@ from model.pipeline.answers import (
     not_found,
     volume,
 )
+from model.pipeline.imagenet_kinds import kind_of, kinds
 
 if TYPE_CHECKING:
     from model.inference import Grounder
@@ -58,6 +59,9 @@ if TYPE_CHECKING:
 
 # A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
 CYCLIST_IOU = 0.2
+# "The van" presupposes a van: when no vehicle's ImageNet kind is a van, the vehicle most likely
+# to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
+PRESUPPOSED_KIND = 0.1
 # Words that name any object ("what is the nearest object?").
 _ANY = {"object", "objects", "thing", "things", "one", "ones", "item", "items"}
 _ORDINALS = {
@@ -86,6 +90,12 @@ class Candidate:
     detection: Detection
     category: str | None
     box: Box3DPrediction | None = None
+    # a road vehicle's ImageNet kinds (model/pipeline/imagenet_kinds.py), when they were read
+    kinds: dict[str, float] | None = None
+
+    @property
+    def vehicle(self) -> bool:
+        return self.detection.label in ("Vehicle", "Car")
 
     @property
     def u(self) -> float:
@@ -148,17 +158,25 @@ def is_category(candidate: Candidate, category: str | None) -> bool:
         return True
     if candidate.category == category:
         return True
-    if candidate.detection.label in ("Vehicle", "Car") and category in VEHICLES:
-        return True  # the detector does not tell a car from a van, a truck or a bus
+    if candidate.vehicle and candidate.kinds is None and category in VEHICLES:
+        return True  # with no kinds read, the detector does not tell a car from a van or a bus
     return same_category(candidate.category, category)
 
 
-def candidates_of(detections: Sequence[Detection]) -> list[Candidate]:
-    """The detections as candidates; a person riding a detected bicycle is a cyclist."""
+def candidates_of(
+    detections: Sequence[Detection], vehicle_kinds: Sequence[dict[str, float]] | None = None
+) -> list[Candidate]:
+    """The detections as candidates; a person riding a detected bicycle is a cyclist; a road
+    vehicle is of its most likely ImageNet kind when `vehicle_kinds` (one per vehicle
+    detection, in order) are given."""
     bikes = [d for d in detections if d.category == "bicycle"]
+    read = iter(vehicle_kinds) if vehicle_kinds is not None else None
     out = []
     for d in detections:
-        category = d.category
+        category, scores = d.category, None
+        if read is not None and d.label in ("Vehicle", "Car"):
+            scores = next(read)
+            category = kind_of(scores)
         if category == "pedestrian" and bikes:
             overlap = box_iou_2d(
                 torch.tensor([d.box], dtype=torch.float64),
@@ -166,7 +184,7 @@ def candidates_of(detections: Sequence[Detection]) -> list[Candidate]:
             )
             if float(overlap.max()) >= CYCLIST_IOU:
                 category = "cyclist"
-        out.append(Candidate(d, category))
+        out.append(Candidate(d, category, kinds=scores))
     return out
 
 
@@ -175,11 +193,10 @@ def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate 
     module docstring), or None when there is none."""
     category = caption_category(caption)
     pool = [c for c in candidates if c.box is not None and is_category(c, category)]
+    if not pool and category in VEHICLES:
+        pool = _presupposed(category, [c for c in candidates if c.vehicle and c.box is not None])
     if not pool:
         return None
-    if category in VEHICLES - {"car"}:  # "the van": a detection the detector called a vehicle
-        labelled = [c for c in pool if c.detection.label == "Vehicle"]
-        pool = labelled or pool
     said = " ".join(words_of(caption))
     ordinal = _ORDINAL.search(said)
     if ordinal is not None:
@@ -200,6 +217,16 @@ def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate 
         if re.search(pattern, said):
             return min(pool, key=key)  # type: ignore[arg-type]
     return max(pool, key=lambda c: c.detection.score)
+
+
+def _presupposed(category: str, vehicles: Sequence[Candidate]) -> list[Candidate]:
+    """Vehicles a caption naming `category` may mean when none is of that kind: any for "the
+    car"; else the likeliest, at PRESUPPOSED_KIND or more (see the constant)."""
+    if category == "car":
+        return list(vehicles)
+    scored = [c for c in vehicles if c.kinds is not None and category in c.kinds]
+    best = max(scored, key=lambda c: c.kinds[category], default=None)  # type: ignore[index]
+    return [best] if best is not None and best.kinds[category] >= PRESUPPOSED_KIND else []  # type: ignore[index]
 
 
 def _name(candidate: Candidate) -> str:
@@ -230,12 +257,19 @@ class SceneQA:
         turns = self.turns([q for q, _ in item.history] + [item.text])
         detector = self.grounder.detector
         assert detector is not None
-        found = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["caption"]]
-        candidates = candidates_of(found)
+        # Every object of a named category is a candidate, resolved by where it is, as a point
+        # prompt says where: the point prompt's least score (chosen on synthetic scenes).
+        found = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["point"]]
+        wanted: set[str | None] = {c for t in turns for c in t.categories}
+        is_need = turns[-1].question.kind == "need"
+        kinds_read = None
+        if self.grounder.region is not None and (wanted & {None, *VEHICLES} or is_need):
+            vehicles = [d.box for d in found if d.label in ("Vehicle", "Car")]
+            kinds_read = kinds(self.grounder.region.backbone, item.image, vehicles)
+        candidates = candidates_of(found, kinds_read)
         height, width = item.image.shape[:2]
         need_use = need_category = reason = None
-        wanted: set[str | None] = {c for t in turns for c in t.categories}
-        if turns[-1].question.kind == "need":
+        if is_need:
             present = sorted({c.category for c in candidates if c.category is not None})
             chosen = self.needs.choose(item.text, present)
             if chosen is None:

@@ -1,0 +1,57 @@
+"""Which kind of object a detected box holds, read by the ImageNet classifier (issue 25).
+
+The 2D detector (model/detector.py) calls every road vehicle "Car" or "Vehicle", so "the van",
+"is there a bus?" or "which vehicle could carry the cargo?" cannot be told from its labels. The
+EfficientNet-Lite0 the region reader runs (model/efficientnet.py) keeps its ImageNet-1000
+classifier `_fc`, whose classes name vehicle kinds (minivan, moving van, trailer truck, school
+bus, ...). `kinds` crops each box (model/region.py `crop_region`, at the classifier's 224 px),
+classifies it and sums the softmax over each project category's ImageNet classes.
+
+ImageNet-1k indices (the standard synset order of the packaged weights):
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import torch
+
+from model.efficientnet import EfficientNetLite
+from model.region import crop_region, crop_tensor
+
+IMAGENET_SIDE = 224  # the classifier's training resolution
+# Project vehicle categories → their ImageNet-1k classes.
+VEHICLE_CLASSES: dict[str, tuple[int, ...]] = {
+    # beach wagon, cab, convertible, jeep, limousine, Model T, racer, sports car, car wheel, grille
+    "car": (436, 468, 511, 609, 627, 661, 751, 817, 479, 581),
+    # ambulance, minibus, minivan, moving van, police van, recreational vehicle
+    "van": (407, 654, 656, 675, 734, 757),
+    # fire engine, garbage truck, pickup, tow truck, trailer truck
+    "truck": (555, 569, 717, 864, 867),
+    # school bus, trolleybus
+    "bus": (779, 874),
+    # streetcar
+    "tram": (829,),
+}
+
+
+def kinds(
+    backbone: EfficientNetLite,
+    image: np.ndarray,
+    boxes: Sequence[Sequence[float]],
+    classes: Mapping[str, tuple[int, ...]] = VEHICLE_CLASSES,
+) -> list[dict[str, float]]:
+    """For each (x1, y1, x2, y2) box of `image` ((H, W, 3) uint8 RGB): each category's summed
+    ImageNet probability."""
+    if not boxes:
+        return []
+    crops = [crop_region(image, box, side=IMAGENET_SIDE) for box in boxes]
+    with torch.inference_mode():
+        probs = backbone.classify(crop_tensor(crops)).softmax(-1).numpy()  # (N, 1000)
+    return [{name: float(p[list(ids)].sum()) for name, ids in classes.items()} for p in probs]
+
+
+def kind_of(scores: Mapping[str, float]) -> str:
+    """The category with the highest summed probability."""
+    return max(scores, key=lambda name: scores[name])
