@@ -62,7 +62,8 @@ from service.protocol import Camera, GroundParams, ImageInfo, Prompt
 from service.settings import Settings
 
 if TYPE_CHECKING:
-    from model.inference import Box3DPrediction, Grounder, PreparedInput
+    from model.network.inputs import PreparedInput
+    from model.pipeline.grounder import Box3DPrediction, Grounder
 
 logger = logging.getLogger(__name__)
 

@@ -26,7 +26,9 @@ from service.request_geometry import check_prompt_geometry, resolve_camera
 from service.settings import Settings
 
 if TYPE_CHECKING:
-    from model.inference import Box3DPrediction, GroundingInput, PreparedInput
+    from model.network.inputs import PreparedInput
+    from model.pipeline.grounder import Box3DPrediction
+    from model.pipeline.processor import GroundingInput
 
 Prepare = Callable[["GroundingInput"], "PreparedInput"]
 History = tuple[tuple[str, str], ...]  # earlier (user, assistant) turns, oldest first
@@ -83,7 +85,7 @@ class Result:
 def grounding_input(
     image: SessionImage, prompt: Prompt, task: str, history: History = ()
 ) -> GroundingInput:
-    from model.inference import GroundingInput
+    from model.pipeline.processor import GroundingInput
 
     return GroundingInput(
         image=image.pixels,

@@ -41,7 +41,7 @@ def resolve_camera(camera: Camera | None, width: int, height: int) -> tuple[np.n
     import torch
 
     from model import geometry
-    from model.ground import normalise_plane
+    from model.geometry.ground_plane import normalise_plane
 
     lo, hi = FOCAL_RANGE
     side = max(width, height)

@@ -30,7 +30,7 @@ from service.protocol import (
 if TYPE_CHECKING:
     import torch
 
-    from model.inference import Box3DPrediction
+    from model.pipeline.grounder import Box3DPrediction
     from service.preparation import Prepared, Result
 
 

@@ -17,8 +17,8 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from model.efficientnet import EfficientNetLite
-from model.region import crop_region, crop_tensor
+from model.network.efficientnet import EfficientNetLite
+from model.pipeline.region_reader import crop_region, crop_tensor
 
 IMAGENET_SIDE = 224  # the classifier's training resolution
 # Project vehicle categories → their ImageNet-1k classes.

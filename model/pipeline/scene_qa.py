@@ -35,11 +35,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from model.box_fit import box_iou_2d
-from model.detector import MIN_SCORE, VEHICLES, Detection
-from model.inference import Box3DPrediction, GroundingInput, PreparedInput
+from model.geometry.box_fit import box_iou_2d
 from model.language.questions import ObjectRef, Question, parse_question
 from model.language.vocabulary import category_of, find_nouns, same_category, words_of
+from model.network.inputs import PreparedInput
 from model.pipeline.answers import (
     UNANSWERABLE,
     Answer,
@@ -51,11 +50,14 @@ from model.pipeline.answers import (
     not_found,
     volume,
 )
+from model.pipeline.detector import MIN_SCORE, VEHICLES, Detection
+from model.pipeline.grounder import Box3DPrediction
 from model.pipeline.imagenet_kinds import kind_of, kinds
+from model.pipeline.processor import GroundingInput
 
 if TYPE_CHECKING:
-    from model.inference import Grounder
     from model.language.needs import NeedMatcher
+    from model.pipeline.grounder import Grounder
 
 # A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
 CYCLIST_IOU = 0.2

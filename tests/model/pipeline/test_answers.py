@@ -8,9 +8,9 @@ import re
 import numpy as np
 import pytest
 
-from model.inference import Box3DPrediction
 from model.language.questions import parse_question
 from model.pipeline.answers import UNANSWERABLE, Found, NotFound, compose, heading, not_found
+from model.pipeline.grounder import Box3DPrediction
 
 
 def box(x: float, y: float, z: float, size=(3.9, 1.5, 1.6), yaw: float = 0.0, label="car"):
