@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.size_priors import ALL_PRIORS, SYNONYMS
+from model.geometry.size_priors import ALL_PRIORS, SYNONYMS
 
 # The 80 COCO detection labels, as COCO spells them (the coco detector's label names).
 COCO_LABELS: tuple[str, ...] = (
@@ -171,6 +171,14 @@ EVERYDAY: dict[str, str] = {
     **dict.fromkeys(("teddy",), "teddy bear"),
     **dict.fromkeys(("hair dryer", "hairdryer"), "hair drier"),
 }  # fmt: skip
+
+# "a guy on a bike", "the woman riding the bicycle": a cyclist.
+EVERYDAY |= {
+    f"{rider} {on} {bike}": "cyclist"
+    for rider in ("person", "man", "woman", "guy", "kid", "child", "boy", "girl", "lady")
+    for on in ("on a", "on the", "on", "riding a", "riding the", "riding", "with a")
+    for bike in ("bike", "bicycle")
+}
 
 # COCO labels whose category is a size-prior name.
 COCO_TO_CATEGORY: dict[str, str] = {
