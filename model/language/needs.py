@@ -7,7 +7,7 @@ are embedded with the MiniLM sentence encoder (model/language/minilm.py) and a c
 its best sentence's cosine similarity with the question. Categories scoring at least
 `MIN_SIMILARITY` are the need's, best first; none: the question names no need this table knows.
 
-The table covers the project's size-prior categories (model/size_priors.py) and the indoor
+The table covers the project's size-prior categories (model/geometry/size_priors.py) and the indoor
 things users name often (lamp, ottoman, mirror, projector, switch, bookshelf, ...). The
 sentences are written in the words people use for a need (what you do with the thing), not the
 words of any evaluation set, and the threshold was chosen on our own phrasings

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from model.language.needs import MIN_SIMILARITY, USES, NeedMatcher
-from model.size_priors import ALL_PRIORS
+from model.geometry.size_priors import ALL_PRIORS
 
 STREET = ("car", "van", "truck", "bus", "pedestrian", "cyclist", "bicycle", "traffic cone")
 BEDROOM = ("bed", "night stand", "lamp", "ottoman", "mirror", "chair", "sofa", "switch", "books")
