@@ -1,13 +1,12 @@
 """Which kind of object a detected box holds, read by the ImageNet classifier (issue 25).
 
-The 2D detector (model/detector.py) calls every road vehicle "Car" or "Vehicle", so "the van",
-"is there a bus?" or "which vehicle could carry the cargo?" cannot be told from its labels. The
-EfficientNet-Lite0 the region reader runs (model/efficientnet.py) keeps its ImageNet-1000
-classifier `_fc`, whose classes name vehicle kinds (minivan, moving van, trailer truck, school
-bus, ...). `kinds` crops each box (model/region.py `crop_region`, at the classifier's 224 px),
-classifies it and sums the softmax over each project category's ImageNet classes.
-
-ImageNet-1k indices (the standard synset order of the packaged weights):
+The 2D detector (model/pipeline/detector.py) calls every road vehicle "Car" or "Vehicle", so
+"the van", "is there a bus?" or "which vehicle could carry the cargo?" cannot be told from its
+labels. The EfficientNet-Lite0 the region reader runs (model/network/efficientnet.py) keeps its
+ImageNet-1000 classifier `_fc`, whose classes name vehicle kinds (minivan, moving van, trailer
+truck, school bus, ...). `kinds` crops each box (`crop_region` of
+model/pipeline/region_reader.py, at the classifier's 224 px), classifies it and sums the softmax
+over each project category's ImageNet classes (indices in the standard ImageNet-1k order).
 """
 
 from __future__ import annotations

@@ -27,8 +27,7 @@ for the caption resolver of model/pipeline/referring.py (issue 23), which will r
 from __future__ import annotations
 
 import dataclasses
-import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -37,7 +36,8 @@ import torch
 
 from model.geometry.box_fit import box_iou_2d
 from model.language.questions import ObjectRef, Question, parse_question
-from model.language.vocabulary import category_of, find_nouns, same_category, words_of
+from model.language.referring import ReferringExpression, parse_caption
+from model.language.vocabulary import find_nouns, same_category, words_of
 from model.network.inputs import PreparedInput
 from model.pipeline.answers import (
     UNANSWERABLE,
@@ -64,25 +64,6 @@ CYCLIST_IOU = 0.2
 # "The van" presupposes a van: when no vehicle's ImageNet kind is a van, the vehicle most likely
 # to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
 PRESUPPOSED_KIND = 0.1
-# Words that name any object ("what is the nearest object?").
-_ANY = {"object", "objects", "thing", "things", "one", "ones", "item", "items"}
-_ORDINALS = {
-    "first": 1,
-    "second": 2,
-    "third": 3,
-    "fourth": 4,
-    "fifth": 5,
-    "sixth": 6,
-    "1st": 1,
-    "2nd": 2,
-    "3rd": 3,
-    "4th": 4,
-    "5th": 5,
-    "6th": 6,
-}
-_ORDINAL = re.compile(
-    r"\b(?P<k>" + "|".join(_ORDINALS) + r")\b(?:\s+\w+){0,3}?\s+from\s+the\s+(?P<side>left|right)"
-)
 
 
 @dataclass(frozen=True)
@@ -133,17 +114,8 @@ class Plan:
 
 def caption_category(caption: str | None) -> str | None:
     """The category a caption names ("the second car from the left" → car); None for "object"
-    or no caption."""
-    if caption is None:
-        return None
-    words = words_of(caption)
-    nouns = find_nouns(words)
-    if nouns:
-        return nouns[0].category
-    content = [w for w in words if w not in _ANY and w not in ("the", "a", "an")]
-    if not content or set(words) & _ANY:
-        return None
-    return category_of(content[-1])
+    or no caption (model/language/referring.py `parse_caption`)."""
+    return None if caption is None else parse_caption(caption).category
 
 
 def noun_as_said(caption: str | None) -> str:
@@ -191,33 +163,72 @@ def candidates_of(
 
 
 def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate | None:
-    """The candidate a caption names among grounded `candidates` of its category (see the
-    module docstring), or None when there is none."""
-    category = caption_category(caption)
+    """The grounded candidate a caption names (see the module docstring), or None."""
+    return resolve_expression(parse_caption(caption), candidates)
+
+
+# A caption's relation → the key its candidates are ranked by (the k-th is taken).
+_RANK: dict[str, Callable[[Candidate], float]] = {
+    "nearest": lambda c: distance(c.box),  # type: ignore[arg-type]
+    "farthest": lambda c: -distance(c.box),  # type: ignore[arg-type]
+    "left": lambda c: c.u,
+    "right": lambda c: -c.u,
+    "largest": lambda c: -volume(c.box),  # type: ignore[arg-type]
+    "smallest": lambda c: volume(c.box),  # type: ignore[arg-type]
+    "tallest": lambda c: -c.box.size[1],  # type: ignore[union-attr]
+    "shortest": lambda c: c.box.size[1],  # type: ignore[union-attr]
+    "top": lambda c: c.detection.box[1] + c.detection.box[3],
+    "bottom": lambda c: -(c.detection.box[1] + c.detection.box[3]),
+}
+# A relation to an anchor object → whether a candidate's centre stands in it (camera frame).
+_TO_ANCHOR: dict[str, Callable[[np.ndarray, np.ndarray], bool]] = {
+    "left_of": lambda c, a: bool(c[0] < a[0]),
+    "right_of": lambda c, a: bool(c[0] > a[0]),
+    "in_front_of": lambda c, a: bool(c[2] < a[2]),
+    "behind": lambda c, a: bool(c[2] > a[2]),
+    "above": lambda c, a: bool(c[1] < a[1]),
+    "below": lambda c, a: bool(c[1] > a[1]),
+    "next_to": lambda c, a: True,
+    "far_from": lambda c, a: True,
+}
+
+
+def resolve_expression(
+    expression: ReferringExpression, candidates: Sequence[Candidate]
+) -> Candidate | None:
+    """The candidate a parsed caption names: its category's grounded candidates, those in the
+    relation to the anchor object (resolved the same way) if it names one, then the k-th by its
+    relation (nearest, leftmost, ...), else the nearest to the anchor, else the likeliest."""
+    category = expression.category
     pool = [c for c in candidates if c.box is not None and is_category(c, category)]
     if not pool and category in VEHICLES:
         pool = _presupposed(category, [c for c in candidates if c.vehicle and c.box is not None])
+    anchor_at = None
+    if expression.anchor is not None and expression.anchor_relation in _TO_ANCHOR:
+        anchor = resolve_expression(expression.anchor, candidates)
+        if anchor is None or anchor.box is None:
+            return None
+        anchor_at = np.asarray(anchor.box.center)
+        related = _TO_ANCHOR[expression.anchor_relation]
+        pool = [
+            c
+            for c in pool
+            if c is not anchor and related(np.asarray(c.box.center), anchor_at)  # type: ignore[union-attr]
+        ]
     if not pool:
         return None
-    said = " ".join(words_of(caption))
-    ordinal = _ORDINAL.search(said)
-    if ordinal is not None:
-        k = _ORDINALS[ordinal.group("k")]
-        ranked = sorted(pool, key=lambda c: c.u, reverse=ordinal.group("side") == "right")
-        return ranked[k - 1] if k <= len(ranked) else None
-    relations = (
-        (r"\b(nearest|closest|nearer|closer)\b", lambda c: distance(c.box)),
-        (r"\b(farthest|furthest|farther|further|most distant)\b", lambda c: -distance(c.box)),
-        (r"\b(leftmost|left)\b", lambda c: c.u),
-        (r"\b(rightmost|right)\b", lambda c: -c.u),
-        (r"\b(biggest|largest|bigger|larger)\b", lambda c: -volume(c.box)),
-        (r"\b(smallest|smaller|tiniest)\b", lambda c: volume(c.box)),
-        (r"\b(tallest|taller|highest)\b", lambda c: -c.box.size[1]),
-        (r"\b(shortest|shorter|lowest)\b", lambda c: c.box.size[1]),
-    )
-    for pattern, key in relations:
-        if re.search(pattern, said):
-            return min(pool, key=key)  # type: ignore[arg-type]
+    if expression.relation == "middle":
+        mid = float(np.mean([c.u for c in pool]))
+        return min(pool, key=lambda c: abs(c.u - mid))
+    if expression.relation in _RANK:
+        ranked = sorted(pool, key=_RANK[expression.relation])
+        k = expression.ordinal
+        return ranked[k - 1] if 1 <= k <= len(ranked) else None
+    if anchor_at is not None:
+        far = expression.anchor_relation == "far_from"
+        gap = [float(np.linalg.norm(np.subtract(c.box.center, anchor_at))) for c in pool]  # type: ignore[union-attr]
+        pick = int(np.argmax(gap) if far else np.argmin(gap))
+        return pool[pick]
     return max(pool, key=lambda c: c.detection.score)
 
 
