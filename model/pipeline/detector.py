@@ -298,7 +298,7 @@ class Detector:
         )
 
     def _read(
-        self, image: np.ndarray, window: tuple[int, int, int, int]
+        self, image: np.ndarray, window: tuple[int, int, int, int], min_score: float | None = None
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """One pass over `window` (x, y, w, h) of `image`: the boxes (N, 4) in image pixels,
         classes (N,) and scores (N,) of the detections above `min_score` that no inner window
@@ -320,21 +320,24 @@ class Detector:
         finally:
             self._free.put(interpreter)
         classes, scores = best_class(logits)
-        keep = scores >= self.min_score
+        keep = scores >= (self.min_score if min_score is None else min_score)
         boxes = decode_boxes(raw[keep], self._anchors[keep]) * (w, h, w, h) + (x, y, x, y)
         whole = ~inner_edge_cut(boxes, window, (image.shape[1], image.shape[0]))
         return boxes[whole], classes[keep][whole], scores[keep][whole]
 
-    def detect(self, image: np.ndarray) -> list[Detection]:
-        """Objects in an (H, W, 3) uint8 RGB image, highest score first."""
+    def detect(self, image: np.ndarray, min_score: float | None = None) -> list[Detection]:
+        """Objects in an (H, W, 3) uint8 RGB image, highest score first; `min_score` below
+        the detector's own gives class-agnostic proposals (any box the model half sees)."""
         if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
             raise ValueError(f"image must be (H, W, 3) uint8 RGB, got {image.dtype} {image.shape}")
         height, width = image.shape[:2]
         windows = tiles(width, height)
         if self._threads is None or len(windows) == 1:
-            passes = [self._read(image, window) for window in windows]
+            passes = [self._read(image, window, min_score) for window in windows]
         else:  # in order: the merge below is the same as one thread's
-            passes = list(self._threads.map(lambda window: self._read(image, window), windows))
+            passes = list(
+                self._threads.map(lambda window: self._read(image, window, min_score), windows)
+            )
         boxes, classes, scores = (np.concatenate(parts) for parts in zip(*passes, strict=True))
         boxes = np.clip(boxes, 0, (width, height, width, height))
         seen = np.all(boxes[:, 2:] - boxes[:, :2] >= 1.0, axis=1)  # (N,) at least a pixel inside

@@ -34,6 +34,30 @@ VEHICLE_CLASSES: dict[str, tuple[int, ...]] = {
     "tram": (829,),
 }
 
+# Indoor categories the 2D detector does not know → their ImageNet-1k classes (no ImageNet class
+# names a mirror, an ottoman or a night stand).
+INDOOR_CLASSES: dict[str, tuple[int, ...]] = {
+    "lamp": (846, 619),  # table lamp, lampshade
+    "bed": (564, 831, 750),  # four-poster, studio couch, quilt
+    "sofa": (831,),  # studio couch
+    "bookshelf": (453,),  # bookcase
+    "projector": (745,),
+    "switch": (844,),  # switch, electric switch
+    "television": (851,),
+    "monitor": (664, 782),  # monitor, screen
+    "refrigerator": (760,),
+    "microwave": (651,),
+    "oven": (827,),  # stove
+    "toilet": (861,),  # toilet seat
+    "bathtub": (435, 876),  # bathtub, tub
+    "sink": (896,),  # washbasin
+    "dresser": (493,),  # chiffonier
+    "cabinet": (495, 553, 648),  # china cabinet, file cabinet, medicine chest
+    "pillow": (721,),
+    "bin": (412,),  # ashcan
+    "door": (799,),  # sliding door
+}
+
 
 def kinds(
     backbone: EfficientNetLite,

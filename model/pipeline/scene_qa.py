@@ -50,9 +50,9 @@ from model.pipeline.answers import (
     not_found,
     volume,
 )
-from model.pipeline.detector import MIN_SCORE, VEHICLES, Detection
+from model.pipeline.detector import MIN_SCORE, VEHICLES, Detection, Detector
 from model.pipeline.grounder import Box3DPrediction
-from model.pipeline.imagenet_kinds import kind_of, kinds
+from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.processor import GroundingInput
 
 if TYPE_CHECKING:
@@ -64,6 +64,10 @@ CYCLIST_IOU = 0.2
 # "The van" presupposes a van: when no vehicle's ImageNet kind is a van, the vehicle most likely
 # to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
 PRESUPPOSED_KIND = 0.1
+# Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
+# down to this score, at most this many (a priori choices, not tuned).
+PROPOSAL_SCORE = 0.05
+MAX_PROPOSALS = 40
 
 
 @dataclass(frozen=True)
@@ -246,6 +250,33 @@ def _name(candidate: Candidate) -> str:
     return f"the {candidate.category or candidate.detection.label.lower()}"
 
 
+class _Proposals:
+    """Objects of the categories the detector does not know (a lamp, a projector, a switch):
+    the detector's boxes at any class (its scores down to PROPOSAL_SCORE, the likeliest
+    MAX_PROPOSALS), each read by the ImageNet classifier (model/pipeline/imagenet_kinds.py)
+    once, on first use; a category's best box is taken at PRESUPPOSED_KIND or more."""
+
+    def __init__(self, grounder: Grounder, detector: Detector, image: np.ndarray) -> None:
+        self.grounder, self.detector, self.image = grounder, detector, image
+        self._read: list[tuple[Detection, dict[str, float]]] | None = None
+
+    def best(self, category: str) -> list[Candidate]:
+        if category not in INDOOR_CLASSES or self.grounder.region is None:
+            return []
+        if self._read is None:
+            boxes = self.detector.detect(self.image, min_score=PROPOSAL_SCORE)[:MAX_PROPOSALS]
+            scores = kinds(
+                self.grounder.region.backbone, self.image, [d.box for d in boxes], INDOOR_CLASSES
+            )
+            self._read = list(zip(boxes, scores, strict=True))
+        if not self._read:
+            return []
+        box, scores = max(self._read, key=lambda read: read[1][category])
+        if scores[category] < PRESUPPOSED_KIND:
+            return []
+        return [Candidate(box, category, kinds=scores)]
+
+
 class SceneQA:
     """The structured answerer over one `Grounder` (its 2D detector and box-prompt pipeline)."""
 
@@ -282,14 +313,21 @@ class SceneQA:
         candidates = candidates_of(found, kinds_read)
         height, width = item.image.shape[:2]
         need_use = need_category = reason = None
+        indoor = _Proposals(self.grounder, detector, item.image)
+        for category in sorted(c for c in wanted if c is not None):
+            if not any(is_category(c, category) for c in candidates):
+                candidates += indoor.best(category)
         if is_need:
-            present = sorted({c.category for c in candidates if c.category is not None})
-            chosen = self.needs.choose(item.text, present)
-            if chosen is None:
-                reason = self._no_need(item.text)
+            matches = self.needs.match(item.text)
+            for match in matches:
+                if not any(is_category(c, match.category) for c in candidates):
+                    candidates += indoor.best(match.category)
+                if any(is_category(c, match.category) for c in candidates):
+                    need_category, need_use = match.category, match.use
+                    wanted.add(match.category)
+                    break
             else:
-                need_category, need_use = chosen.category, chosen.use
-                wanted.add(chosen.category)
+                reason = not_found(matches[0].category) if matches else UNANSWERABLE
         keep = [c for c in candidates if any(is_category(c, w) for w in wanted)]
         inputs = tuple(
             self.grounder.prepare(
@@ -312,13 +350,6 @@ class SceneQA:
             need_category=need_category,
             reason=reason,
         )
-
-    def _no_need(self, text: str) -> str:
-        """Why a question no form reads gets no object: no need at all, or none in view."""
-        if self.needs.match(text):
-            best = self.needs.match(text)[0]
-            return not_found(best.category)
-        return UNANSWERABLE
 
     @staticmethod
     def turns(questions: Sequence[str]) -> list[Turn]:
