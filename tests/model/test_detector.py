@@ -214,9 +214,9 @@ def test_parallel_reads_give_the_same_detections_on_several_threads(
     readers: set[str] = set()
     read = Detector._read
 
-    def recording(self: Detector, image: np.ndarray, window: tuple) -> tuple:
+    def recording(self: Detector, image: np.ndarray, window: tuple, *rest: float | None) -> tuple:
         readers.add(threading.current_thread().name)
-        return read(self, image, window)
+        return read(self, image, window, *rest)
 
     monkeypatch.setattr(Detector, "_read", recording)
     assert parallel.detect(rgb) == expected
@@ -355,3 +355,13 @@ def test_box_prompts_and_questions_never_ask_the_detector(detecting_grounder: Gr
     vqa = GroundingInput(image(480, 640, 1), K, "what is the chair?", task="vqa")
     assert detecting_grounder.prepare(vqa).box_2d is None
     assert detecting_grounder.detector.calls == 0  # type: ignore[union-attr]
+
+
+def test_a_lower_min_score_gives_more_boxes_as_proposals(detector: Detector) -> None:
+    """`detect(image, min_score)`: the boxes below the detector's own threshold too (the
+    structured VQA's class-agnostic proposals), never fewer than at its own threshold."""
+    rgb, _ = kitti_cars()
+    own = detector.detect(rgb)
+    proposals = detector.detect(rgb, min_score=0.05)
+    assert len(proposals) >= len(own) and min(d.score for d in proposals) >= 0.05
+    assert any(d.score < detector.min_score for d in proposals)
