@@ -1,0 +1,129 @@
+"""The structured answerer's resolution and conversation (model/pipeline/scene_qa.py) on
+hand-made detections and boxes: no model, no image."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from model.pipeline.answers import UNANSWERABLE
+from model.pipeline.detector import Detection
+from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.scene_qa import (
+    Candidate,
+    Plan,
+    SceneQA,
+    candidates_of,
+    caption_category,
+    resolve_caption,
+)
+
+R = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+
+def candidate(label: str, category: str, u: float, x: float, z: float, h: float = 1.5, **kw):
+    det = Detection(box=(u - 20, 100, u + 20, 140), label=label, category=category, score=0.6)
+    box = Box3DPrediction(
+        label=category,
+        center_2d=(u, 120),
+        depth=z,
+        center=(x, 1.0, z),
+        size=(4.0, h, 1.7),
+        rotation=R,
+    )
+    return Candidate(det, category, box=box, **kw)
+
+
+CAR_NEAR = candidate("Car", "car", 300, -3.0, 10.0, kinds={"car": 0.9, "van": 0.05})
+CAR_FAR = candidate("Car", "car", 700, 2.0, 40.0, kinds={"car": 0.8, "van": 0.1})
+CAR_MID = candidate("Car", "car", 500, 0.5, 25.0, kinds={"car": 0.6, "van": 0.3})
+VAN = candidate("Car", "van", 900, 6.0, 30.0, h=2.2, kinds={"car": 0.2, "van": 0.7})
+PERSON = candidate("Person", "pedestrian", 100, -8.0, 12.0, h=1.7)
+STREET = [CAR_NEAR, CAR_FAR, CAR_MID, VAN, PERSON]
+
+
+@pytest.mark.parametrize(
+    ("caption", "expected"),
+    [
+        ("the nearest car", CAR_NEAR),
+        ("the farthest car", CAR_FAR),
+        ("the second car from the left", CAR_MID),
+        ("the rightmost car", CAR_FAR),
+        ("the van", VAN),
+        ("the person", PERSON),
+        ("the closest object", CAR_NEAR),
+        ("the car behind the van", CAR_FAR),
+        ("the car in front of the van", CAR_MID),
+        ("the fourth car from the left", None),
+        ("the bus", None),
+    ],
+)
+def test_captions_resolve_on_the_3d_boxes(caption: str, expected: Candidate | None) -> None:
+    assert resolve_caption(caption, STREET) is expected
+
+
+def test_a_definite_van_is_the_likeliest_vehicle_when_none_reads_as_one() -> None:
+    cars = [CAR_NEAR, CAR_FAR, CAR_MID]
+    assert resolve_caption("the van", cars) is CAR_MID  # p(van) 0.3, the highest, >= 0.1
+    assert resolve_caption("the bus", cars) is None  # no kind says bus
+
+
+def test_a_person_on_a_detected_bicycle_is_a_cyclist() -> None:
+    person = Detection((100, 50, 140, 150), "Person", "pedestrian", 0.7)
+    bike = Detection((95, 90, 150, 155), "Bicycle", "bicycle", 0.6)
+    walker = Detection((400, 50, 440, 150), "Person", "pedestrian", 0.7)
+    got = candidates_of([person, bike, walker])
+    assert [c.category for c in got] == ["cyclist", "bicycle", "pedestrian"]
+
+
+def test_caption_categories() -> None:
+    assert caption_category("the second car from the left") == "car"
+    assert caption_category("the nearest object") is None
+    assert caption_category(None) is None
+
+
+def plan_for(questions: list[str], candidates: list[Candidate]) -> Plan:
+    return Plan(
+        turns=tuple(SceneQA.turns(questions)),
+        candidates=tuple(dataclasses.replace(c, box=None) for c in candidates),
+        inputs=(),
+        image_size=(1242, 375),
+    )
+
+
+def finish(questions: list[str], candidates: list[Candidate] = STREET):
+    qa = SceneQA.__new__(SceneQA)  # finish needs no grounder
+    plan = plan_for(questions, candidates)
+    return qa.finish(plan, [c.box for c in candidates])
+
+
+def test_follow_ups_refer_to_the_earlier_turns_objects() -> None:
+    a = finish(["How far away is the nearest car?", "And how tall is it?"])
+    assert a.text == "The car is about 1.5 m tall." and a.used[0].center == CAR_NEAR.box.center
+    b = finish(["How far away is the nearest car?", "What about the one behind it?"])
+    assert b.text.startswith("The car is about") and b.used[0].center == CAR_MID.box.center
+    c = finish(["Is the van closer than the farthest car?", "How tall is the other one?"])
+    assert c.used[0].center == CAR_FAR.box.center
+    d = finish(["Is there a van?", "How far away is it?"])
+    assert d.used[0].center == VAN.box.center
+
+
+def test_an_answer_with_nothing_to_refer_to_says_so() -> None:
+    assert finish(["How tall is it?"]).text.startswith("I do not know which object you mean")
+    assert finish(["How far is the bus?"]).text == "I could not find a bus in the image."
+    assert (
+        finish(["How many cars are there?"]).text == "There are 3 cars in the image."
+    )  # the van is a van
+
+
+def test_the_plan_and_the_boxes_must_agree() -> None:
+    qa = SceneQA.__new__(SceneQA)
+    with pytest.raises(ValueError, match="boxes for"):
+        qa.finish(plan_for(["How far is the van?"], STREET), [])
+
+
+def test_a_plan_with_a_reason_answers_it() -> None:
+    qa = SceneQA.__new__(SceneQA)
+    plan = dataclasses.replace(plan_for(["thanks"], []), reason=UNANSWERABLE)
+    assert qa.finish(plan, []).text == UNANSWERABLE
