@@ -114,6 +114,13 @@ def baselines(questions: list[dict[str, Any]]) -> dict[str, float]:
     return out
 
 
+def iou_2d(a: list[float], b: list[float]) -> float:
+    from model.geometry.box_fit import box_iou_2d
+
+    t = torch.tensor
+    return float(box_iou_2d(t(a, dtype=torch.float64), t(b, dtype=torch.float64)))
+
+
 def data_url(path: Path) -> str:
     media = "image/png" if path.suffix == ".png" else "image/jpeg"
     return f"data:{media};base64,{base64.b64encode(path.read_bytes()).decode()}"
@@ -164,10 +171,22 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
                 r = await c.post("/v1/chat/completions", json=body)
                 elapsed = 1000 * (time.perf_counter() - started)
                 r.raise_for_status()
-                answer = r.json()["llmi3d"]["answer"] or ""
+                ext = r.json()["llmi3d"]
+                answer = ext["answer"] or ""
                 answered, right = score(q["kind"], answer, q["answer"])
+                used = [d["bbox_2d"] for d in ext["detections"]]
+                truth = [image["objects"][i]["bbox_2d"] for i in q["refs"]]
                 rows.append(
-                    {**q, "asked": text, "reply": answer, "answered": answered, "right": right}
+                    {
+                        **q,
+                        "asked": text,
+                        "reply": answer,
+                        "answered": answered,
+                        "right": right,
+                        # the answer used the objects asked about (2D IoU >= 0.5, in order)
+                        "right_objects": len(used) == len(truth)
+                        and all(iou_2d(u, t) >= 0.5 for u, t in zip(used, truth, strict=True)),
+                    }
                 )
                 if q["image"].startswith("kitti"):
                     vqa_ms.append(elapsed)
@@ -188,6 +207,9 @@ async def run(args: argparse.Namespace) -> dict[str, Any]:
         per_kind[kind] = {
             "accuracy": sum(r["right"] for r in mine) / len(mine),
             "answered": sum(r["answered"] for r in mine) / len(mine),
+            "right_objects": sum(r["right_objects"] for r in mine) / len(mine),
+            "accuracy_when_right_objects": sum(r["right"] for r in mine if r["right_objects"])
+            / max(1, sum(r["right_objects"] for r in mine)),
             "constant_baseline": base.get(kind),
             "n": len(mine),
         }
@@ -297,7 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     for kind, row in result["per_kind"].items():
         print(
             f"{kind:9s} acc {row['accuracy']:.3f}  constant {row['constant_baseline']:.3f}  "
-            f"answered {row['answered']:.3f}  n {row['n']}"
+            f"answered {row['answered']:.3f}  right objects {row['right_objects']:.3f} "
+            f"(acc there {row['accuracy_when_right_objects']:.3f})  n {row['n']}"
         )
     lat = result["latency_ms"]
     print(

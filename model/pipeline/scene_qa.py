@@ -328,7 +328,12 @@ class SceneQA:
                     break
             else:
                 reason = not_found(matches[0].category) if matches else UNANSWERABLE
-        keep = [c for c in candidates if any(is_category(c, w) for w in wanted)]
+        # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
+        keep = [
+            dataclasses.replace(c, detection=detector.refine(item.image, c.detection))
+            for c in candidates
+            if any(is_category(c, w) for w in wanted)
+        ]
         inputs = tuple(
             self.grounder.prepare(
                 GroundingInput(
