@@ -139,3 +139,23 @@ def test_a_chat_message_before_an_image_is_an_error_frame(server: LiveServer) ->
 def test_the_tiny_model_still_generates() -> None:
     with serve(tiny_settings()) as live:
         assert not live.app.state.grounding.structured_vqa
+
+
+def test_the_cli_chat_gets_the_same_answers(
+    server: LiveServer, kitti_url: str, kitti_png: bytes, tmp_path, capsys, monkeypatch
+) -> None:
+    """`llmi3d chat` (clients/commands.py, the SDK over /chat) asks both turns; its answers
+    are the ones /ground and /v1/chat/completions give."""
+    import io
+
+    from clients.cli import main
+
+    image = tmp_path / "kitti.png"
+    image.write_bytes(kitti_png)
+    first = ground_vqa(server, kitti_url, QUESTION)["answer"]
+    second, _ = openai_chat(server, kitti_url, [(QUESTION, first), (FOLLOW_UP, None)])
+    monkeypatch.setattr("sys.stdin", io.StringIO(f"{QUESTION}\n{FOLLOW_UP}\n/quit\n"))
+    camera = [f"--{k}={v}" for k, v in KITTI_K.items()]
+    assert main(["chat", str(image), *camera, "--url", server.url]) == 0
+    out = capsys.readouterr().out
+    assert f"llmi3d: {first}" in out and f"llmi3d: {second}" in out, out
