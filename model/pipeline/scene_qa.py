@@ -67,10 +67,6 @@ PRESUPPOSED_KIND = 0.1
 # Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
 # down to this score, at most this many (a priori choices, not tuned).
 PROPOSAL_SCORE = 0.05
-# Objects too small to talk about: a box shorter than this share of the image height (KITTI's
-# smallest evaluated box, 25 px of its 375, its "moderate" and "hard" levels; Geiger et al. 2012)
-# is no candidate; far specks are where the detector's false and unlabelled boxes gather.
-MIN_BOX_HEIGHT = 25 / 375
 MAX_PROPOSALS = 40
 
 
@@ -307,12 +303,7 @@ class SceneQA:
         assert detector is not None
         # Every object of a named category is a candidate, resolved by where it is, as a point
         # prompt says where: the point prompt's least score (chosen on synthetic scenes).
-        least = MIN_BOX_HEIGHT * item.image.shape[0]
-        found = [
-            d
-            for d in detector.detect(item.image)
-            if d.score >= MIN_SCORE["point"] and d.box[3] - d.box[1] >= least
-        ]
+        found = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["point"]]
         wanted: set[str | None] = {c for t in turns for c in t.categories}
         is_need = turns[-1].question.kind == "need"
         kinds_read = None
