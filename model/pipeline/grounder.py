@@ -186,6 +186,10 @@ class Grounder:
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
         self.dtype = parse_dtype(dtype)
+        # How VQA answers are written (the model card's `vqa_answers`): "generated" by the LLM,
+        # or "structured" from the 3D boxes of the objects the question names
+        # (model/pipeline/scene_qa.py; needs the 2D detector).
+        self.vqa_answers: str = "generated"
 
     @contextlib.contextmanager
     def _inference(self) -> Iterator[None]:
@@ -218,9 +222,9 @@ class Grounder:
         name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
         storage = parse_dtype(dtype)
-        region = None
+        region, answers = None, None
         if (checkpoint := resolve_checkpoint(name_or_path)) is not None:
-            model, name, region = load_served_checkpoint(checkpoint, storage)
+            model, name, region, answers = load_served_checkpoint(checkpoint, storage)
         elif path.is_dir() and is_llava_folder(path):
             config = config_for_folder(path)
             with torch.random.fork_rng(devices=[]):
@@ -250,6 +254,8 @@ class Grounder:
         if region is not None:
             grounder.region = load_region(region).to(grounder.device)
             grounder.detector = load_detector(parallel=detector_threads)
+        if answers == "structured" and grounder.detector is not None:
+            grounder.vqa_answers = "structured"
         return grounder
 
     # ------------------------------------------------------------------------- preparation

@@ -217,9 +217,9 @@ def test_parallel_reads_give_the_same_detections_on_several_threads(
     readers: set[str] = set()
     read = Detector._read
 
-    def recording(self: Detector, image: np.ndarray, window: tuple) -> tuple:
+    def recording(self: Detector, image: np.ndarray, window: tuple, *rest: float | None) -> tuple:
         readers.add(threading.current_thread().name)
-        return read(self, image, window)
+        return read(self, image, window, *rest)
 
     monkeypatch.setattr(Detector, "_read", recording)
     assert parallel.detect(rgb) == expected
@@ -419,3 +419,13 @@ def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
     for p in predictions:
         assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
         assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)  # the camera's height
+
+
+def test_a_lower_min_score_gives_more_boxes_as_proposals(detector: Detector) -> None:
+    """`detect(image, min_score)`: the boxes below the detector's own threshold too (the
+    structured VQA's class-agnostic proposals), never fewer than at its own threshold."""
+    rgb, _ = kitti_cars()
+    own = detector.detect(rgb)
+    proposals = detector.detect(rgb, min_score=0.05)
+    assert len(proposals) >= len(own) and min(d.score for d in proposals) >= 0.05
+    assert any(d.score < detector.min_score for d in proposals)
