@@ -4,7 +4,8 @@ The issue's targets: "/ground caption throughput at 16 clients ≥ 1.5× the sam
 --max-batch-size 1" and "a caption request on a KITTI frame at 1 client: p50 ≤ 350 ms". Our
 server (`llmi3d serve`, the shipped model, its default settings otherwise) runs with the COCO
 detector (model/pipeline/coco_detector.py: every caption of a batch detected in one batched
-forward inside `Grounder.ground`) and, for comparison, with the Open Images one
+forward inside `Grounder.ground`), with it run per request in the preprocessing pool
+(`LLMI3D_BATCH_DETECTION=0`) and, for comparison, with the Open Images one
 (`LLMI3D_COCO_DETECTOR_DIR=` turns the COCO detector off: each caption detected alone in
 `prepare`), each at max_batch_size 1 and batched. Closed-loop clients POST bench/batching.py's
 caption body (the KITTI frame, "the white car on the left"); the points interleave over
@@ -37,7 +38,8 @@ from bench.batching import (
 )
 
 SETUPS: dict[str, dict[str, str]] = {
-    "coco": {},
+    "coco": {},  # batched in Grounder.ground
+    "coco_per_request": {"LLMI3D_BATCH_DETECTION": "0"},  # in the preprocessing pool
     "openimages": {"LLMI3D_COCO_DETECTOR_DIR": ""},
 }
 

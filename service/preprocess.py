@@ -49,14 +49,14 @@ def _initialise(
 
     from model.loaders.tokenizers import tokenizer_from_dict
     from model.network.config import LLMI3DConfig
-    from model.pipeline.detector import Detector
+    from model.pipeline.detector import detector_at
     from model.pipeline.processor import prepare_input
 
     _prepare = functools.partial(
         prepare_input,
         config=LLMI3DConfig.from_dict(config),
         tokenizer=tokenizer_from_dict(tokenizer),
-        detector=None if detector is None else Detector(Path(detector), parallel=detector_threads),
+        detector=None if detector is None else detector_at(Path(detector), detector_threads),
         detect_later=detect_later,
     )
 

@@ -67,6 +67,7 @@ ASSETS_FILE = "objectron_solution_packed_assets.data"  # the package's bundle of
 ASSETS_LOADER = "objectron_solution_packed_assets_loader.js"  # its table of contents
 LABELMAP_FILE = "object_detection_oidv4_labelmap.txt"
 ENV_PATH = "LLMI3D_DETECTOR_PATH"  # a .tflite path; empty: no detector
+ENV_BATCH = "LLMI3D_BATCH_DETECTION"  # 0: a batching detector still detects one prompt at a time
 
 # The package's label map (`object_detection_oidv4_labelmap.txt`), index = class channel.
 LABELS: tuple[str, ...] = (
@@ -423,6 +424,22 @@ def load_detector(path: Path | None = None, parallel: int = 1) -> Any:
     except (ValueError, ImportError, RuntimeError) as err:
         logger.warning("2D detector not loaded (%s): captions and points get no 2D box", err)
         return None
+
+
+def batch_detection() -> bool:
+    """Whether a detector that reads in batches runs over each grounding batch (the default)
+    or, with $LLMI3D_BATCH_DETECTION=0, one prompt at a time in `prepare`."""
+    return os.environ.get(ENV_BATCH, "1").strip() != "0"
+
+
+def detector_at(path: Path, parallel: int = 1) -> Any:
+    """The detector whose model file is `path` (a served model's `detector.path`): the COCO
+    one for its `nanodet.json`, else the Open Images TFLite one (`Detector`)."""
+    from model.pipeline.coco_detector import MODEL_FILE, CocoDetector
+
+    if path.name == MODEL_FILE:
+        return CocoDetector(path.parent, parallel=parallel)
+    return Detector(path, parallel=parallel)
 
 
 def choose_detection(

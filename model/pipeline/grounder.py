@@ -54,7 +54,7 @@ from model.network.llmi3d import LLMI3D
 from model.network.lora import merge_lora
 from model.network.text3d import parse_box_text
 from model.network.tokenizer import StreamDecoderLike, Tokenizer
-from model.pipeline.detector import Detector, load_detector
+from model.pipeline.detector import Detector, batch_detection, load_detector
 from model.pipeline.processor import GroundingInput, detect_pending, prepare_input
 from model.pipeline.region_reader import RegionModel, load_region
 
@@ -247,8 +247,10 @@ class Grounder:
 
     @property
     def detects_in_batches(self) -> bool:
-        """Whether `ground` runs the 2D detector over each batch (`detect_pending`)."""
-        return hasattr(self.detector, "detect_batch")
+        """Whether `ground` runs the 2D detector over each batch (`detect_pending`): a detector
+        with `detect_batch`, unless $LLMI3D_BATCH_DETECTION is 0 (then each prompt is detected
+        in `prepare`, in the preprocessing pool when serving: bench/caption_batching.py)."""
+        return hasattr(self.detector, "detect_batch") and batch_detection()
 
     # ------------------------------------------------------------------------- grounding
 
