@@ -13,7 +13,12 @@ caption body (the KITTI frame, "the white car on the left"); the points interlea
 
     python -m bench.caption_batching --rounds 3 --seconds 6
 
-Writes bench/results/caption_batching.json.
+Writes bench/results/caption_batching.json. On a shared machine whose other jobs hold the cores,
+the served throughput says little; `--in-process` instead measures the CPU time the serving
+process spends per caption request (`Grounder.prepare` + `Grounder.ground`, one torch thread)
+at batch 1 and 16 for each setup, and where it is spent (detector vs the rest), written to
+bench/results/caption_batching-inprocess.json. With per-request detection the detector's share
+runs in the preprocessing pool (other processes, other cores), not in the serving process.
 """
 
 from __future__ import annotations
@@ -44,6 +49,63 @@ SETUPS: dict[str, dict[str, str]] = {
 }
 
 
+def in_process(model: str, repeats: int, out: Path) -> int:
+    """CPU ms per caption request in the serving process, per setup and batch size."""
+    import time
+
+    import cv2
+    import numpy as np
+    import torch
+
+    from bench.batching import CAPTION, KITTI, KITTI_CAMERA
+    from model.pipeline.detector import ENV_BATCH, default_path, detector_at
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.processor import GroundingInput
+
+    torch.set_num_threads(1)
+    rgb = cv2.cvtColor(cv2.imread(str(KITTI), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    c = KITTI_CAMERA
+    K = np.array([[c["fx"], 0, c["cx"]], [0, c["fy"], c["cy"]], [0, 0, 1.0]])
+    grounder = Grounder.from_pretrained(model, detector_threads=1)
+    coco = grounder.detector
+    detectors = {"coco": coco, "coco_per_request": coco, "openimages": detector_at(default_path())}
+    rows: dict[str, dict] = {}
+    for setup, detector in detectors.items():
+        os.environ[ENV_BATCH] = "0" if setup == "coco_per_request" else "1"
+        grounder.detector = detector
+        for size in (1, 16):
+            items = [GroundingInput(rgb, K, CAPTION) for _ in range(size)]
+
+            def run(items: list = items) -> None:
+                grounder.ground([grounder.prepare(item) for item in items])
+
+            run()  # warm-up
+            times, prepare_times = [], []
+            for _ in range(repeats):
+                start = time.process_time()
+                prepared = [grounder.prepare(item) for item in items]
+                middle = time.process_time()
+                grounder.ground(prepared)
+                times.append((time.process_time() - start) * 1000 / size)
+                prepare_times.append((middle - start) * 1000 / size)
+            rows[f"{setup} batch {size}"] = {
+                "cpu_ms_per_request": round(statistics.median(times), 1),
+                "of_which_prepare_ms": round(statistics.median(prepare_times), 1),
+            }
+            print(setup, size, rows[f"{setup} batch {size}"], flush=True)
+    os.environ.pop(ENV_BATCH, None)
+    result = {
+        "model": model,
+        "torch_threads": 1,
+        "repeats": repeats,
+        "caption": CAPTION,
+        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
+        "rows": rows,
+    }
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default=None)
@@ -56,8 +118,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=2, help="the server's torch threads")
     p.add_argument("--setups", nargs="+", default=list(SETUPS), choices=list(SETUPS))
     p.add_argument("--out", type=Path, default=RESULTS / "caption_batching.json")
+    p.add_argument("--in-process", action="store_true", help="CPU time per request, no server")
     args = p.parse_args(argv)
     model = args.model or default_model()
+    if args.in_process:
+        return in_process(model, args.rounds, RESULTS / "caption_batching-inprocess.json")
     body = ground_body(kitti_jpeg())
     log_dir = Path(tempfile.mkdtemp(prefix="llmi3d-caption-"))
     servers: dict[str, Process] = {}
