@@ -58,7 +58,8 @@ def in_process(model: str, repeats: int, out: Path) -> int:
     import torch
 
     from bench.batching import CAPTION, KITTI, KITTI_CAMERA
-    from model.pipeline.detector import ENV_BATCH, default_path, detector_at
+    from model.pipeline.detector import ENV_BATCH, default_path
+    from model.pipeline.detectors import detector_at
     from model.pipeline.grounder import Grounder
     from model.pipeline.processor import GroundingInput
 

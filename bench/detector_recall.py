@@ -38,7 +38,8 @@ import torch
 
 from model.geometry.box_fit import box_iou_2d
 from model.pipeline.coco_detector import CocoDetector, default_dir
-from model.pipeline.detector import Detection, default_path, load_detector
+from model.pipeline.detector import Detection, default_path
+from model.pipeline.detectors import load_detector
 
 RESULTS = Path(__file__).resolve().parent / "results"
 ROAD_VEHICLES = frozenset({"car", "van", "truck", "bus"})

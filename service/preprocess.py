@@ -6,10 +6,9 @@ On by default on a machine with more than one core (``preprocess_processes = -1`
 per core of each worker, at most 4; ``0``: the event loop's thread pool does it). With ``N > 0``
 each of N spawned processes holds the model's config and tokenizer (never its weights)
 and, when the model has one, its own copy of the 2D detector for caption and point prompts
-(model/pipeline/detector.py, loaded from the same file, reading ``detector_threads`` windows of an
-image
-at once: a lone request's passes use the cores the other processes leave idle), and runs
-`service.grounding.prepare_request` (the caller takes its pixel lease). Only our own objects
+(model/pipeline/detector.py, loaded from the same file, reading ``detector_threads`` windows of
+an image at once: a lone request's passes use the cores the other processes leave idle), and runs
+`service.preparation.prepare_request` (the caller takes its pixel lease). Only our own objects
 cross the process boundary: request parameters, image bytes, prepared arrays, and
 `ProblemError`s.
 """
@@ -20,6 +19,8 @@ import functools
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from typing import TYPE_CHECKING, Any
+
+from service.preparation import prepare_request
 
 if TYPE_CHECKING:
     from model.network.inputs import PreparedInput
@@ -49,7 +50,7 @@ def _initialise(
 
     from model.loaders.tokenizers import tokenizer_from_dict
     from model.network.config import LLMI3DConfig
-    from model.pipeline.detector import detector_at
+    from model.pipeline.detectors import detector_at
     from model.pipeline.processor import prepare_input
 
     _prepare = functools.partial(
@@ -68,8 +69,6 @@ def prepare_in_pool(item: GroundingInput) -> PreparedInput:
 def run_prepare_request(*args: Any) -> Any:
     """`prepare_request(params, image, settings, None, prepare=<this process's>)` in a pool
     process; the caller leased the pixels in the serving process, where the budget lives."""
-    from service.grounding import prepare_request
-
     return prepare_request(*args, None, prepare=prepare_in_pool)
 
 

@@ -391,20 +391,11 @@ def _detection(box: np.ndarray, label_index: int, score: float) -> Detection:
     )
 
 
-def load_detector(path: Path | None = None, parallel: int = 1) -> Any:
-    """The 2D detector for caption and point prompts, or None with one log line saying why
-    (then captions and points are grounded without a 2D box, as before).
-
-    With no `path`: the COCO-80 detector (model/pipeline/coco_detector.py, batched, its forward
-    on `parallel` torch threads) when `make setup` put its files in place, else the Open Images
-    one at `default_path()`. $LLMI3D_DETECTOR_PATH set
-    empty turns both off. With a `path`: the Open Images detector there, reading `parallel`
-    windows at once (`Detector`)."""
-    if path is None and default_path() is not None:
-        from model.pipeline.coco_detector import load_coco_detector
-
-        if (coco := load_coco_detector(parallel=parallel)) is not None:
-            return coco
+def load_openimages_detector(path: Path | None = None, parallel: int = 1) -> Detector | None:
+    """The Open Images detector at `path` (default `default_path()`), reading `parallel`
+    windows at once, or None with one log line saying why (then captions and points are
+    grounded without a 2D box). $LLMI3D_DETECTOR_PATH set empty turns it off. The served
+    model's choice between this one and the COCO one is `model.pipeline.detectors`."""
     path = path or default_path()
     if path is None:
         logger.info("2D detector off (%s is empty): captions and points get no 2D box", ENV_PATH)
@@ -432,16 +423,6 @@ def batch_detection() -> bool:
     return os.environ.get(ENV_BATCH, "1").strip() != "0"
 
 
-def detector_at(path: Path, parallel: int = 1) -> Any:
-    """The detector whose model file is `path` (a served model's `detector.path`): the COCO
-    one for its `nanodet.json`, else the Open Images TFLite one (`Detector`)."""
-    from model.pipeline.coco_detector import MODEL_FILE, CocoDetector
-
-    if path.name == MODEL_FILE:
-        return CocoDetector(path.parent, parallel=parallel)
-    return Detector(path, parallel=parallel)
-
-
 def choose_detection(
     detections: Sequence[Detection], caption: str, point: Sequence[float] | None = None
 ) -> Detection | None:
@@ -449,17 +430,15 @@ def choose_detection(
 
     A caption: the highest-scoring detection of the caption's category. A point: the smallest
     detection that contains it (a point on a car in front of a bus is on the car), the highest
-    score among equals; of the caption's category when the caption names one (a "Table" box
-    around a point on a sofa is the wrong object's, and on synthetic scenes such boxes cost more
-    than they gave: bench/results/detector_threshold.json)."""
+    score among equals; of the caption's category first when the caption names one, else of
+    any class (issue 23: the point says which object; the detector may not know its class)."""
     category = canonical_category(caption)
     if point is None:
         matching = [d for d in detections if d.matches(category)]
         return max(matching, key=lambda d: d.score, default=None)
     around = [d for d in detections if d.contains(point)]
-    if category is not None:
-        around = [d for d in around if d.matches(category)]
-    return min(around, key=lambda d: (d.area, -d.score), default=None)
+    named = [d for d in around if d.matches(category)]
+    return min(named or around, key=lambda d: (d.area, -d.score), default=None)
 
 
 def prompted_box(
