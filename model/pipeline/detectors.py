@@ -9,8 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from model.pipeline.coco_detector import load_coco_detector
-from model.pipeline.detector import default_path, load_openimages_detector
+from model.pipeline.coco_detector import MODEL_FILE, CocoDetector, load_coco_detector
+from model.pipeline.detector import Detector, default_path, load_openimages_detector
 
 
 def load_detector(path: Path | None = None, parallel: int = 1) -> Any:
@@ -26,3 +26,11 @@ def load_detector(path: Path | None = None, parallel: int = 1) -> Any:
     if coco is not None:
         return coco
     return load_openimages_detector(path, parallel=parallel)
+
+
+def detector_at(path: Path, parallel: int = 1) -> Any:
+    """The detector whose model file is `path` (a served model's `detector.path`, for the
+    preprocessing pool): the COCO one for its `nanodet.json`, else the Open Images TFLite one."""
+    if path.name == MODEL_FILE:
+        return CocoDetector(path.parent, parallel=parallel)
+    return Detector(path, parallel=parallel)
