@@ -5,14 +5,17 @@ transformers' `processing_llava.py` beside `modeling_llava.py`).
 validates the prompt, draws the visual prompt (box / point) on a copy of the image, letterboxes
 it to the HR and LR canvases (cv2.INTER_AREA), maps K into the HR canvas, tokenizes the chat
 prompt and, for a caption or point with no box, asks the 2D detector for one
-(`model/pipeline/detector.py`). The preprocessing pool's processes run only this.
+(`model/pipeline/detector.py`), or with `detect_later` leaves that to `detect_pending`, which
+`Grounder.ground` runs over a whole batch: one batched detector forward for all its prompts
+(model/pipeline/coco_detector.py `detect_batch`). The preprocessing pool's processes run only
+`prepare_input`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
@@ -24,16 +27,17 @@ from model.geometry.ground_plane import normalise_plane
 from model.geometry.size_priors import size_prior
 from model.language.referring import parse_caption
 from model.network.config import LLMI3DConfig
-from model.network.inputs import PreparedInput, Task
+from model.network.inputs import PendingDetection, PreparedInput, Task
 from model.network.tokenizer import Tokenizer
 from model.pipeline.detector import (
     MIN_SCORE,
     Detection,
     Detector,
     choose_detection,
+    prompt_choice,
     prompted_box,
 )
-from model.pipeline.referring import ReferringPlan, plan_caption
+from model.pipeline.referring import ReferringPlan, plan_caption, select_candidates
 from model.pipeline.region_reader import box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
@@ -170,23 +174,31 @@ def prepare_input(
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
     detector: Detector | None = None,
+    detect_later: bool = False,
 ) -> PreparedInput:
     """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
 
     With a `detector`, a caption or point prompt to ground with no box gets the detector's box
-    for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry."""
+    for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry. With
+    `detect_later` (and no `detector`) such a prompt is marked `pending` instead, for
+    `detect_pending` to look for its box with the rest of its batch."""
     if item.task not in ("ground", "vqa"):
         raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
         raise ValueError("the prompt is empty: give a caption, a question, a box or a point")
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
-    box, found, plan = item.box_2d, None, None
+    box, found, pending, plan = item.box_2d, None, None, None
     if detector is not None and item.task == "ground" and box is None:
         if item.point_2d is None:
             found, plan = _caption_candidates(item, config, tokenizer, detector)
         else:
             found = prompted_box(detector, item.image, item.text, item.point_2d)
         box = None if found is None else found.box
+    elif detect_later and item.task == "ground" and box is None:
+        point = (
+            None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
+        )
+        pending = PendingDetection(item.image, item.text, point)
     ids = prompt_ids(tokenizer, config, item.text, item.history)
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
@@ -208,16 +220,89 @@ def prepare_input(
         label=item.text,
         ground_plane=plane,
         detected=found is not None,
+        pending=pending,
         referring=plan,
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
+
+
+def detect_pending(
+    batch: list[PreparedInput],
+    detector: Any,
+    config: LLMI3DConfig | None = None,
+    tokenizer: Tokenizer | None = None,
+) -> list[PreparedInput]:
+    """`batch` with every `pending` prompt's 2D box looked for: ALL their images in one
+    `detector.detect_batch` call, the prompts' detections chosen (`prompt_choice`), the chosen
+    ones refined together (`refine_batch`), and each found box made the prompt's geometry as
+    `prepare_input` makes it. Without a detector the prompts stay boxless. With the `config`
+    and `tokenizer` (as `Grounder.ground` calls it) a caption also gets its candidates' plan
+    (`caption_candidates`), as `prepare_input` gives it with an in-process detector."""
+    waiting = [i for i, item in enumerate(batch) if item.pending is not None]
+    if not waiting:
+        return batch
+    out = list(batch)
+    if detector is None:
+        for i in waiting:
+            out[i] = replace(batch[i], pending=None)
+        return out
+    prompts = [batch[i].pending for i in waiting]
+    detections = detector.detect_batch([p.image for p in prompts])  # type: ignore[union-attr]
+    plan_captions = config is not None and tokenizer is not None
+    least = getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
+    # What each prompt needs refined: a point its choice; a caption its top-scoring detection
+    # (today's rule, the input's own box) and its candidates. All refined in one batched call.
+    asked: dict[int, list[Detection]] = {}
+    for k, (p, found_in) in enumerate(zip(prompts, detections, strict=True)):  # type: ignore[arg-type]
+        if p.point_2d is None and plan_captions:
+            found_in = [d for d in found_in if d.score >= least]
+            top = choose_detection(found_in, p.text)
+            kept = [d for d, _ in select_candidates(parse_caption(p.text), found_in)]
+            asked[k] = list({id(d): d for d in [*([top] if top else []), *kept]}.values())
+        elif (found := prompt_choice(detector, found_in, p.text, p.point_2d)) is not None:
+            asked[k] = [found]
+    flat = [(k, d) for k, ds in asked.items() for d in ds]
+    refined = detector.refine_batch([(prompts[k].image, d) for k, d in flat]) if flat else []
+    by_id = {(k, id(d)): r for (k, d), r in zip(flat, refined, strict=True)}
+    boxes: dict[int, tuple[float, float, float, float]] = {}
+    plans: dict[int, ReferringPlan] = {}
+    for k, p in enumerate(prompts):
+        if p.point_2d is None and plan_captions:
+            item = batch[waiting[k]]
+            caption = GroundingInput(
+                image=p.image,
+                K=item.K_image,
+                text=p.text,
+                ground_plane=None if item.ground_plane is None else tuple(item.ground_plane),
+            )
+            found, plans[k] = caption_candidates(
+                caption,
+                [d for d in detections[k] if d.score >= least],  # type: ignore[index]
+                lambda d, k=k: by_id[(k, id(d))],
+                config,  # type: ignore[arg-type]
+                tokenizer,  # type: ignore[arg-type]
+            )
+            if found is not None:
+                boxes[k] = found.box
+        elif k in asked:
+            boxes[k] = by_id[(k, id(asked[k][0]))].box
+    for k, i in enumerate(waiting):
+        p, item = prompts[k], batch[i]
+        plan = {"referring": plans[k]} if k in plans else {}
+        if k not in boxes:
+            out[i] = replace(item, pending=None, **plan)
+            continue
+        geometry_ = _prompt_geometry(p.image, item.K_image, boxes[k], p.point_2d, p.text)
+        out[i] = replace(item, pending=None, detected=True, **geometry_, **plan)
+    return out
 
 
 def _caption_candidates(
     item: GroundingInput, config: LLMI3DConfig, tokenizer: Tokenizer, detector: Detector
 ) -> tuple[Detection | None, ReferringPlan]:
     """`caption_candidates` of the detector's detections of `item`'s image (one read)."""
-    detections = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["caption"]]
+    least = getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
+    detections = [d for d in detector.detect(item.image) if d.score >= least]
     return caption_candidates(
         item, detections, lambda d: detector.refine(item.image, d), config, tokenizer
     )

@@ -45,7 +45,7 @@ from model.language.colour import ColourReading, colour_distance, crop_colour
 from model.language.referring import ReferringExpression, ordinal_word
 from model.language.vocabulary import category_of, same_category
 from model.network.inputs import PreparedInput
-from model.pipeline.detector import VEHICLES, Detection
+from model.pipeline.detector import ALSO_MATCHES, VEHICLES, Detection
 
 
 class Grounded(Protocol):
@@ -264,11 +264,13 @@ def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) ->
 
 
 def detection_categories(detection: Detection) -> frozenset[str]:
-    """The categories a detection may be: its own, its label's in the caption vocabulary, and
-    any road vehicle for Open Images' "Vehicle"."""
+    """The categories a detection may be: its own, its label's in the caption vocabulary, any
+    road vehicle for Open Images' "Vehicle", and those no detector has a label for
+    (`ALSO_MATCHES`: a van is detected as a car or a truck)."""
     names = {detection.category, category_of(detection.label, use_encoder=False)}
     if detection.label == "Vehicle":
         names |= VEHICLES
+    names |= ALSO_MATCHES.get(detection.category or "", frozenset())  # a "car" may be a van
     return frozenset(n for n in names if n is not None)
 
 
@@ -301,17 +303,11 @@ class ReferringPlan:
     colours: tuple[ColourReading | None, ...]
 
 
-def plan_caption(
-    expression: ReferringExpression,
-    detections: Sequence[Detection],
-    image: np.ndarray,
-    refine: Callable[[Detection], Detection],
-    read: Callable[[Detection, str], PreparedInput],
-) -> ReferringPlan:
+def select_candidates(
+    expression: ReferringExpression, detections: Sequence[Detection]
+) -> list[tuple[Detection, str]]:
     """The detections of the caption's categories (and its anchors'), at most MAX_CANDIDATES
-    by score, one per object (`SAME_OBJECT_IOU`), each refined (`refine`), its crop's colour
-    read when the caption names a colour, and grounded by `read(detection, text)`: a box
-    prompt on the detection's box, with the text "the <category>" it was kept for."""
+    by score, one per object (`SAME_OBJECT_IOU`), each with the category it was kept for."""
     named = _categories_named(expression)
     says = expression.relation or expression.colour or expression.anchor
     if expression.category is None and not says:  # "friendship": nothing to look for
@@ -327,7 +323,20 @@ def plan_caption(
                 break
         if len(kept) == MAX_CANDIDATES:
             break
-    refined = [(refine(d), name) for d, name in kept]
+    return kept
+
+
+def plan_caption(
+    expression: ReferringExpression,
+    detections: Sequence[Detection],
+    image: np.ndarray,
+    refine: Callable[[Detection], Detection],
+    read: Callable[[Detection, str], PreparedInput],
+) -> ReferringPlan:
+    """The caption's candidates (`select_candidates`), each refined (`refine`), its crop's
+    colour read when the caption names a colour, and grounded by `read(detection, text)`: a
+    box prompt on the detection's box, with the text "the <category>" it was kept for."""
+    refined = [(refine(d), name) for d, name in select_candidates(expression, detections)]
     colours = tuple(
         crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in refined
     )
