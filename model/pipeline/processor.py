@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from model import geometry
-from model.geometry.ground_plane import normalise_plane
+from model.geometry.ground_plane import GroundEstimate, normalise_plane
 from model.geometry.size_priors import size_prior
 from model.language.referring import parse_caption
 from model.network.config import LLMI3DConfig
@@ -45,7 +45,7 @@ from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt
 
 # A request without a ground plane gets one estimated from the 2D detector's ground-standing
 # objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
-# and point prompts); a box prompt only with this on: the detector pass triples its latency.
+# and point prompts); a box prompt only with this on: the detector pass makes it 3-5x slower.
 ESTIMATE_GROUND_FOR_BOXES = False
 
 
@@ -205,17 +205,19 @@ def prepare_input(
     unplaned = item.ground_plane is None
     wanted = box is None or (box_estimate and unplaned)
     if detector is not None and item.task == "ground" and wanted:
-        detections = detector.detect(item.image)
-        if box is None and item.point_2d is None:
-            found, plan = _caption_candidates(item, config, tokenizer, detector, detections)
-        elif box is None:
-            found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
-        if box is None:
-            box = None if found is None else found.box
+        detections = detector.detect(item.image)  # read once: the box and the ground
         if unplaned:
             estimate = ground_from_detections(
                 detections, check_K(item.K), height, ground_least_score(detector)
             )
+        if box is None:
+            if item.point_2d is None:
+                found, plan = _caption_candidates(
+                    item, config, tokenizer, detector, detections, estimate
+                )
+            else:
+                found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
+            box = None if found is None else found.box
     elif detect_later and item.task == "ground" and wanted:
         point = (
             None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
@@ -255,10 +257,10 @@ def detect_pending(
     ALL their images in one `detector.detect_batch`, then every box to read again (a point
     prompt's chosen detection, `prompt_choice`; a caption's candidates, `keep_candidates`, and
     its top detection) in one `refine_batch`. A caption is then planned as `prepare_input`
-    plans it (`caption_candidates`), each found box becomes the prompt's geometry as
-    `prepare_input` makes it, and each image's ground plane is estimated from its detections
-    where the request gave none (`ground_from_detections`). A box prompt pending only for that
-    estimate (`find_box` False) keeps its own box. Without a detector the prompts stay boxless."""
+    plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
+    `prepare_input` makes it; where the request gave no ground plane, each image's detections
+    also estimate it (`ground_from_detections`), for a box prompt that waits only for that
+    (`PendingDetection.find_box` False) too. Without a detector the prompts stay boxless."""
     waiting = [i for i, item in enumerate(batch) if item.pending is not None]
     if not waiting:
         return batch
@@ -273,9 +275,9 @@ def detect_pending(
     scored: dict[int, list[Detection]] = {}
     to_refine: dict[int, tuple[np.ndarray, Detection]] = {}
     for k, p in enumerate(prompts):
-        if not p.find_box:
-            wanted = []
-        elif p.point_2d is not None:
+        if not p.find_box:  # a box prompt: its own box stands
+            continue
+        if p.point_2d is not None:
             found = prompt_choice(detector, detections[k], p.text, p.point_2d)
             wanted = [] if found is None else [found]
         else:
@@ -290,23 +292,25 @@ def detect_pending(
     def already(found: Sequence[Detection]) -> list[Detection]:
         return [refined[id(d)] for d in found]
 
+    ground_least = ground_least_score(detector)
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
         plan, box, estimate = None, None, None
         if item.ground_plane is None:  # the image's detections give its ground plane too
             estimate = ground_from_detections(
-                detections[k], item.K_image, item.image_size[1], ground_least_score(detector)
+                detections[k], item.K_image, item.image_size[1], ground_least
             )
-        if not p.find_box:  # a box prompt's own box stands
-            pass
-        elif p.point_2d is None:
+        if not p.find_box:
+            out[i] = replace(item, pending=None, ground_estimate=estimate)
+            continue
+        if p.point_2d is None:
             caption = GroundingInput(
                 image=p.image,
                 K=item.K_image,
                 text=p.text,
                 ground_plane=None if item.ground_plane is None else tuple(item.ground_plane),
             )
-            top, plan = caption_candidates(caption, scored[k], already, config, tokenizer)
+            top, plan = caption_candidates(caption, scored[k], already, config, tokenizer, estimate)
             box = None if top is None else top.box
         elif (found := prompt_choice(detector, detections[k], p.text, p.point_2d)) is not None:
             box = refined[id(found)].box
@@ -330,16 +334,20 @@ def _caption_candidates(
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
     detector: Detector,
-    detections: Sequence[Detection],
+    found_in: Sequence[Detection] | None = None,
+    estimate: GroundEstimate | None = None,
 ) -> tuple[Detection | None, ReferringPlan]:
-    """`caption_candidates` of the detector's `detections` of `item`'s image."""
+    """`caption_candidates` of the detector's detections of `item`'s image (one read, or
+    `found_in` where the image was read already)."""
+    found_in = detector.detect(item.image) if found_in is None else found_in
     least = getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
     return caption_candidates(
         item,
-        [d for d in detections if d.score >= least],
+        [d for d in found_in if d.score >= least],
         lambda found: [detector.refine(item.image, d) for d in found],
         config,
         tokenizer,
+        estimate,
     )
 
 
@@ -349,12 +357,14 @@ def caption_candidates(
     refine: Callable[[Sequence[Detection]], list[Detection]],
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
+    estimate: GroundEstimate | None = None,
 ) -> tuple[Detection | None, ReferringPlan]:
     """A caption's detections (those above the caption score): the one today's rule picks
     (`choose_detection`: the top-scoring of its category, refined) and the plan that grounds
     every candidate as a box prompt (`model.pipeline.referring.plan_caption`); `refine` reads a
     list of detections again (zoomed) in one call, and each detection is refined at most once.
-    A detector that reads a whole batch at once gives its detections of the image here too."""
+    A detector that reads a whole batch at once gives its detections of the image here too;
+    `estimate` is the image's estimated ground plane, which every candidate's box then uses."""
     top = choose_detection(detections, item.text)
     memo: dict[int, Detection] = {}
 
@@ -366,7 +376,8 @@ def caption_candidates(
 
     def read(d: Detection, text: str) -> PreparedInput:
         boxed = dataclasses.replace(item, text=text, box_2d=d.box, point_2d=None, history=())
-        return dataclasses.replace(prepare_input(boxed, config, tokenizer), detected=True)
+        prepared = prepare_input(boxed, config, tokenizer)
+        return dataclasses.replace(prepared, detected=True, ground_estimate=estimate)
 
     plan = plan_caption(parse_caption(item.text), detections, item.image, refine_all, read)
     found = None if top is None else refine_all([top])[0]
