@@ -340,17 +340,19 @@ class GroundingService:
         conversion); its stages go to the metrics."""
         finish = time.perf_counter()
         include = set(params.include)
+        # A caption's chosen box and the rest of its category; none when it was not found.
+        shown = [q for p in result.predictions if p.found for q in (p, *p.alternatives)]
         detections = [
-            detection_from_prediction(p, ready.K, ready.width, ready.height, include)
-            for p in result.predictions
+            detection_from_prediction(p, ready.K, ready.width, ready.height, include) for p in shown
         ]
+        resolution = next((p.resolution for p in result.predictions if p.resolution), None)
         total = self.clock() - started
         if self.metrics is not None:
             self.metrics.observe_stage("decode", ready.decode_s)
             self.metrics.observe_stage("preprocess", ready.preprocess_s)
             self.metrics.observe_stage("postprocess", time.perf_counter() - finish)
             self.metrics.observe_stage("total", total)
-        return ground_response(self.grounder.name, ready, result, detections, total)
+        return ground_response(self.grounder.name, ready, result, detections, total, resolution)
 
     def detection(
         self, prediction: Box3DPrediction, image: SessionImage, include: set[str]

@@ -1,6 +1,6 @@
 """Boxes to JSON, for every transport (DESIGN sections 3 and 4): the model's
 ``Box3DPrediction`` becomes the wire ``Detection`` (corners, projections, clipped 2D box,
-quaternion, all from ``model/geometry.py``) and a prepared request's result the ``/ground``
+quaternion, all from ``model/geometry/camera.py``) and a prepared request's result the ``/ground``
 response body. ``POST /ground``, the WebSocket ``ground.request`` and ``chat.message``, the
 OpenAI-compatible endpoint and ``llmi3d ground`` all answer through ``GroundingService``, which
 calls these.
@@ -22,6 +22,7 @@ from service.protocol import (
     Detection,
     GroundResponse,
     ImageInfo,
+    Resolution,
     Rotation,
     Size3D,
     Timing,
@@ -41,7 +42,7 @@ def _finite_or_none(values: torch.Tensor) -> list[float] | None:
 def detection_from_prediction(
     pred: Box3DPrediction, K: np.ndarray, width: int, height: int, include: set[str]
 ) -> Detection:
-    """The response object for one predicted box, all geometry from ``model/geometry.py``.
+    """The response object for one predicted box, all geometry from ``model/geometry/camera.py``.
 
     K: (3, 3) intrinsics of the uploaded ``width x height`` image. ``include`` may hold
     ``"corners_2d"`` (with ``corners_in_front``) and ``"corners_3d"``. Raises ``ProblemError``
@@ -89,10 +90,16 @@ def detection_from_prediction(
 
 
 def ground_response(
-    model: str, ready: Prepared, result: Result, detections: list[Detection], total_s: float
+    model: str,
+    ready: Prepared,
+    result: Result,
+    detections: list[Detection],
+    total_s: float,
+    resolution: dict[str, Any] | None = None,
 ) -> GroundResponse:
     """The ``/ground`` response body of one request, its timings in milliseconds;
-    ``detections``: its boxes through ``detection_from_prediction``."""
+    ``detections``: its boxes through ``detection_from_prediction``; ``resolution``: how a
+    caption's first box was chosen (``Box3DPrediction.resolution``), or why there is none."""
     return GroundResponse(
         id=uuid.uuid4().hex,
         model=model,
@@ -107,4 +114,5 @@ def ground_response(
             total=1000 * total_s,
         ),
         batch_size=result.batch_size,
+        resolution=None if resolution is None else Resolution(**resolution),
     )

@@ -7,11 +7,22 @@ training; `LLMI3D.collate` (model/network/llmi3d.py) batches them.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
 Task = Literal["ground", "vqa"]
+
+
+@dataclass(frozen=True, eq=False)
+class PendingDetection:
+    """A caption or point prompt whose 2D box the batch's detection step will look for
+    (`model/pipeline/processor.py` `detect_pending`, run by `Grounder.ground`): the original
+    image and the prompt."""
+
+    image: np.ndarray  # (H, W, 3) uint8 RGB
+    text: str
+    point_2d: tuple[float, float] | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -56,6 +67,12 @@ class PreparedInput:
     # the
     # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
     detected: bool = False
+    # Set when the detector runs batched over a batch's prompts (`Grounder.ground`), not here.
+    pending: PendingDetection | None = None
+    # A caption's candidates (model/pipeline/referring.py `ReferringPlan`: the detections of its
+    # categories, one box-prompt read of each); None for every other prompt. Typed loosely: the
+    # network room knows nothing of the pipeline's detector.
+    referring: Any = None
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""

@@ -54,8 +54,10 @@ from model.network.llmi3d import LLMI3D
 from model.network.lora import merge_lora
 from model.network.text3d import parse_box_text
 from model.network.tokenizer import StreamDecoderLike, Tokenizer
-from model.pipeline.detector import Detector, load_detector
-from model.pipeline.processor import GroundingInput, prepare_input
+from model.pipeline.detector import Detector
+from model.pipeline.detectors import load_detector
+from model.pipeline.processor import GroundingInput, detect_pending, prepare_input
+from model.pipeline.referring import resolve_plan
 from model.pipeline.region_reader import RegionModel, load_region
 
 logger = logging.getLogger(__name__)
@@ -90,6 +92,13 @@ class Box3DPrediction:
     # "detector": the box fitted was the 2D detector's for a caption or point
     # (model/pipeline/detector.py).
     depth_sources: tuple[str, ...] = ("model",)
+    # A caption resolved among its candidates (model/pipeline/referring.py): how it was chosen
+    # (`Resolution.as_dict()`: category, relation, n_candidates, reason / note) and the other
+    # candidates of the category, grounded the same way, after this one. `found` False: the
+    # caption's object was not found (the resolution says why) and this box must not be shown.
+    resolution: dict[str, Any] | None = None
+    alternatives: tuple[Box3DPrediction, ...] = ()
+    found: bool = True
 
 
 @dataclass
@@ -187,7 +196,7 @@ class Grounder:
         reader also gets the 2D detector, reading `detector_threads` windows of an image at once
         (`model.pipeline.detector.Detector`).
         """
-        from model.loaders.build import build_model, config_for_folder
+        from model.loaders.build import build_model, config_for_folder, load_served_checkpoint
         from model.loaders.llava import is_llava_folder
 
         path = Path(name_or_path)
@@ -196,7 +205,8 @@ class Grounder:
         storage = parse_dtype(dtype)
         region, answers = None, None
         if (checkpoint := resolve_checkpoint(name_or_path)) is not None:
-            model, name, region, answers = _load_checkpoint(checkpoint, storage)
+            model, name, region = load_served_checkpoint(checkpoint, storage)
+            answers = _vqa_answers(checkpoint)
         elif path.is_dir() and is_llava_folder(path):
             config = config_for_folder(path)
             with torch.random.fork_rng(devices=[]):
@@ -245,18 +255,65 @@ class Grounder:
         self.config = new
 
     def prepare(self, item: GroundingInput) -> PreparedInput:
-        """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe)."""
-        return prepare_input(item, self.config, self.tokenizer, self.detector)
+        """Validate, draw the visual prompt, letterbox, tokenize (CPU, thread-safe). A detector
+        that reads in batches (`detect_batch`: the COCO one) is left to `ground`, which looks
+        for all of a batch's caption and point boxes in one batched forward."""
+        later = self.detects_in_batches
+        detector = None if later else self.detector
+        return prepare_input(item, self.config, self.tokenizer, detector, detect_later=later)
+
+    @property
+    def detects_in_batches(self) -> bool:
+        """Whether `ground` runs the 2D detector over each batch (`detect_pending`)."""
+        return hasattr(self.detector, "detect_batch")
 
     # ------------------------------------------------------------------------- grounding
 
     def ground(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
-        """One box per input, in the original image's pixels and camera frame."""
+        """One box per input, in the original image's pixels and camera frame.
+
+        A caption with candidates (`PreparedInput.referring`) is grounded as its candidates'
+        box-prompt reads, in the same forward pass as the rest of the batch, and resolved
+        (`model.pipeline.referring.resolve_plan`): its box is the chosen candidate's, with the
+        others of the category as `alternatives` and the explanation as `resolution`."""
         if not batch:
             return []
         for item in batch:
             if item.task != "ground":
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
+        batch = detect_pending(batch, self.detector, self.config, self.tokenizer)
+        rows: list[PreparedInput] = []
+        spans: list[tuple[int, int]] = []
+        for item in batch:
+            reads = item.referring.reads if item.referring is not None else ()
+            spans.append((len(rows), len(reads) or 1))
+            rows += reads or (item,)
+        predictions = self._ground_rows(rows)
+        return [
+            self._resolved(item, predictions[start : start + n])
+            if item.referring is not None
+            else predictions[start]
+            for item, (start, n) in zip(batch, spans, strict=True)
+        ]
+
+    @staticmethod
+    def _resolved(item: PreparedInput, predictions: list[Box3DPrediction]) -> Box3DPrediction:
+        """A caption's box from its candidates' boxes (or, with none, its own marked not
+        found)."""
+        plan = item.referring
+        resolution, order = resolve_plan(plan, predictions if plan.reads else [])
+        explained = resolution.as_dict()
+        if not order:
+            return dataclasses.replace(
+                predictions[0], label=item.label, resolution=explained, found=False
+            )
+        chosen, *others = (predictions[i] for i in order)
+        return dataclasses.replace(
+            chosen, label=item.label, resolution=explained, alternatives=tuple(others)
+        )
+
+    def _ground_rows(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
+        """One box per prepared row (the forward pass, then the prompt geometry)."""
         if self.config.box_decoding == "text":
             return self._ground_text(batch)
         with self._inference():
@@ -599,24 +656,15 @@ def _lhw(size: Sequence[float]) -> tuple[float, float, float]:
     return (float(size[0]), float(size[1]), float(size[2]))
 
 
-def _load_checkpoint(
-    path: Path, dtype: torch.dtype = torch.float32
-) -> tuple[LLMI3D, str, Path | None, str | None]:
-    """(model, its name, the region checkpoint its card names beside it, if any, and how its
-    VQA answers are written: the card's `vqa_answers`, "structured" or "generated")."""
-    from model.loaders.build import load_model
+def _vqa_answers(path: Path) -> str | None:
+    """How the checkpoint's VQA answers are written: its card's `vqa_answers`, "structured"
+    (from the 3D boxes, model/pipeline/scene_qa.py) or "generated" (by the LLM); None: unsaid."""
+    from model.loaders.checkpoint import read_model_card
 
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {path} does not exist")
-    model, card = load_model(path, dtype)
-    name = card.get("name") or f"llmi3d-{model.config.name}"
-    region = card.get("region_checkpoint")
-    if region is not None and not isinstance(region, str):
-        raise ValueError(f"model card of {path}: 'region_checkpoint' must be a file name")
-    answers = card.get("vqa_answers")
+    answers = read_model_card(path).get("vqa_answers")
     if answers not in (None, *VQA_ANSWERS):
         raise ValueError(f"model card of {path}: 'vqa_answers' must be one of {VQA_ANSWERS}")
-    return model, str(name), None if region is None else path.parent / region, answers
+    return answers
 
 
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}

@@ -28,13 +28,14 @@ from model.pipeline.detector import (
     decode_boxes,
     default_path,
     inner_edge_cut,
-    load_detector,
+    load_openimages_detector,
     non_max_suppression,
     project_category,
     prompted_box,
     ssd_anchors,
     tiles,
 )
+from model.pipeline.detectors import load_detector
 from model.pipeline.grounder import Grounder
 from model.pipeline.processor import GroundingInput
 from tests.model.test_inference import image, intrinsics, projected_box_iou
@@ -164,7 +165,8 @@ def test_a_point_chooses_the_detection_around_it() -> None:
     assert choose_detection(detections, "table", (60, 60)).label == "Table"  # its category
     assert choose_detection(detections, "that", (60, 60)).label == "Bottle"  # the smallest
     assert choose_detection(detections, "that", (110, 110)).label == "Box"
-    assert choose_detection(detections, "the sofa", (60, 60)) is None  # none of its category
+    assert choose_detection(detections, "the box", (60, 60)).label == "Box"  # its category first
+    assert choose_detection(detections, "the sofa", (60, 60)).label == "Bottle"  # else any class
     assert choose_detection(detections, "the table", (300, 10)) is None  # in none
 
 
@@ -242,14 +244,14 @@ def test_a_model_with_another_sha256_is_refused(tmp_path: Path, detector: Detect
     forged.write_bytes(bytes(data))
     with pytest.raises(ValueError, match="SHA-256"):
         Detector(forged)
-    assert load_detector(forged) is None  # logged, not raised
+    assert load_openimages_detector(forged) is None  # logged, not raised
 
 
 def test_a_missing_detector_is_one_log_line(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
 ) -> None:
     with caplog.at_level(logging.INFO, logger="model.pipeline.detector"):
-        assert load_detector(tmp_path / "none.tflite") is None
+        assert load_openimages_detector(tmp_path / "none.tflite") is None
         monkeypatch.setenv("LLMI3D_DETECTOR_PATH", "")
         assert default_path() is None and load_detector() is None
     assert len(caplog.records) == 2

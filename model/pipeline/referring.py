@@ -1,0 +1,383 @@
+"""Which grounded candidate a caption means, resolved in 3D (issue 23, DESIGN section 9).
+
+`resolve(expression, candidates)` takes a parsed caption (`model/language/referring.py`) and the
+objects found in the image, each grounded in 3D (`Candidate`: its 2D box, 3D centre and size,
+detector score, the categories it may be and optionally its crop colour), and returns the index
+of the one meant with an explanation (`Resolution`) that the response carries:
+
+1. the candidates of the caption's category (`same_category`: a "Vehicle" detection may be any
+   road vehicle, a "book" one stands for "books");
+2. the colour, when the caption names one and the candidates' crops were read: those of that
+   colour, else the one nearest it in CIELAB (`model/language/colour.py`);
+3. a relation to another object ("left of the bus"): the anchor is resolved first, among all
+   candidates, then the candidates on that side of it are kept (left/right by the image column
+   of the 2D box centre, in front / behind by the depth Z, above / below by the image row),
+   the one nearest the anchor in 3D first;
+4. the relation to the camera or the image: nearest / farthest by the depth Z of the 3D centre
+   (the k-th with an ordinal), left / right by the image column u of the 2D box centre (the k-th
+   from that side), middle by the column nearest the group's median, largest / smallest by 3D
+   volume L·H·W, tallest / shortest by 3D height, top / bottom by the image row;
+5. no relation: the only candidate, or the highest-scoring one with a note that the caption did
+   not single it out.
+
+Nothing of the category, an anchor not found, or a k-th beyond the candidates: no index and a
+`reason` — never a box from nowhere.
+
+In the pipeline (`plan_caption`, `resolve_plan`): the processor turns a caption into a
+`ReferringPlan` (the parsed caption, the detections of its categories and one box-prompt read
+of each, the detection's box as the prompt box); `Grounder.ground` grounds every read in the
+same batch as the other requests, resolves, and returns the chosen box with the others of the
+category after it and the explanation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from model.geometry.box_fit import box_iou_2d
+from model.language.colour import ColourReading, colour_distance, crop_colour
+from model.language.referring import ReferringExpression, ordinal_word
+from model.language.vocabulary import category_of, same_category
+from model.network.inputs import PreparedInput
+from model.pipeline.detector import VEHICLES, Detection
+
+
+class Grounded(Protocol):
+    """What resolution reads of a grounded read (`Box3DPrediction` has it)."""
+
+    @property
+    def center(self) -> tuple[float, float, float]: ...
+
+    @property
+    def size(self) -> tuple[float, float, float]: ...
+
+
+# The most candidates one caption grounds (its categories' highest-scoring detections): each is
+# a box-prompt row of the model's batch.
+MAX_CANDIDATES = 12
+# A detection overlapping a higher-scoring candidate this much is the same object under another
+# label (a detector that suppresses overlaps per class may call one vehicle "car" and "truck"):
+# it would count twice in "the second from the left".
+SAME_OBJECT_IOU = 0.7
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One object found in the image, grounded in 3D."""
+
+    box_2d: tuple[float, float, float, float]  # x1, y1, x2, y2, image pixels
+    center: tuple[float, float, float]  # X, Y, Z camera frame, metres
+    size: tuple[float, float, float] | None = None  # (length, height, width) metres
+    score: float = 1.0  # the detector's
+    categories: frozenset[str] = field(default_factory=frozenset)  # what it may be
+    colour: ColourReading | None = None
+
+    @property
+    def u(self) -> float:
+        return (self.box_2d[0] + self.box_2d[2]) / 2
+
+    @property
+    def v(self) -> float:
+        return (self.box_2d[1] + self.box_2d[3]) / 2
+
+    @property
+    def depth(self) -> float:
+        return self.center[2]
+
+    def volume(self) -> float:
+        """3D volume, or the 2D box area when no size was grounded."""
+        if self.size is not None:
+            return self.size[0] * self.size[1] * self.size[2]
+        x1, y1, x2, y2 = self.box_2d
+        return (x2 - x1) * (y2 - y1)
+
+    def height(self) -> float:
+        return self.size[1] if self.size is not None else self.box_2d[3] - self.box_2d[1]
+
+    def is_a(self, category: str) -> bool:
+        return any(same_category(c, category) for c in self.categories)
+
+
+@dataclass(frozen=True)
+class Resolution:
+    """How a caption was resolved: the chosen candidate's index (None: nothing chosen, and then
+    `reason` says why), the caption's category and relation in words, how many candidates of
+    the category there were, and a note on how a tie or a missing colour was settled."""
+
+    index: int | None
+    category: str | None
+    relation: str
+    n_candidates: int
+    reason: str | None = None
+    note: str | None = None
+    anchor_index: int | None = None
+
+    def as_dict(self) -> dict[str, object]:
+        """The explanation a response carries (no None fields)."""
+        out = {
+            "category": self.category,
+            "relation": self.relation,
+            "n_candidates": self.n_candidates,
+            "reason": self.reason,
+            "note": self.note,
+        }
+        return {k: v for k, v in out.items() if v is not None}
+
+
+def _rank(
+    relation: str, ordinal: int, group: list[int], candidates: Sequence[Candidate]
+) -> int | None:
+    """The index of the `ordinal`-th of `group` by `relation` (None: fewer than that many)."""
+    if ordinal > len(group):
+        return None
+    c = candidates
+    keys = {
+        "nearest": lambda i: c[i].depth,
+        "farthest": lambda i: -c[i].depth,
+        "left": lambda i: c[i].u,
+        "right": lambda i: -c[i].u,
+        "largest": lambda i: -c[i].volume(),
+        "smallest": lambda i: c[i].volume(),
+        "tallest": lambda i: -c[i].height(),
+        "shortest": lambda i: c[i].height(),
+        "top": lambda i: c[i].v,
+        "bottom": lambda i: -c[i].v,
+    }
+    if relation == "middle":
+        median = float(np.median([c[i].u for i in group]))
+        return min(group, key=lambda i: (abs(c[i].u - median), -c[i].score))
+    if relation not in keys:
+        raise ValueError(f"unknown relation {relation!r}")
+    return sorted(group, key=lambda i: (keys[relation](i), -c[i].score))[ordinal - 1]
+
+
+def _distance(a: Candidate, b: Candidate) -> float:
+    return math.dist(a.center, b.center)
+
+
+def _beside(relation: str, anchor: Candidate, other: Candidate) -> bool:
+    """Whether `other` stands in `relation` (ANCHOR_RELATIONS) to `anchor`."""
+    if relation == "left_of":
+        return other.u < anchor.u
+    if relation == "right_of":
+        return other.u > anchor.u
+    if relation == "in_front_of":
+        return other.depth < anchor.depth
+    if relation == "behind":
+        return other.depth > anchor.depth
+    if relation == "above":
+        return other.v < anchor.v
+    if relation == "below":
+        return other.v > anchor.v
+    if relation in ("next_to", "far_from"):
+        return True
+    raise ValueError(f"unknown relation to another object {relation!r}")
+
+
+def _by_colour(
+    colour: str, group: list[int], candidates: Sequence[Candidate], name: str
+) -> tuple[list[int], str | None]:
+    """The candidates of `group` read as `colour`, else the one nearest it; a note when the
+    colour did not decide as asked."""
+    readings = {i: r for i in group if (r := candidates[i].colour) is not None}
+    if not readings:
+        return group, f"the colour ({colour}) was not read; ignored"
+    same = [i for i, r in readings.items() if r.name == colour]
+    if same:
+        return same, None
+    nearest = min(readings, key=lambda i: colour_distance(readings[i], colour))
+    return [nearest], f"no {colour} {name}: the one nearest {colour} ({readings[nearest].name})"
+
+
+def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) -> Resolution:
+    """The candidate `expression` means (see the module docstring)."""
+    relation = expression.describe()
+    category = expression.category
+    if category is None and expression.relation is None and expression.colour is None:
+        return Resolution(None, None, relation, 0, reason="the caption names no object I know")
+    group = [i for i, c in enumerate(candidates) if category is None or c.is_a(category)]
+    n = len(group)
+    name = category or "object"
+    if not group:
+        return Resolution(None, category, relation, 0, reason=f"no {name} was found")
+
+    note = None
+    if expression.colour is not None:
+        group, note = _by_colour(expression.colour, group, candidates, name)
+
+    anchor_index = None
+    if expression.anchor is not None and expression.anchor_relation is not None:
+        anchored = resolve(expression.anchor, candidates)
+        if anchored.index is None:
+            what = expression.anchor.category or "object"
+            return Resolution(
+                None,
+                category,
+                relation,
+                n,
+                reason=f"the {what} it is relative to: {anchored.reason}",
+            )
+        anchor_index = anchored.index
+        anchor = candidates[anchor_index]
+        group = [
+            i
+            for i in group
+            if i != anchor_index and _beside(expression.anchor_relation, anchor, candidates[i])
+        ]
+        where = expression.anchor_relation.replace("_", " ")
+        if not group:
+            return Resolution(
+                None,
+                category,
+                relation,
+                n,
+                reason=f"no {name} {where} the {expression.anchor.category or 'object'}",
+                anchor_index=anchor_index,
+            )
+        if expression.relation is None:
+            far = expression.anchor_relation == "far_from"
+            pick = (max if far else min)(group, key=lambda i: _distance(candidates[i], anchor))
+            return Resolution(pick, category, relation, n, note=note, anchor_index=anchor_index)
+
+    if expression.relation is None:
+        if len(group) == 1:
+            return Resolution(group[0], category, relation, n, note=note)
+        best = max(group, key=lambda i: candidates[i].score)
+        note = note or f"{len(group)} of the {name} fit the caption: the highest-scoring one"
+        return Resolution(best, category, relation, n, note=note, anchor_index=anchor_index)
+
+    pick = _rank(expression.relation, expression.ordinal, group, candidates)
+    if pick is None:
+        k = ordinal_word(expression.ordinal)
+        reason = f"a {k} {name} was asked for, {len(group)} found"
+        return Resolution(None, category, relation, n, reason=reason, anchor_index=anchor_index)
+    return Resolution(pick, category, relation, n, note=note, anchor_index=anchor_index)
+
+
+# --- the pipeline's plan ------------------------------------------------------------------------
+
+
+def detection_categories(detection: Detection) -> frozenset[str]:
+    """The categories a detection may be: its own, its label's in the caption vocabulary, and
+    any road vehicle for Open Images' "Vehicle"."""
+    names = {detection.category, category_of(detection.label, use_encoder=False)}
+    if detection.label == "Vehicle":
+        names |= VEHICLES
+    return frozenset(n for n in names if n is not None)
+
+
+def _categories_named(expression: ReferringExpression) -> list[str | None]:
+    """The caption's category and its anchors' (None: any)."""
+    out: list[str | None] = []
+    e: ReferringExpression | None = expression
+    while e is not None:
+        out.append(e.category)
+        e = e.anchor
+    return out
+
+
+def _colour_named(expression: ReferringExpression) -> bool:
+    e: ReferringExpression | None = expression
+    while e is not None:
+        if e.colour is not None:
+            return True
+        e = e.anchor
+    return False
+
+
+@dataclass(frozen=True, eq=False)
+class ReferringPlan:
+    """A caption's candidates: detection i is grounded by `reads[i]` (a box-prompt input)."""
+
+    expression: ReferringExpression
+    detections: tuple[Detection, ...]
+    reads: tuple[PreparedInput, ...]
+    colours: tuple[ColourReading | None, ...]
+
+
+def keep_candidates(
+    expression: ReferringExpression, detections: Sequence[Detection]
+) -> list[tuple[Detection, str]]:
+    """The detections of the caption's categories (and its anchors'), at most MAX_CANDIDATES by
+    score, one per object (`SAME_OBJECT_IOU`), each with the category it was kept for."""
+    named = _categories_named(expression)
+    says = expression.relation or expression.colour or expression.anchor
+    if expression.category is None and not says:  # "friendship": nothing to look for
+        named = []
+    kept: list[tuple[Detection, str]] = []
+    for d in sorted(detections, key=lambda d: -d.score):
+        categories = detection_categories(d)
+        if not categories or any(_iou(d.box, k.box) >= SAME_OBJECT_IOU for k, _ in kept):
+            continue
+        for name in named:
+            if name is None or any(same_category(c, name) for c in categories):
+                kept.append((d, name or d.category or sorted(categories)[0]))
+                break
+        if len(kept) == MAX_CANDIDATES:
+            break
+    return kept
+
+
+def plan_caption(
+    expression: ReferringExpression,
+    detections: Sequence[Detection],
+    image: np.ndarray,
+    refine: Callable[[Sequence[Detection]], list[Detection]],
+    read: Callable[[Detection, str], PreparedInput],
+) -> ReferringPlan:
+    """The caption's candidates (`keep_candidates`), all refined in one call (`refine`), each
+    crop's colour read when the caption names a colour, and grounded by `read(detection, text)`:
+    a box prompt on the detection's box, with the text "the <category>" it was kept for."""
+    kept = keep_candidates(expression, detections)
+    refined = list(zip(refine([d for d, _ in kept]), [name for _, name in kept], strict=True))
+    colours = tuple(
+        crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in refined
+    )
+    return ReferringPlan(
+        expression=expression,
+        detections=tuple(d for d, _ in refined),
+        reads=tuple(read(d, f"the {name}") for d, name in refined),
+        colours=colours,
+    )
+
+
+def _iou(a: Sequence[float], b: Sequence[float]) -> float:
+    return float(
+        box_iou_2d(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
+    )
+
+
+def resolve_plan(
+    plan: ReferringPlan, predictions: Sequence[Grounded]
+) -> tuple[Resolution, list[int]]:
+    """The resolution of a plan whose reads were grounded as `predictions`, and the order of
+    the caption's category's candidates to return: the chosen first (empty when none is)."""
+    if len(predictions) != len(plan.reads):
+        raise ValueError(f"{len(predictions)} predictions for {len(plan.reads)} reads")
+    candidates = [
+        Candidate(
+            box_2d=d.box,
+            center=p.center,
+            size=p.size,
+            score=d.score,
+            categories=detection_categories(d),
+            colour=colour,
+        )
+        for d, p, colour in zip(plan.detections, predictions, plan.colours, strict=True)
+    ]
+    resolution = resolve(plan.expression, candidates)
+    if resolution.index is None:
+        return resolution, []
+    category = plan.expression.category
+    others = [
+        i
+        for i, c in enumerate(candidates)
+        if i != resolution.index and (category is None or c.is_a(category))
+    ]
+    return resolution, [resolution.index, *sorted(others, key=lambda i: -candidates[i].score)]
