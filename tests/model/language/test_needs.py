@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.language.needs import MIN_SIMILARITY, USES, NeedMatcher
 from model.geometry.size_priors import ALL_PRIORS
+from model.language.needs import MIN_SIMILARITY, USES, NeedMatcher
 
 STREET = ("car", "van", "truck", "bus", "pedestrian", "cyclist", "bicycle", "traffic cone")
 BEDROOM = ("bed", "night stand", "lamp", "ottoman", "mirror", "chair", "sofa", "switch", "books")
