@@ -27,6 +27,7 @@ for the caption resolver of model/pipeline/referring.py (issue 23), which will r
 from __future__ import annotations
 
 import dataclasses
+import inspect
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -64,6 +65,8 @@ CYCLIST_IOU = 0.2
 # "The van" presupposes a van: when no vehicle's ImageNet kind is a van, the vehicle most likely
 # to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
 PRESUPPOSED_KIND = 0.1
+# Open Images labels that name a road vehicle of any kind (the COCO detector names the kind).
+_ANY_VEHICLE = ("Vehicle", "Car")
 # Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
 # down to this score, at most this many (a priori choices, not tuned).
 PROPOSAL_SCORE = 0.05
@@ -82,7 +85,7 @@ class Candidate:
 
     @property
     def vehicle(self) -> bool:
-        return self.detection.label in ("Vehicle", "Car")
+        return self.detection.label in _ANY_VEHICLE or self.detection.category in VEHICLES
 
     @property
     def u(self) -> float:
@@ -136,7 +139,11 @@ def is_category(candidate: Candidate, category: str | None) -> bool:
         return True
     if candidate.category == category:
         return True
-    if candidate.vehicle and candidate.kinds is None and category in VEHICLES:
+    if (
+        candidate.detection.label in _ANY_VEHICLE
+        and candidate.kinds is None
+        and category in VEHICLES
+    ):
         return True  # with no kinds read, the detector does not tell a car from a van or a bus
     return same_category(candidate.category, category)
 
@@ -152,9 +159,10 @@ def candidates_of(
     out = []
     for d in detections:
         category, scores = d.category, None
-        if read is not None and d.label in ("Vehicle", "Car"):
+        if read is not None and is_vehicle(d):
             scores = next(read)
-            category = kind_of(scores)
+            if d.label in _ANY_VEHICLE:  # a detector that names no kind: the classifier's
+                category = kind_of(scores)
         if category == "pedestrian" and bikes:
             overlap = box_iou_2d(
                 torch.tensor([d.box], dtype=torch.float64),
@@ -164,6 +172,11 @@ def candidates_of(
                 category = "cyclist"
         out.append(Candidate(d, category, kinds=scores))
     return out
+
+
+def is_vehicle(detection: Detection) -> bool:
+    """A road vehicle's detection: the Open Images "Car" / "Vehicle" or a COCO car, bus, truck."""
+    return detection.label in _ANY_VEHICLE or detection.category in VEHICLES
 
 
 def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate | None:
@@ -264,6 +277,9 @@ class _Proposals:
         if category not in INDOOR_CLASSES or self.grounder.region is None:
             return []
         if self._read is None:
+            if "min_score" not in inspect.signature(self.detector.detect).parameters:
+                self._read = []  # a detector that gives no low-score boxes: no proposals
+                return []
             boxes = self.detector.detect(self.image, min_score=PROPOSAL_SCORE)[:MAX_PROPOSALS]
             scores = kinds(
                 self.grounder.region.backbone, self.image, [d.box for d in boxes], INDOOR_CLASSES
@@ -303,12 +319,13 @@ class SceneQA:
         assert detector is not None
         # Every object of a named category is a candidate, resolved by where it is, as a point
         # prompt says where: the point prompt's least score (chosen on synthetic scenes).
-        found = [d for d in detector.detect(item.image) if d.score >= MIN_SCORE["point"]]
+        least = getattr(detector, "prompt_min_score", MIN_SCORE)["point"]
+        found = [d for d in detector.detect(item.image) if d.score >= least]
         wanted: set[str | None] = {c for t in turns for c in t.categories}
         is_need = turns[-1].question.kind == "need"
         kinds_read = None
         if self.grounder.region is not None and (wanted & {None, *VEHICLES} or is_need):
-            vehicles = [d.box for d in found if d.label in ("Vehicle", "Car")]
+            vehicles = [d.box for d in found if is_vehicle(d)]
             kinds_read = kinds(self.grounder.region.backbone, item.image, vehicles)
         candidates = candidates_of(found, kinds_read)
         height, width = item.image.shape[:2]
