@@ -28,6 +28,23 @@ import numpy as np
 MIN_SIMILARITY = 0.40
 
 USES: dict[str, tuple[str, ...]] = {
+    "backpack": ("a backpack to carry your things on your back", "a bag for a hike or school"),
+    "bench": ("a bench to sit down on outside", "a long seat in a park or at a bus stop"),
+    "clock": ("a clock to tell the time", "something that shows what time it is"),
+    "fire hydrant": (
+        "a fire hydrant where firefighters connect their hoses",
+        "a street water outlet for putting out a fire",
+    ),
+    "keyboard": ("a keyboard to type on", "keys for writing text into a computer"),
+    "phone": ("a phone to call someone or send a message", "a mobile to make a call"),
+    "plant": ("a plant to water and look after", "something green and living in a pot"),
+    "stop sign": ("a stop sign that tells drivers to stop", "a red road sign at a junction"),
+    "suitcase": ("a suitcase to pack clothes for a trip", "luggage to take on a journey"),
+    "traffic light": (
+        "a traffic light that tells cars when to stop and go",
+        "a signal showing red or green to drivers at a crossing",
+    ),
+    "vase": ("a vase to put flowers in", "a container for a bunch of cut flowers"),
     "bed": (
         "a bed to lie down and sleep on",
         "somewhere to rest or take a nap when you are tired",
