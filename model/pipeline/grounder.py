@@ -60,7 +60,7 @@ from model.network.llmi3d import LLMI3D
 from model.network.lora import merge_lora
 from model.network.text3d import parse_box_text
 from model.network.tokenizer import StreamDecoderLike, Tokenizer
-from model.pipeline.detector import Detector
+from model.pipeline.detector import Detector, batch_detection
 from model.pipeline.detectors import load_detector
 from model.pipeline.processor import (
     ESTIMATE_GROUND_FOR_BOXES,
@@ -186,6 +186,10 @@ class Grounder:
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
         self.dtype = parse_dtype(dtype)
+        # How VQA answers are written (the model card's `vqa_answers`): "generated" by the LLM,
+        # or "structured" from the 3D boxes of the objects the question names
+        # (model/pipeline/scene_qa.py; needs the 2D detector).
+        self.vqa_answers: str = "generated"
 
     @contextlib.contextmanager
     def _inference(self) -> Iterator[None]:
@@ -218,9 +222,9 @@ class Grounder:
         name_or_path = str(name_or_path)
         shipped = CHECKPOINT_DIR / f"{name_or_path}.safetensors"
         storage = parse_dtype(dtype)
-        region = None
+        region, answers = None, None
         if (checkpoint := resolve_checkpoint(name_or_path)) is not None:
-            model, name, region = load_served_checkpoint(checkpoint, storage)
+            model, name, region, answers = load_served_checkpoint(checkpoint, storage)
         elif path.is_dir() and is_llava_folder(path):
             config = config_for_folder(path)
             with torch.random.fork_rng(devices=[]):
@@ -250,6 +254,8 @@ class Grounder:
         if region is not None:
             grounder.region = load_region(region).to(grounder.device)
             grounder.detector = load_detector(parallel=detector_threads)
+        if answers == "structured" and grounder.detector is not None:
+            grounder.vqa_answers = "structured"
         return grounder
 
     # ------------------------------------------------------------------------- preparation
@@ -278,16 +284,19 @@ class Grounder:
 
     @property
     def detects_in_batches(self) -> bool:
-        """Whether `ground` runs the 2D detector over each batch (`detect_pending`)."""
-        return hasattr(self.detector, "detect_batch")
+        """Whether `ground` runs the 2D detector over each batch (`detect_pending`): a detector
+        with `detect_batch`, unless $LLMI3D_BATCH_DETECTION is 0 (then each prompt is detected
+        in `prepare`, in the preprocessing pool when serving: bench/caption_batching.py)."""
+        return hasattr(self.detector, "detect_batch") and batch_detection()
 
     # ------------------------------------------------------------------------- grounding
 
     def ground(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
         """One box per input, in the original image's pixels and camera frame.
 
-        A caption with candidates (`PreparedInput.referring`) is grounded as its candidates'
-        box-prompt reads, in the same forward pass as the rest of the batch, and resolved
+        A caption with candidates (`PreparedInput.referring`; a batched detector's are found
+        here first, `detect_pending`) is grounded as its candidates' box-prompt reads, in the
+        same forward pass as the rest of the batch, and resolved
         (`model.pipeline.referring.resolve_plan`): its box is the chosen candidate's, with the
         others of the category as `alternatives` and the explanation as `resolution`."""
         if not batch:

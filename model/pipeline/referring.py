@@ -45,7 +45,7 @@ from model.language.colour import ColourReading, colour_distance, crop_colour
 from model.language.referring import ReferringExpression, ordinal_word
 from model.language.vocabulary import category_of, same_category
 from model.network.inputs import PreparedInput
-from model.pipeline.detector import VEHICLES, Detection
+from model.pipeline.detector import ALSO_MATCHES, VEHICLES, Detection
 
 
 class Grounded(Protocol):
@@ -264,11 +264,13 @@ def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) ->
 
 
 def detection_categories(detection: Detection) -> frozenset[str]:
-    """The categories a detection may be: its own, its label's in the caption vocabulary, and
-    any road vehicle for Open Images' "Vehicle"."""
+    """The categories a detection may be: its own, its label's in the caption vocabulary, any
+    road vehicle for Open Images' "Vehicle", and those no detector has a label for
+    (`ALSO_MATCHES`: a van is detected as a car or a truck)."""
     names = {detection.category, category_of(detection.label, use_encoder=False)}
     if detection.label == "Vehicle":
         names |= VEHICLES
+    names |= ALSO_MATCHES.get(detection.category or "", frozenset())  # a "car" may be a van
     return frozenset(n for n in names if n is not None)
 
 

@@ -173,3 +173,38 @@ def test_a_caption_that_names_nothing_grounds_no_candidate(grounder: Grounder) -
     assert not pred.found and "names no object" in pred.resolution["reason"]
     item, pred = ground(grounder, "the one on the far left")  # no category, a relation: all
     assert len(item.referring.reads) == 4 and pred.found
+
+
+class BatchDetector(FixedDetector):
+    """A detector that reads whole batches (as the COCO one): `ground` asks it, not `prepare`."""
+
+    def __init__(self, detections: list[Detection]) -> None:
+        super().__init__(detections)
+        self.prompt_min_score = {"caption": 0.35, "point": 0.35}
+        self.batches: list[int] = []
+
+    def detect_batch(self, images: list[np.ndarray]) -> list[list[Detection]]:
+        self.batches.append(len(images))
+        return [self.detect(image) for image in images]
+
+    def refine_batch(self, found: list[tuple[np.ndarray, Detection]]) -> list[Detection]:
+        return [d for _, d in found]
+
+
+def test_a_batched_detector_gives_the_same_resolution_in_ground() -> None:
+    batched = Grounder.from_pretrained("tiny")
+    batched.detector = BatchDetector(DETECTIONS)  # type: ignore[assignment]
+    assert batched.detects_in_batches
+    inline = Grounder.from_pretrained("tiny")
+    inline.detector = FixedDetector(DETECTIONS)  # type: ignore[assignment]
+    captions = ["the car on the far left", "the second car from the right", "the dog", "a van"]
+    inputs = [GroundingInput(image(480, 640, 1), K, c) for c in captions]
+    items = [batched.prepare(x) for x in inputs]
+    assert all(i.pending is not None and i.referring is None for i in items)
+    out = batched.ground(items)
+    assert batched.detector.batches == [4]  # one read of the batch's images
+    for caption, got in zip(captions, out, strict=True):
+        (want,) = inline.ground([inline.prepare(GroundingInput(image(480, 640, 1), K, caption))])
+        assert got.resolution == want.resolution and got.found == want.found, caption
+        np.testing.assert_allclose(got.center, want.center, atol=1e-4)
+    assert out[3].found and out[3].resolution["n_candidates"] == 3  # a car may be a van

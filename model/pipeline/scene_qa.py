@@ -1,0 +1,513 @@
+"""Questions about a photograph answered from 3D boxes of its objects (DESIGN section 9, issue 25).
+
+The shipped default's LLM was never taught to answer questions, so its VQA answers come from this
+structured answerer instead (the model card's `vqa_answers: "structured"`; a checkpoint trained
+for VQA says `"generated"` and keeps the LLM's own words). Three steps, split so that a server
+runs the middle one on its inference worker, batched with other requests:
+
+    plan(item)            CPU: the question (and the conversation's earlier questions) parsed
+                          (model/language/questions.py), a need matched to categories
+                          (model/language/needs.py), the 2D detector run, and every detection
+                          of a category the conversation names prepared as a box prompt
+    Grounder.ground(...)  one 3D box per prepared detection (the box-prompt pipeline)
+    finish(plan, boxes)   CPU: each object the question names resolved among those boxes,
+                          "it" / "the other one" / "the one behind it" to the earlier turns'
+                          objects, and the answer written (model/pipeline/answers.py)
+
+`answer(item)` runs the three in one thread (the CLI, benches, tests). The same question with the
+same history gets the same answer through every transport: the history is plain text turns, and
+the earlier turns' objects are found again by resolving the earlier questions on this image.
+
+Captions are resolved by `resolve_caption` below: the category the caption names (model/language/
+vocabulary.py) and one relation to the camera or the image (nearest / farthest, leftmost /
+rightmost / the k-th from a side, biggest / smallest / tallest, in the middle). It is the seam
+for the caption resolver of model/pipeline/referring.py (issue 23), which will replace it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from model.geometry.box_fit import box_iou_2d
+from model.language.questions import ObjectRef, Question, parse_question
+from model.language.referring import ReferringExpression, parse_caption
+from model.language.vocabulary import find_nouns, same_category, words_of
+from model.network.inputs import PreparedInput
+from model.pipeline.answers import (
+    UNANSWERABLE,
+    Answer,
+    Found,
+    NotFound,
+    Referent,
+    compose,
+    distance,
+    not_found,
+    volume,
+)
+from model.pipeline.detector import MIN_SCORE, VEHICLES, Detection, Detector
+from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
+from model.pipeline.processor import GroundingInput
+
+if TYPE_CHECKING:
+    from model.language.needs import NeedMatcher
+    from model.pipeline.grounder import Grounder
+
+# A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
+CYCLIST_IOU = 0.2
+# "The van" presupposes a van: when no vehicle's ImageNet kind is a van, the vehicle most likely
+# to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
+PRESUPPOSED_KIND = 0.1
+# Open Images labels that name a road vehicle of any kind (the COCO detector names the kind).
+_ANY_VEHICLE = ("Vehicle", "Car")
+# Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
+# down to this score, at most this many (a priori choices, not tuned).
+PROPOSAL_SCORE = 0.05
+MAX_PROPOSALS = 40
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A detected object: its 2D detection, its project category, and (once grounded) its box."""
+
+    detection: Detection
+    category: str | None
+    box: Box3DPrediction | None = None
+    # a road vehicle's ImageNet kinds (model/pipeline/imagenet_kinds.py), when they were read
+    kinds: dict[str, float] | None = None
+
+    @property
+    def vehicle(self) -> bool:
+        return self.detection.label in _ANY_VEHICLE or self.detection.category in VEHICLES
+
+    @property
+    def u(self) -> float:
+        """Horizontal centre of the 2D box, image pixels."""
+        return (self.detection.box[0] + self.detection.box[2]) / 2
+
+
+@dataclass(frozen=True)
+class Turn:
+    """One question of the conversation, parsed, with the categories its objects name."""
+
+    question: Question
+    categories: tuple[str | None, ...]  # what its named objects may be (None: any object)
+
+
+@dataclass(frozen=True, eq=False)
+class Plan:
+    """What `plan` found: the conversation's questions, the candidates to ground and their
+    prepared box prompts (one per candidate, in order)."""
+
+    turns: tuple[Turn, ...]  # the earlier questions, then this one
+    candidates: tuple[Candidate, ...]
+    inputs: tuple[PreparedInput, ...]
+    image_size: tuple[int, int]  # (width, height)
+    need_use: str | None = None  # for a need: what the chosen category is for
+    need_category: str | None = None
+    reason: str | None = None  # set when the question cannot be answered at all
+
+    @property
+    def question(self) -> Question:
+        return self.turns[-1].question
+
+
+def caption_category(caption: str | None) -> str | None:
+    """The category a caption names ("the second car from the left" → car); None for "object"
+    or no caption (model/language/referring.py `parse_caption`)."""
+    return None if caption is None else parse_caption(caption).category
+
+
+def noun_as_said(caption: str | None) -> str:
+    """The caption's noun phrase as the user said it ("any buses" → "buses")."""
+    if caption is None:
+        return "object"
+    nouns = find_nouns(words_of(caption))
+    return nouns[0].text if nouns else caption.removeprefix("the ").strip() or "object"
+
+
+def is_category(candidate: Candidate, category: str | None) -> bool:
+    """Whether a detected candidate can be an object of `category` (None: any object)."""
+    if category is None:
+        return True
+    if candidate.category == category:
+        return True
+    if (
+        candidate.detection.label in _ANY_VEHICLE
+        and candidate.kinds is None
+        and category in VEHICLES
+    ):
+        return True  # with no kinds read, the detector does not tell a car from a van or a bus
+    return same_category(candidate.category, category)
+
+
+def candidates_of(
+    detections: Sequence[Detection], vehicle_kinds: Sequence[dict[str, float]] | None = None
+) -> list[Candidate]:
+    """The detections as candidates; a person riding a detected bicycle is a cyclist; a road
+    vehicle is of its most likely ImageNet kind when `vehicle_kinds` (one per vehicle
+    detection, in order) are given."""
+    bikes = [d for d in detections if d.category == "bicycle"]
+    read = iter(vehicle_kinds) if vehicle_kinds is not None else None
+    out = []
+    for d in detections:
+        category, scores = d.category, None
+        if read is not None and is_vehicle(d):
+            scores = next(read)
+            if d.label in _ANY_VEHICLE:  # a detector that names no kind: the classifier's
+                category = kind_of(scores)
+        if category == "pedestrian" and bikes:
+            overlap = box_iou_2d(
+                torch.tensor([d.box], dtype=torch.float64),
+                torch.tensor([b.box for b in bikes], dtype=torch.float64),
+            )
+            if float(overlap.max()) >= CYCLIST_IOU:
+                category = "cyclist"
+        out.append(Candidate(d, category, kinds=scores))
+    return out
+
+
+def is_vehicle(detection: Detection) -> bool:
+    """A road vehicle's detection: the Open Images "Car" / "Vehicle" or a COCO car, bus, truck."""
+    return detection.label in _ANY_VEHICLE or detection.category in VEHICLES
+
+
+def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate | None:
+    """The grounded candidate a caption names (see the module docstring), or None."""
+    return resolve_expression(parse_caption(caption), candidates)
+
+
+# A caption's relation → the key its candidates are ranked by (the k-th is taken).
+_RANK: dict[str, Callable[[Candidate], float]] = {
+    "nearest": lambda c: distance(c.box),  # type: ignore[arg-type]
+    "farthest": lambda c: -distance(c.box),  # type: ignore[arg-type]
+    "left": lambda c: c.u,
+    "right": lambda c: -c.u,
+    "largest": lambda c: -volume(c.box),  # type: ignore[arg-type]
+    "smallest": lambda c: volume(c.box),  # type: ignore[arg-type]
+    "tallest": lambda c: -c.box.size[1],  # type: ignore[union-attr]
+    "shortest": lambda c: c.box.size[1],  # type: ignore[union-attr]
+    "top": lambda c: c.detection.box[1] + c.detection.box[3],
+    "bottom": lambda c: -(c.detection.box[1] + c.detection.box[3]),
+}
+# A relation to an anchor object → whether a candidate's centre stands in it (camera frame).
+_TO_ANCHOR: dict[str, Callable[[np.ndarray, np.ndarray], bool]] = {
+    "left_of": lambda c, a: bool(c[0] < a[0]),
+    "right_of": lambda c, a: bool(c[0] > a[0]),
+    "in_front_of": lambda c, a: bool(c[2] < a[2]),
+    "behind": lambda c, a: bool(c[2] > a[2]),
+    "above": lambda c, a: bool(c[1] < a[1]),
+    "below": lambda c, a: bool(c[1] > a[1]),
+    "next_to": lambda c, a: True,
+    "far_from": lambda c, a: True,
+}
+
+
+def resolve_expression(
+    expression: ReferringExpression, candidates: Sequence[Candidate]
+) -> Candidate | None:
+    """The candidate a parsed caption names: its category's grounded candidates, those in the
+    relation to the anchor object (resolved the same way) if it names one, then the k-th by its
+    relation (nearest, leftmost, ...), else the nearest to the anchor, else the likeliest."""
+    category = expression.category
+    pool = [c for c in candidates if c.box is not None and is_category(c, category)]
+    if not pool and category in VEHICLES:
+        pool = _presupposed(category, [c for c in candidates if c.vehicle and c.box is not None])
+    anchor_at = None
+    if expression.anchor is not None and expression.anchor_relation in _TO_ANCHOR:
+        anchor = resolve_expression(expression.anchor, candidates)
+        if anchor is None or anchor.box is None:
+            return None
+        anchor_at = np.asarray(anchor.box.center)
+        related = _TO_ANCHOR[expression.anchor_relation]
+        pool = [
+            c
+            for c in pool
+            if c is not anchor and related(np.asarray(c.box.center), anchor_at)  # type: ignore[union-attr]
+        ]
+    if not pool:
+        return None
+    if expression.relation == "middle":
+        mid = float(np.mean([c.u for c in pool]))
+        return min(pool, key=lambda c: abs(c.u - mid))
+    if expression.relation in _RANK:
+        ranked = sorted(pool, key=_RANK[expression.relation])
+        k = expression.ordinal
+        return ranked[k - 1] if 1 <= k <= len(ranked) else None
+    if anchor_at is not None:
+        far = expression.anchor_relation == "far_from"
+        gap = [float(np.linalg.norm(np.subtract(c.box.center, anchor_at))) for c in pool]  # type: ignore[union-attr]
+        pick = int(np.argmax(gap) if far else np.argmin(gap))
+        return pool[pick]
+    return max(pool, key=lambda c: c.detection.score)
+
+
+def _presupposed(category: str, vehicles: Sequence[Candidate]) -> list[Candidate]:
+    """Vehicles a caption naming `category` may mean when none is of that kind: any for "the
+    car"; else the likeliest, at PRESUPPOSED_KIND or more (see the constant)."""
+    if category == "car":
+        return list(vehicles)
+    scored = [c for c in vehicles if c.kinds is not None and category in c.kinds]
+    best = max(scored, key=lambda c: c.kinds[category], default=None)  # type: ignore[index]
+    return [best] if best is not None and best.kinds[category] >= PRESUPPOSED_KIND else []  # type: ignore[index]
+
+
+def _name(candidate: Candidate) -> str:
+    return f"the {candidate.category or candidate.detection.label.lower()}"
+
+
+class _Proposals:
+    """Objects of the categories the detector does not know (a lamp, a projector, a switch):
+    the detector's boxes at any class (its scores down to PROPOSAL_SCORE, the likeliest
+    MAX_PROPOSALS), each read by the ImageNet classifier (model/pipeline/imagenet_kinds.py)
+    once, on first use; a category's best box is taken at PRESUPPOSED_KIND or more."""
+
+    def __init__(self, grounder: Grounder, detector: Detector, image: np.ndarray) -> None:
+        self.grounder, self.detector, self.image = grounder, detector, image
+        self._read: list[tuple[Detection, dict[str, float]]] | None = None
+
+    def best(self, category: str) -> list[Candidate]:
+        if category not in INDOOR_CLASSES or self.grounder.region is None:
+            return []
+        if self._read is None:
+            if "min_score" not in inspect.signature(self.detector.detect).parameters:
+                self._read = []  # a detector that gives no low-score boxes: no proposals
+                return []
+            boxes = self.detector.detect(self.image, min_score=PROPOSAL_SCORE)[:MAX_PROPOSALS]
+            scores = kinds(
+                self.grounder.region.backbone, self.image, [d.box for d in boxes], INDOOR_CLASSES
+            )
+            self._read = list(zip(boxes, scores, strict=True))
+        if not self._read:
+            return []
+        box, scores = max(self._read, key=lambda read: read[1][category])
+        if scores[category] < PRESUPPOSED_KIND:
+            return []
+        return [Candidate(box, category, kinds=scores)]
+
+
+class SceneQA:
+    """The structured answerer over one `Grounder` (its 2D detector and box-prompt pipeline)."""
+
+    def __init__(self, grounder: Grounder, needs: NeedMatcher | None = None) -> None:
+        if grounder.detector is None:
+            raise ValueError("the structured answerer needs the grounder's 2D detector")
+        self.grounder = grounder
+        self._needs = needs
+
+    @property
+    def needs(self) -> NeedMatcher:
+        if self._needs is None:
+            from model.language.needs import NeedMatcher
+
+            self._needs = NeedMatcher.load()
+        return self._needs
+
+    # ---- 1. plan (CPU) ----
+
+    def plan(self, item: GroundingInput) -> Plan:
+        """Parse the conversation, detect, prepare every candidate the conversation names."""
+        turns = self.turns([q for q, _ in item.history] + [item.text])
+        detector = self.grounder.detector
+        assert detector is not None
+        # Every object of a named category is a candidate, resolved by where it is, as a point
+        # prompt says where: the point prompt's least score (chosen on synthetic scenes).
+        least = getattr(detector, "prompt_min_score", MIN_SCORE)["point"]
+        found = [d for d in detector.detect(item.image) if d.score >= least]
+        wanted: set[str | None] = {c for t in turns for c in t.categories}
+        is_need = turns[-1].question.kind == "need"
+        kinds_read = None
+        if self.grounder.region is not None and (wanted & {None, *VEHICLES} or is_need):
+            vehicles = [d.box for d in found if is_vehicle(d)]
+            kinds_read = kinds(self.grounder.region.backbone, item.image, vehicles)
+        candidates = candidates_of(found, kinds_read)
+        height, width = item.image.shape[:2]
+        need_use = need_category = reason = None
+        indoor = _Proposals(self.grounder, detector, item.image)
+        for category in sorted(c for c in wanted if c is not None):
+            if not any(is_category(c, category) for c in candidates):
+                candidates += indoor.best(category)
+        if is_need:
+            matches = self.needs.match(item.text)
+            for match in matches:
+                if not any(is_category(c, match.category) for c in candidates):
+                    candidates += indoor.best(match.category)
+                if any(is_category(c, match.category) for c in candidates):
+                    need_category, need_use = match.category, match.use
+                    wanted.add(match.category)
+                    break
+            else:
+                reason = not_found(matches[0].category) if matches else UNANSWERABLE
+        # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
+        keep = [
+            dataclasses.replace(c, detection=detector.refine(item.image, c.detection))
+            for c in candidates
+            if any(is_category(c, w) for w in wanted)
+        ]
+        inputs = tuple(
+            self.grounder.prepare(
+                GroundingInput(
+                    image=item.image,
+                    K=item.K,
+                    text=c.category or c.detection.label.lower(),
+                    box_2d=c.detection.box,
+                    ground_plane=item.ground_plane,
+                )
+            )
+            for c in keep
+        )
+        return Plan(
+            turns=tuple(turns),
+            candidates=tuple(keep),
+            inputs=inputs,
+            image_size=(width, height),
+            need_use=need_use,
+            need_category=need_category,
+            reason=reason,
+        )
+
+    @staticmethod
+    def turns(questions: Sequence[str]) -> list[Turn]:
+        """Each question parsed with the one before it (for ellipses), with its categories;
+        a pronoun's category is the one its antecedent names."""
+        out: list[Turn] = []
+        previous: Question | None = None
+        for text in questions:
+            try:
+                question = parse_question(text, previous)
+            except ValueError:
+                continue
+            categories = tuple(
+                caption_category(o.caption) for o in question.objects if o.caption is not None
+            )
+            out.append(Turn(question, categories))
+            if question.kind != "need":
+                previous = question
+        if not out:
+            raise ValueError("the question is empty")
+        return out
+
+    # ---- 3. finish (CPU) ----
+
+    def finish(self, plan: Plan, boxes: Sequence[Box3DPrediction]) -> Answer:
+        """The answer from the candidates' 3D boxes (one per `plan.inputs`, in order)."""
+        if len(boxes) != len(plan.candidates):
+            raise ValueError(f"{len(boxes)} boxes for {len(plan.candidates)} candidates")
+        grounded = [
+            dataclasses.replace(c, box=dataclasses.replace(b, label=c.category or b.label))
+            for c, b in zip(plan.candidates, boxes, strict=True)
+        ]
+        if plan.reason is not None:
+            return Answer(plan.reason)
+        focus: list[Candidate] = []  # the last turn's objects, for "it" / "the other one"
+        for turn in plan.turns[:-1]:
+            focus = self._focus(turn, plan, grounded, focus)
+        question = plan.question
+        if question.kind == "need":
+            pool = [c for c in grounded if is_category(c, plan.need_category)]
+            if not pool:
+                return Answer(not_found(plan.need_category or "object"))
+            chosen = min(pool, key=lambda c: -c.detection.score)
+            found = Found(_name(chosen), chosen.box, chosen.category)  # type: ignore[arg-type]
+            return compose(question, [found], use=plan.need_use)
+        if question.kind in ("count", "exists"):
+            (ref,) = question.objects
+            category = caption_category(ref.caption)
+            if ref.caption is None and focus:
+                category = focus[0].category
+            group = [c.box for c in grounded if is_category(c, category) and c.box is not None]
+            return compose(question, [], group=group, noun=noun_as_said(ref.caption))
+        referents: list[Referent] = []
+        for ref in question.objects:
+            chosen = self._resolve(ref, grounded, focus)
+            if chosen is None or chosen.box is None:
+                referents.append(self._missing(ref, focus))
+                continue
+            name = ref.caption if ref.caption and ref.pronoun is None else _name(chosen)
+            if question.kind == "open":
+                name = ref.caption or "the object"
+            referents.append(Found(name, chosen.box, chosen.category))
+        return compose(question, referents)
+
+    def _focus(
+        self,
+        turn: Turn,
+        plan: Plan,
+        grounded: Sequence[Candidate],
+        focus: list[Candidate],
+    ) -> list[Candidate]:
+        """The objects an earlier turn was about (nearest first for a count), which "it" and
+        "the other one" of the next turn refer to; the focus before it when it named none."""
+        q = turn.question
+        if q.kind == "need":
+            return focus
+        if q.kind in ("count", "exists"):
+            category = turn.categories[0] if turn.categories else None
+            group = [c for c in grounded if is_category(c, category)]
+            return sorted(group, key=lambda c: distance(c.box)) or focus  # type: ignore[arg-type]
+        resolved = [self._resolve(o, grounded, focus) for o in q.objects]
+        kept = [r for r in resolved if r is not None]
+        return kept if len(kept) == len(resolved) and kept else focus
+
+    def _resolve(
+        self, ref: ObjectRef, grounded: Sequence[Candidate], focus: Sequence[Candidate]
+    ) -> Candidate | None:
+        if ref.pronoun is None:
+            assert ref.caption is not None
+            return resolve_caption(ref.caption, grounded)
+        if not focus:
+            return None
+        anchor = focus[0]
+        if ref.pronoun == "other":
+            if len(focus) > 1:
+                return focus[1]
+            others = [c for c in grounded if c is not anchor and is_category(c, anchor.category)]
+            return min(others, key=lambda c: distance(c.box), default=None)  # type: ignore[arg-type]
+        if ref.relation is None:
+            return anchor
+        category = caption_category(ref.caption) if ref.caption else anchor.category
+        pool = [c for c in grounded if c is not anchor and is_category(c, category)]
+        assert anchor.box is not None
+        a = np.asarray(anchor.box.center)
+        side = {
+            "behind": lambda c: c.box.center[2] > a[2],
+            "in_front": lambda c: c.box.center[2] < a[2],
+            "left_of": lambda c: c.box.center[0] < a[0],
+            "right_of": lambda c: c.box.center[0] > a[0],
+            "next_to": lambda c: True,
+        }[ref.relation]
+        pool = [c for c in pool if c.box is not None and side(c)]
+        return min(
+            pool, key=lambda c: float(np.linalg.norm(np.subtract(c.box.center, a))), default=None
+        )  # type: ignore[union-attr]
+
+    @staticmethod
+    def _missing(ref: ObjectRef, focus: Sequence[Candidate]) -> NotFound:
+        if ref.pronoun is not None and not focus:
+            return NotFound(
+                "it", "I do not know which object you mean: ask about an object by name first."
+            )
+        if ref.pronoun == "other":
+            return NotFound("the other one", "I could not find another one in the image.")
+        if ref.relation is not None:
+            where = ref.relation.replace("_", " ")
+            where = {"in front": "in front of", "left of": "left of", "right of": "right of"}.get(
+                where, where
+            )
+            return NotFound("that one", f"I could not find anything {where} it in the image.")
+        return NotFound(ref.caption or "it", not_found(noun_as_said(ref.caption)))
+
+    # ---- all three ----
+
+    def answer(self, item: GroundingInput) -> Answer:
+        """`plan`, the grounder's batched box prompts, `finish`, in this thread."""
+        plan = self.plan(item)
+        boxes = self.grounder.ground(list(plan.inputs)) if plan.inputs else []
+        return self.finish(plan, boxes)
