@@ -95,7 +95,10 @@ def resolve_camera(camera: Camera | None, width: int, height: int) -> tuple[np.n
         except ValueError as exc:
             raise _field_error(["body", "camera", "ground_plane"], str(exc)) from None
         plane = (*(float(x) for x in normal), -float(distance))
-    return K, CameraOut(fx=fx, fy=fy, cx=cx, cy=cy, source=source, ground_plane=plane)
+    provided = None if plane is None else "provided"
+    return K, CameraOut(
+        fx=fx, fy=fy, cx=cx, cy=cy, source=source, ground_plane=plane, ground_plane_source=provided
+    )
 
 
 def check_prompt_geometry(prompt: Prompt, width: int, height: int) -> None:

@@ -11,6 +11,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from model.geometry.ground_plane import GroundEstimate
+
 Task = Literal["ground", "vqa"]
 
 
@@ -23,6 +25,8 @@ class PendingDetection:
     image: np.ndarray  # (H, W, 3) uint8 RGB
     text: str
     point_2d: tuple[float, float] | None
+    # False: a box prompt that only wants the image's ground plane from the detections
+    find_box: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -67,12 +71,16 @@ class PreparedInput:
     # the
     # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
     detected: bool = False
+    # The camera's ground plane estimated from the 2D detector's ground-standing objects when the
+    # request gave none (model/geometry/ground_plane.py `estimate_ground`); used as
+    # `ground_plane` is, weighed by its own uncertainty.
+    ground_estimate: GroundEstimate | None = None
+    # Set when the detector runs batched over a batch's prompts (`Grounder.ground`), not here.
+    pending: PendingDetection | None = None
     # A caption's candidates (model/pipeline/referring.py `ReferringPlan`: the detections of its
     # categories, one box-prompt read of each); None for every other prompt. Typed loosely: the
     # network room knows nothing of the pipeline's detector.
     referring: Any = None
-    # Set when the detector runs batched over a batch's prompts (`Grounder.ground`), not here.
-    pending: PendingDetection | None = None
 
     def to_image_pixels(self, uv_canvas: np.ndarray) -> np.ndarray:
         """(..., 2) HR-canvas pixels → original image pixels."""

@@ -54,6 +54,7 @@ import numpy as np
 import torch
 
 from model.geometry.box_fit import box_iou_2d
+from model.geometry.ground_plane import GroundEstimate, estimate_ground
 from model.geometry.size_priors import canonical_category
 from model.loaders.checkpoint import sha256_file
 
@@ -390,20 +391,11 @@ def _detection(box: np.ndarray, label_index: int, score: float) -> Detection:
     )
 
 
-def load_detector(path: Path | None = None, parallel: int = 1) -> Any:
-    """The 2D detector for caption and point prompts, or None with one log line saying why
-    (then captions and points are grounded without a 2D box, as before).
-
-    With no `path`: the COCO-80 detector (model/pipeline/coco_detector.py, batched, its forward
-    on `parallel` torch threads) when `make setup` put its files in place, else the Open Images
-    one at `default_path()`. $LLMI3D_DETECTOR_PATH set
-    empty turns both off. With a `path`: the Open Images detector there, reading `parallel`
-    windows at once (`Detector`)."""
-    if path is None and default_path() is not None:
-        from model.pipeline.coco_detector import load_coco_detector
-
-        if (coco := load_coco_detector(parallel=parallel)) is not None:
-            return coco
+def load_openimages_detector(path: Path | None = None, parallel: int = 1) -> Detector | None:
+    """The Open Images detector at `path` (default `default_path()`), reading `parallel`
+    windows at once, or None with one log line saying why (then captions and points are
+    grounded without a 2D box). $LLMI3D_DETECTOR_PATH set empty turns it off. The served
+    model's choice between this one and the COCO one is `model.pipeline.detectors`."""
     path = path or default_path()
     if path is None:
         logger.info("2D detector off (%s is empty): captions and points get no 2D box", ENV_PATH)
@@ -444,10 +436,16 @@ def choose_detection(
 
 
 def prompted_box(
-    detector: Detector, image: np.ndarray, caption: str, point: Sequence[float] | None = None
+    detector: Detector,
+    image: np.ndarray,
+    caption: str,
+    point: Sequence[float] | None = None,
+    detections: Sequence[Detection] | None = None,
 ) -> Detection | None:
-    """The 2D box a caption or point prompt means: detect, choose (`prompt_choice`), refine."""
-    found = prompt_choice(detector, detector.detect(image), caption, point)
+    """The 2D box a caption or point prompt means: detect (or take the image's `detections`),
+    choose (`prompt_choice`), refine."""
+    found_in = detector.detect(image) if detections is None else detections
+    found = prompt_choice(detector, found_in, caption, point)
     return None if found is None else detector.refine(image, found)
 
 
@@ -509,3 +507,29 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
+
+
+# Detector labels too mixed to give the ground from a height: Open Images' "Vehicle" (a car, a
+# bus or a tram: 1.5 to 3.5 m) and COCO's "truck" (a pickup to a semi-trailer: 1.8 to 4 m).
+MIXED_HEIGHT_LABELS = frozenset({"Vehicle", "truck"})
+
+
+def ground_from_detections(
+    detections: Sequence[Detection], K: np.ndarray, image_height: int, least_score: float
+) -> GroundEstimate | None:
+    """The camera's ground plane (`model.geometry.ground_plane.estimate_ground`) from the
+    detections that score at least `least_score`; labels whose objects' heights differ by a
+    factor two are left out (`MIXED_HEIGHT_LABELS`)."""
+    kept = [
+        d
+        for d in detections
+        if d.score >= least_score and d.category is not None and d.label not in MIXED_HEIGHT_LABELS
+    ]
+    categories = [d.category for d in kept if d.category is not None]
+    return estimate_ground([d.box for d in kept], categories, K, image_height)
+
+
+def ground_least_score(detector: Any) -> float:
+    """The least score a detection needs to stand for the ground (`ground_from_detections`):
+    the detector's caption threshold (its `prompt_min_score`, else `MIN_SCORE`)."""
+    return getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]

@@ -39,12 +39,18 @@ from model.geometry.box_fit import (
     SIGMA_BOX,
     allocentric_yaw,
     box_iou_2d,
+    box_residual,
     clip_extent,
     fit_box,
     projected_extent,
 )
-from model.geometry.ground_plane import rest_on_plane
-from model.geometry.size_priors import SYNTHETIC_SIZES, canonical_category
+from model.geometry.ground_plane import (
+    SIGMA_ANGLE,
+    ground_contact_scale,
+    rest_on_plane,
+    scale_boxes,
+)
+from model.geometry.size_priors import SYNTHETIC_SIZES, canonical_category, plausible_size
 from model.loaders.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
 from model.network.config import CONFIGS, LLMI3DConfig
 from model.network.decoder import KVCache
@@ -54,10 +60,16 @@ from model.network.llmi3d import LLMI3D
 from model.network.lora import merge_lora
 from model.network.text3d import parse_box_text
 from model.network.tokenizer import StreamDecoderLike, Tokenizer
-from model.pipeline.detector import Detector, load_detector
-from model.pipeline.processor import GroundingInput, detect_pending, prepare_input
+from model.pipeline.detector import Detector
+from model.pipeline.detectors import load_detector
+from model.pipeline.processor import (
+    ESTIMATE_GROUND_FOR_BOXES,
+    GroundingInput,
+    detect_pending,
+    prepare_input,
+)
 from model.pipeline.referring import resolve_plan
-from model.pipeline.region_reader import RegionModel, load_region
+from model.pipeline.region_reader import BINS, RegionModel, load_region, yaw_hypotheses
 
 logger = logging.getLogger(__name__)
 
@@ -73,6 +85,9 @@ MIN_PROMPT_IOU = 0.5
 SIGMA_WIDTH = (
     0.3  # the box width is fitted loosely: it depends on the yaw (model/geometry/box_fit.py)
 )
+# A box prompt's yaw: the region reader's hypothesis that fits the prompt box best
+# (`Grounder._choose_yaw`).
+YAW_HYPOTHESES = True
 Task = Literal["ground", "vqa"]
 
 
@@ -97,6 +112,9 @@ class Box3DPrediction:
     resolution: dict[str, Any] | None = None
     alternatives: tuple[Box3DPrediction, ...] = ()
     found: bool = True
+    # The camera's ground plane (a, b, c, d) estimated from the image's detections that moved
+    # this box (depth source "ground_plane_estimated"), else None.
+    estimated_plane: tuple[float, float, float, float] | None = None
 
 
 @dataclass
@@ -161,6 +179,9 @@ class Grounder:
         self.region: RegionModel | None = None
         # The 2D detector that gives captions and points a box to fit (model/pipeline/detector.py).
         self.detector: Detector | None = None
+        # Whether a box prompt without a plane also runs the detector to estimate one
+        # (`prepare_input`'s estimate_ground).
+        self.estimate_ground = ESTIMATE_GROUND_FOR_BOXES
         self.config: LLMI3DConfig = model.config
         self.tokenizer: Tokenizer = model.tokenizer
         self.name = name or f"llmi3d-{self.config.name}"
@@ -251,7 +272,9 @@ class Grounder:
         for all of a batch's caption and point boxes in one batched forward."""
         later = self.detects_in_batches
         detector = None if later else self.detector
-        return prepare_input(item, self.config, self.tokenizer, detector, detect_later=later)
+        return prepare_input(
+            item, self.config, self.tokenizer, detector, later, self.estimate_ground
+        )
 
     @property
     def detects_in_batches(self) -> bool:
@@ -263,9 +286,8 @@ class Grounder:
     def ground(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
         """One box per input, in the original image's pixels and camera frame.
 
-        A caption with candidates (`PreparedInput.referring`; a batched detector's are found
-        here first, `detect_pending`) is grounded as its candidates' box-prompt reads, in the
-        same forward pass as the rest of the batch, and resolved
+        A caption with candidates (`PreparedInput.referring`) is grounded as its candidates'
+        box-prompt reads, in the same forward pass as the rest of the batch, and resolved
         (`model.pipeline.referring.resolve_plan`): its box is the chosen candidate's, with the
         others of the category as `alternatives` and the explanation as `resolution`."""
         if not batch:
@@ -278,6 +300,10 @@ class Grounder:
         spans: list[tuple[int, int]] = []
         for item in batch:
             reads = item.referring.reads if item.referring is not None else ()
+            if item.ground_estimate is not None:  # the caption's image's plane, for each read
+                reads = tuple(
+                    dataclasses.replace(r, ground_estimate=item.ground_estimate) for r in reads
+                )
             spans.append((len(rows), len(reads) or 1))
             rows += reads or (item,)
         predictions = self._ground_rows(rows)
@@ -327,7 +353,8 @@ class Grounder:
         - a point prompt is any pixel of the object (not its centre): the heads' box stands;
         - a caption or point prompt the 2D detector found a box for (`PreparedInput.detected`):
           that box, fitted as a box prompt's, with "detector" among the depth sources;
-        - a caption naming a category the model was not trained on: the size table's prior.
+        - a caption naming a category the model was not trained on, or a size outside its
+          category's real-world spread (`_plausible`): the size table's prior.
         """
         out = list(predictions)
         boxed = [i for i, item in enumerate(batch) if item.box_2d is not None]
@@ -340,13 +367,46 @@ class Grounder:
                 detected = ("detector",) if batch[i].detected else ()
                 out[i] = dataclasses.replace(pred, depth_sources=(*pred.depth_sources, *detected))
         for i, item in enumerate(batch):
-            if item.box_2d is None and item.size_prior is not None and not self._knows(item):
+            learnt = self._knows(item) and self._plausible(item, out[i])
+            if item.box_2d is None and item.size_prior is not None and not learnt:
                 out[i] = dataclasses.replace(out[i], size=_lhw(item.size_prior))
         return out
 
     def _knows(self, item: PreparedInput) -> bool:
         """Whether the caption's category is one the model was trained on."""
         return canonical_category(item.label) in SYNTHETIC_SIZES
+
+    def _plausible(self, item: PreparedInput, prediction: Box3DPrediction) -> bool:
+        """Whether the heads' size lies within the caption's category's real-world spread
+        (`model.geometry.size_priors.plausible_size`)."""
+        return plausible_size(prediction.size, canonical_category(item.label))
+
+    @staticmethod
+    def _choose_yaw(
+        hypotheses: tuple[Tensor, Tensor], size: Tensor, box: Tensor, K: Tensor, wh: Tensor
+    ) -> Tensor:
+        """The reader's yaw hypotheses (`model.pipeline.region_reader.yaw_hypotheses`: its top
+        peaks and their mirrors, (B, M) with their log probabilities), each fitted to the prompt
+        box with the width held as tightly as the other sides and the yaw near the hypothesis
+        (a bin's width); → (B,) the fitted yaw of the one with the least χ² against the prompt
+        box (`box_residual`) minus twice the reader's log probability: both −2 log
+        likelihoods."""
+        hyp, log_p = hypotheses
+        B, M = hyp.shape
+        rep = lambda t: t.repeat_interleave(M, dim=0)  # noqa: E731
+        fits = fit_box(
+            rep(size),
+            rep(box),
+            rep(K),
+            hyp.reshape(-1),
+            image_size=rep(wh),
+            sigma_yaw=math.pi / BINS,
+            sigma_width=SIGMA_BOX,
+        )
+        score = box_residual(fits, rep(size), rep(box), rep(K), rep(wh)) - 2 * log_p.reshape(-1)
+        best = score.view(B, M).argmin(-1)  # (B,)
+        fitted = allocentric_yaw(fits.rotation, fits.center).view(B, M)
+        return fitted.gather(-1, best[:, None])[:, 0]
 
     def _fit_boxes(
         self, items: list[PreparedInput], predictions: list[Box3DPrediction]
@@ -370,12 +430,20 @@ class Grounder:
         own = clip_extent(projected_extent(center, size, rotation, K), wh)
         # The heads learnt sizes only for the synthetic world's categories (CATEGORY_SIZES):
         # for any other category their box is never trusted, however well it overlaps.
-        known = torch.tensor([self._knows(it) for it in items])
+        # Nor is a size outside the category's real-world spread (a 1.6 m "car": the heads read
+        # a far car as a small near one), which would drag the fitted depth with it.
+        known = torch.tensor(
+            [
+                self._knows(it) and self._plausible(it, p)
+                for it, p in zip(items, predictions, strict=True)
+            ]
+        )
         trusted = (box_iou_2d(own, box) >= TRUST_IOU) & known  # (B,)
         up = rotation[:, :, 1]
         level = torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64).expand_as(up)
         up = torch.where(trusted[:, None], up, level)
         region_size, region_alpha = size.clone(), alpha.clone()
+        hypotheses = None
         if self.region is not None and not bool(trusted.all()):
             est = self.region.estimate(
                 [it.region_crop for it in items],  # type: ignore[misc]
@@ -383,9 +451,18 @@ class Grounder:
                 [it.size_prior for it in items],
             )
             region_size, region_alpha = torch.from_numpy(est.size), torch.from_numpy(est.alpha)
+            if YAW_HYPOTHESES and est.probs is not None:
+                hypotheses = yaw_hypotheses(torch.from_numpy(est.probs))
         elif self.region is None:
             table = [it.size_prior or p.size for it, p in zip(items, predictions, strict=True)]
             region_size = torch.tensor(table, dtype=torch.float64)
+        if hypotheses is not None:  # only the rows that use the reader's yaw
+            rows = (~trusted).nonzero()[:, 0]
+            chosen = self._choose_yaw(
+                (hypotheses[0][rows], hypotheses[1][rows]),
+                *(t[rows] for t in (region_size, box, K, wh)),
+            )
+            region_alpha = region_alpha.index_copy(0, rows, chosen)
         size = torch.where(trusted[:, None], size, region_size)
         alpha = torch.where(trusted, alpha, region_alpha)
         sigma = torch.where(trusted, SIGMA_DEPTH_TRUSTED, math.inf)
@@ -422,12 +499,10 @@ class Grounder:
             else:
                 used = ("box_fit", "region") if self.region is not None else ("box_fit",)
             center_i, size_i = fits.center[i], size[i]
-            if item.ground_plane is not None:
-                # Scaling about the camera centre keeps the projection on the prompt box.
-                center_i, size_i = rest_on_plane(
-                    center_i, size_i, fits.rotation[i], torch.from_numpy(item.ground_plane)
-                )
-                used = (*used, "ground_plane")
+            # Scaling about the camera centre keeps the projection on the prompt box.
+            center_i, size_i, on = _rest(item, center_i, size_i, fits.rotation[i])
+            used = (*used, *on)
+            estimated = _estimated_plane(item, on)
             c = center_i.numpy()
             uv = geometry.project_points(center_i[None], K[i]).numpy()[0]
             out.append(
@@ -441,6 +516,7 @@ class Grounder:
                         tuple(float(r) for r in row) for row in fits.rotation[i].numpy()
                     ),  # type: ignore[arg-type]
                     depth_sources=used,
+                    estimated_plane=estimated,
                 )
             )
         return out
@@ -454,13 +530,10 @@ class Grounder:
     def _prediction(
         item: PreparedInput, boxes: dict[str, np.ndarray], i: int, label: str
     ) -> Box3DPrediction:
-        center, size = boxes["center"][i], boxes["size"][i]
-        if item.ground_plane is not None:
-            moved = rest_on_plane(
-                *(torch.from_numpy(a) for a in (center, size, boxes["rotation"][i])),
-                torch.from_numpy(item.ground_plane),
-            )
-            center, size = (t.numpy() for t in moved)
+        center_t, size_t, on = _rest(
+            item, *(torch.from_numpy(boxes[k][i]) for k in ("center", "size", "rotation"))
+        )
+        center, size = center_t.numpy(), size_t.numpy()
         uv = item.to_image_pixels(boxes["center_2d"][i])
         return Box3DPrediction(
             label=label,
@@ -469,7 +542,8 @@ class Grounder:
             center=(float(center[0]), float(center[1]), float(center[2])),
             size=tuple(float(s) for s in size),  # type: ignore[arg-type]
             rotation=tuple(tuple(float(r) for r in row) for row in boxes["rotation"][i]),
-            depth_sources=("model",) if item.ground_plane is None else ("model", "ground_plane"),
+            depth_sources=("model", *on),
+            estimated_plane=_estimated_plane(item, on),
         )
 
     def _ground_text(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
@@ -642,6 +716,33 @@ class Grounder:
         while not g.done:
             self.step([g])
         return g.answer or "", g.detection
+
+
+def _rest(
+    item: PreparedInput, center: Tensor, size: Tensor, rotation: Tensor
+) -> tuple[Tensor, Tensor, tuple[str, ...]]:
+    """One box (3,), (3,), (3, 3) moved onto the request's ground plane, or onto the estimated
+    one weighed by its uncertainty at the box's depth (`GroundEstimate.sigma_angle`), with the
+    depth source it adds ("ground_plane" / "ground_plane_estimated"); unchanged without one."""
+    if item.ground_plane is not None:
+        moved = rest_on_plane(center, size, rotation, torch.from_numpy(item.ground_plane))
+        return *moved, ("ground_plane",)
+    est = item.ground_estimate
+    if est is None:
+        return center, size, ()
+    sigma = math.hypot(SIGMA_ANGLE, est.sigma_angle(float(center[2])))
+    plane = torch.tensor(est.plane, dtype=center.dtype)
+    scale = ground_contact_scale(center, size, rotation, plane, sigma_angle=sigma)
+    return *scale_boxes(center, size, scale), ("ground_plane_estimated",)
+
+
+def _estimated_plane(
+    item: PreparedInput, sources: tuple[str, ...]
+) -> tuple[float, float, float, float] | None:
+    """The estimated plane `_rest` moved a box onto (its `sources`), else None."""
+    if "ground_plane_estimated" not in sources or item.ground_estimate is None:
+        return None
+    return item.ground_estimate.plane
 
 
 def _lhw(size: Sequence[float]) -> tuple[float, float, float]:

@@ -266,11 +266,11 @@ def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) ->
 def detection_categories(detection: Detection) -> frozenset[str]:
     """The categories a detection may be: its own, its label's in the caption vocabulary, any
     road vehicle for Open Images' "Vehicle", and those no detector has a label for
-    (`ALSO_MATCHES`: a van is detected as a car or a truck)."""
+    (`ALSO_MATCHES`: a van is detected as a car or a truck), as `Detection.matches` reads it."""
     names = {detection.category, category_of(detection.label, use_encoder=False)}
     if detection.label == "Vehicle":
         names |= VEHICLES
-    names |= ALSO_MATCHES.get(detection.category or "", frozenset())  # a "car" may be a van
+    names |= ALSO_MATCHES.get(detection.category or "", frozenset())
     return frozenset(n for n in names if n is not None)
 
 
@@ -303,11 +303,11 @@ class ReferringPlan:
     colours: tuple[ColourReading | None, ...]
 
 
-def select_candidates(
+def keep_candidates(
     expression: ReferringExpression, detections: Sequence[Detection]
 ) -> list[tuple[Detection, str]]:
-    """The detections of the caption's categories (and its anchors'), at most MAX_CANDIDATES
-    by score, one per object (`SAME_OBJECT_IOU`), each with the category it was kept for."""
+    """The detections of the caption's categories (and its anchors'), at most MAX_CANDIDATES by
+    score, one per object (`SAME_OBJECT_IOU`), each with the category it was kept for."""
     named = _categories_named(expression)
     says = expression.relation or expression.colour or expression.anchor
     if expression.category is None and not says:  # "friendship": nothing to look for
@@ -330,13 +330,14 @@ def plan_caption(
     expression: ReferringExpression,
     detections: Sequence[Detection],
     image: np.ndarray,
-    refine: Callable[[Detection], Detection],
+    refine: Callable[[Sequence[Detection]], list[Detection]],
     read: Callable[[Detection, str], PreparedInput],
 ) -> ReferringPlan:
-    """The caption's candidates (`select_candidates`), each refined (`refine`), its crop's
-    colour read when the caption names a colour, and grounded by `read(detection, text)`: a
-    box prompt on the detection's box, with the text "the <category>" it was kept for."""
-    refined = [(refine(d), name) for d, name in select_candidates(expression, detections)]
+    """The caption's candidates (`keep_candidates`), all refined in one call (`refine`), each
+    crop's colour read when the caption names a colour, and grounded by `read(detection, text)`:
+    a box prompt on the detection's box, with the text "the <category>" it was kept for."""
+    kept = keep_candidates(expression, detections)
+    refined = list(zip(refine([d for d, _ in kept]), [name for _, name in kept], strict=True))
     colours = tuple(
         crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in refined
     )
