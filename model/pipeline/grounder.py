@@ -294,9 +294,8 @@ class Grounder:
     def ground(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
         """One box per input, in the original image's pixels and camera frame.
 
-        A caption with candidates (`PreparedInput.referring`; a batched detector's are found
-        here first, `detect_pending`) is grounded as its candidates' box-prompt reads, in the
-        same forward pass as the rest of the batch, and resolved
+        A caption with candidates (`PreparedInput.referring`) is grounded as its candidates'
+        box-prompt reads, in the same forward pass as the rest of the batch, and resolved
         (`model.pipeline.referring.resolve_plan`): its box is the chosen candidate's, with the
         others of the category as `alternatives` and the explanation as `resolution`."""
         if not batch:

@@ -266,11 +266,11 @@ def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) ->
 def detection_categories(detection: Detection) -> frozenset[str]:
     """The categories a detection may be: its own, its label's in the caption vocabulary, any
     road vehicle for Open Images' "Vehicle", and those no detector has a label for
-    (`ALSO_MATCHES`: a van is detected as a car or a truck)."""
+    (`ALSO_MATCHES`: a van is detected as a car or a truck), as `Detection.matches` reads it."""
     names = {detection.category, category_of(detection.label, use_encoder=False)}
     if detection.label == "Vehicle":
         names |= VEHICLES
-    names |= ALSO_MATCHES.get(detection.category or "", frozenset())  # a "car" may be a van
+    names |= ALSO_MATCHES.get(detection.category or "", frozenset())
     return frozenset(n for n in names if n is not None)
 
 
