@@ -181,6 +181,7 @@ async def _load(app: FastAPI) -> None:
             )
             state.grounder = await anyio.to_thread.run_sync(load)
         grounder = state.grounder
+        grounder.estimate_ground = settings.estimate_ground
         state.max_prompt_chars = min(settings.max_prompt_chars, grounder.config.max_text_bytes)
         if settings.preprocess_processes > 0:
             from service.preprocess import start_pool
@@ -197,6 +198,7 @@ async def _load(app: FastAPI) -> None:
                 else str(grounder.detector.path),
                 settings.detector_threads,
                 grounder.detects_in_batches,
+                settings.estimate_ground,
             )
             state.preprocess_pool = await anyio.to_thread.run_sync(start)
         start_service = functools.partial(

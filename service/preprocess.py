@@ -35,6 +35,7 @@ def _initialise(
     detector: str | None = None,
     detector_threads: int = 1,
     detect_later: bool = False,
+    estimate_ground: bool = False,
 ) -> None:
     global _prepare
     from pathlib import Path
@@ -59,6 +60,7 @@ def _initialise(
         tokenizer=tokenizer_from_dict(tokenizer),
         detector=None if detector is None else detector_at(Path(detector), detector_threads),
         detect_later=detect_later,
+        estimate_ground=estimate_ground,
     )
 
 
@@ -79,16 +81,18 @@ def start_pool(
     detector: str | None = None,
     detector_threads: int = 1,
     detect_later: bool = False,
+    estimate_ground: bool = False,
 ) -> ProcessPoolExecutor:
     """`detector`: the path of the serving model's 2D detector file, if it has one, read with
     `detector_threads` windows at once in each process; `detect_later`: the serving model
     detects in batches (the COCO detector, `Grounder.ground`), so captions and points are only
-    marked `pending` here."""
+    marked `pending` here; `estimate_ground`: box prompts without a plane also wait for the
+    detector, whose ground-standing objects estimate the camera's plane."""
     pool = ProcessPoolExecutor(
         max_workers=processes,
         mp_context=multiprocessing.get_context("spawn"),  # no fork of a process with threads
         initializer=_initialise,
-        initargs=(config, tokenizer, detector, detector_threads, detect_later),
+        initargs=(config, tokenizer, detector, detector_threads, detect_later, estimate_ground),
     )
     # Start the processes now (imports take seconds), not on the first request.
     for future in [pool.submit(int, 0) for _ in range(processes)]:

@@ -43,6 +43,12 @@ class Settings(BaseSettings):
     # request's passes use idle cores.
     # -1 = derived: the cores per uvicorn worker, at most 4.
     detector_threads: int = Field(-1, ge=-1, le=16)
+    # Box prompts of a request without `camera.ground_plane` also run the 2D detector, whose
+    # ground-standing objects estimate the camera's height and pitch (the response then says
+    # `ground_plane_source: "estimated"`). Captions and points always do. Measured on real_dev
+    # (docs/RESULTS.md, issue 24): box prompts 0.378 -> 0.541 Acc@0.25, a lone box prompt
+    # ~4.5x slower (one detector pass); off by default.
+    estimate_ground: bool = False
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
 
     # --- batcher (DESIGN section 6) ---

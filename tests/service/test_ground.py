@@ -364,3 +364,20 @@ def test_a_degenerate_ground_plane_is_a_422(live_server, kitti_url, plane, messa
         problem = assert_problem(client.post("/ground", json=body), 422)
     assert message in json.dumps(problem)
     assert problem["errors"][0]["loc"][:2] == ["body", "camera"]
+
+
+@pytest.mark.anyio
+async def test_the_estimate_ground_setting_reaches_the_served_grounder(make_app, tiny_grounder):
+    """`LLMI3D_ESTIMATE_GROUND` (off by default) turns on the box prompts' plane estimate of
+    the grounder the server loads (the grounder side: tests/model/test_detector.py)."""
+    from servicekit import asgi_client
+
+    before = tiny_grounder.estimate_ground
+    try:
+        for setting in (True, False):
+            app = make_app(estimate_ground=setting, preprocess_processes=0)
+            async with asgi_client(app) as client:
+                assert (await client.get("/health/ready")).status_code == 200
+                assert tiny_grounder.estimate_ground is setting
+    finally:
+        tiny_grounder.estimate_ground = before
