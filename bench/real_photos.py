@@ -63,7 +63,7 @@ from model.data.real import scene_source
 from model.data.types import GroundingSample, PromptKind
 from model.geometry.box_fit import fit_box
 from model.geometry.size_priors import size_prior
-from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.region_reader import FALLBACK_SIZE
 from model.training.evaluate import compute_metrics, ground_batched, image_metrics
 

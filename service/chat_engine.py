@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any, Protocol, cast
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 
 if TYPE_CHECKING:  # the engine handles the model's events; importing it would load torch
-    from model.pipeline.grounder import StepEvent
+    from model.pipeline.generation import StepEvent
 
 logger = logging.getLogger(__name__)
 

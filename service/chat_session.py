@@ -63,7 +63,8 @@ from service.settings import Settings
 
 if TYPE_CHECKING:
     from model.network.inputs import PreparedInput
-    from model.pipeline.grounder import Box3DPrediction, Grounder
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.prediction import Box3DPrediction
 
 logger = logging.getLogger(__name__)
 

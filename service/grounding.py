@@ -51,7 +51,8 @@ if TYPE_CHECKING:
     from concurrent.futures import Executor
 
     from model.network.inputs import PreparedInput
-    from model.pipeline.grounder import Box3DPrediction, Grounder
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.prediction import Box3DPrediction
     from model.pipeline.scene_qa import Plan, SceneQA
     from service.worker import InferenceWorker
 

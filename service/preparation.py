@@ -28,7 +28,7 @@ from service.settings import Settings
 
 if TYPE_CHECKING:
     from model.network.inputs import PreparedInput
-    from model.pipeline.grounder import Box3DPrediction
+    from model.pipeline.prediction import Box3DPrediction
     from model.pipeline.processor import GroundingInput
 
 Prepare = Callable[["GroundingInput"], "PreparedInput"]

@@ -33,7 +33,7 @@ from service.protocol import (
 if TYPE_CHECKING:
     import torch
 
-    from model.pipeline.grounder import Box3DPrediction
+    from model.pipeline.prediction import Box3DPrediction
     from service.preparation import Prepared, Result
 
 

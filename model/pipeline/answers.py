@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from model.language.questions import YES_NO_KINDS, Question
-from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.prediction import Box3DPrediction
 
 # Within this angle of the ray from the object to the camera, an object faces the camera
 # (and within it of the ray away from the camera, faces away); otherwise it faces a side.

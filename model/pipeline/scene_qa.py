@@ -52,8 +52,8 @@ from model.pipeline.answers import (
     volume,
 )
 from model.pipeline.detector import MIN_SCORE, VEHICLES, Detection, Detector
-from model.pipeline.grounder import Box3DPrediction
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
+from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
 
 if TYPE_CHECKING:

@@ -34,7 +34,8 @@ from model.geometry import box_corners
 from model.geometry.iou3d import box3d_iou, box3d_iou_axis_aligned
 
 if TYPE_CHECKING:
-    from model.pipeline.grounder import Box3DPrediction, Grounder
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.prediction import Box3DPrediction
 
 logger = logging.getLogger(__name__)
 

@@ -19,7 +19,7 @@ from bench.oracles import (
     selection_by_caption,
 )
 from model.data.synthetic import CATEGORY_SIZES, SyntheticDataset
-from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
 from model.training.evaluate import BoxArrays, box_ious
 

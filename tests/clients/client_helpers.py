@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.prediction import Box3DPrediction
 from service.protocol import Detection, GroundResponse
 from service.responses import detection_from_prediction
 

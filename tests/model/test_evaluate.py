@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from model.data.types import ObjectAnnotation
-from model.pipeline.grounder import Box3DPrediction, Grounder
+from model.pipeline.grounder import Grounder
+from model.pipeline.prediction import Box3DPrediction
 from model.training.evaluate import answer_matches, compute_metrics, evaluate, normalize_answer
 
 

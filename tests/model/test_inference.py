@@ -18,7 +18,8 @@ from model.network.config import LLMI3DConfig
 from model.network.heads import decode_boxes
 from model.network.inputs import PreparedInput
 from model.network.llmi3d import LLMI3D
-from model.pipeline.grounder import Box3DPrediction, Grounder
+from model.pipeline.grounder import Grounder
+from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput, letterbox
 from model.training.targets import prepare_training_input
 from tests.shared_data import shared_data_dir

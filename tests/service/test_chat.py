@@ -27,7 +27,9 @@ import websockets
 from servicekit import KITTI_K, LiveServer, ManualClock, SlowGrounder, serve, tiny_settings, until
 from websockets.exceptions import ConnectionClosed
 
-from model.pipeline.grounder import Box3DPrediction, Grounder, StepEvent
+from model.pipeline.generation import StepEvent
+from model.pipeline.grounder import Grounder
+from model.pipeline.prediction import Box3DPrediction
 from service.chat_engine import ChatEngine, ChatMetrics, GenerationError
 from service.protocol import Detection
 

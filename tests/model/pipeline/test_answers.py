@@ -10,7 +10,7 @@ import pytest
 
 from model.language.questions import parse_question
 from model.pipeline.answers import UNANSWERABLE, Found, NotFound, compose, heading, not_found
-from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.prediction import Box3DPrediction
 
 
 def box(x: float, y: float, z: float, size=(3.9, 1.5, 1.6), yaw: float = 0.0, label="car"):

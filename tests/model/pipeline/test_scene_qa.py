@@ -9,7 +9,7 @@ import pytest
 
 from model.pipeline.answers import UNANSWERABLE
 from model.pipeline.detector import Detection
-from model.pipeline.grounder import Box3DPrediction
+from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.scene_qa import (
     Candidate,
     Plan,
