@@ -256,6 +256,8 @@ def format_result(result: Any) -> str:
     ]
     if response.answer is not None:
         lines.append(f"answer: {response.answer}")
+    if (how := getattr(response, "resolution", None)) is not None:
+        lines.append(describe_resolution(how))
     for index, det in enumerate(response.detections, start=1):
         x, y, z = det.box_3d.center
         size = det.box_3d.size
@@ -267,6 +269,18 @@ def format_result(result: Any) -> str:
             f"yaw {yaw:.0f}°, 2D center ({det.center_2d[0]:.1f}, {det.center_2d[1]:.1f}) px"
         )
     return "\n".join(lines)
+
+
+def describe_resolution(how: Any) -> str:
+    """How a caption's first detection was chosen among its candidates, or why none was."""
+    category = how.category or "object"
+    if how.reason is not None:
+        return f"not found ({how.n_candidates} {category} candidate(s)): {how.reason}"
+    note = f"; {how.note}" if how.note else ""
+    return (
+        f"chosen: 1. the {how.relation} of {how.n_candidates} {category} candidate(s)"
+        f" (the others follow){note}"
+    )
 
 
 def run_ground(args: argparse.Namespace) -> int:

@@ -449,6 +449,16 @@
 
   // ------------------------------------------------------------------ results panel
 
+  // How a caption's first detection was chosen among its candidates (the response's
+  // `resolution`), or why there is none; "" for other prompts.
+  function describeResolution(how) {
+    if (!how) return "";
+    const category = how.category || "object";
+    if (how.reason) return ` Not found among ${how.n_candidates} ${category} candidate(s): ${how.reason}`;
+    const note = how.note ? ` (${how.note})` : "";
+    return ` Chosen: #1, the ${how.relation} of ${how.n_candidates} ${category} candidate(s)${note}; the others follow.`;
+  }
+
   function showResponse(body) {
     el.json.textContent = body ? JSON.stringify(body, null, 2) : "{}";
     el.table.innerHTML = "";
@@ -515,7 +525,7 @@
       render();
       const n = state.detections.length;
       const answer = body.answer ? ` Answer: ${body.answer}` : "";
-      setStatus(`${n} detection${n === 1 ? "" : "s"} in ${fmt(performance.now() - started, 0)} ms · ${body.model} · camera ${body.camera.source}.${answer}`, "ok");
+      setStatus(`${n} detection${n === 1 ? "" : "s"} in ${fmt(performance.now() - started, 0)} ms · ${body.model} · camera ${body.camera.source}.${answer}${describeResolution(body.resolution)}`, "ok");
     } catch (err) {
       setStatus(`Could not reach the server: ${err.message}`, "error");
     } finally {

@@ -150,3 +150,18 @@ def test_ground_unknown_model_exits_1(kitti_frame, capsys):
     argv = ["ground", str(kitti_frame.image_path), "--text", "x", "--model", "no-such-model"]
     assert main(argv) == 1
     assert "Model Unavailable" in capsys.readouterr().err
+
+
+def test_the_cli_says_how_a_caption_was_chosen_or_why_nothing_was() -> None:
+    from clients.commands import describe_resolution
+    from service.protocol import Resolution
+
+    chosen = Resolution(category="car", relation="2nd from the left", n_candidates=4)
+    assert describe_resolution(chosen) == (
+        "chosen: 1. the 2nd from the left of 4 car candidate(s) (the others follow)"
+    )
+    missing = Resolution(
+        category="bus", relation="nearest", n_candidates=0, reason="no bus was detected"
+    )
+    assert describe_resolution(missing).startswith("not found (0 bus candidate(s))")
+    assert describe_resolution(missing).endswith("no bus was detected")
