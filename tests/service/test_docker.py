@@ -227,8 +227,10 @@ def test_ground_the_kitti_frame_through_the_mapped_port(url: str, kitti_png: byt
     assert answer["model"] == "llmi3d-default"
     assert answer["image"] == {"width": 1242, "height": 375}
     assert answer["camera"]["source"] == "provided"
-    (detection,) = answer["detections"]
+    # A caption's candidates come back, the chosen one first, with how it was chosen.
+    detection, *others = answer["detections"]
     assert detection["depth"] > 0 and detection["box_3d"]["center"][2] == detection["depth"]
+    assert answer["resolution"]["n_candidates"] == 1 + len(others)
     # Twin: an undecodable image is a problem document, and the server keeps serving.
     bad = httpx.post(f"{url}/ground", json={**body, "image": "data:image/png;base64,AAAA"})
     assert bad.status_code == 400
