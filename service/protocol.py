@@ -250,7 +250,7 @@ class Timing(BaseModel):
 class Resolution(BaseModel):
     """How a caption's object was chosen among the candidates of its category (DESIGN §9)."""
 
-    category: str | None  # the category the caption names (None: it names none)
+    category: str | None = None  # the category the caption names (None: it names none)
     relation: str  # what singled it out, in words: "nearest", "2nd from the left", ...
     n_candidates: int  # how many of the category were found and grounded
     reason: str | None = None  # why nothing was chosen (then `detections` is empty)

@@ -122,18 +122,23 @@ def local_torch_wheel_dir() -> str | None:
 
 
 def local_detector_dir() -> str | None:
-    """The Objectron 2D detector's TFLite file that `make setup` unpacked, copied into the build
-    context (``DETECTOR_DIR``); None when there is none (the image then runs without it). The
-    COCO detector's files are not copied: with them in the image, in-flight requests during
-    `docker stop` got no answer with boxes in one run (docs/DEPLOY.md)."""
+    """The 2D detectors' files that `make setup` put in place (Objectron's TFLite file, the COCO
+    detector's nanodet.json + nanodet.bin), copied into the build context (``DETECTOR_DIR``);
+    None when there are none (the image then runs without a detector)."""
+    from model.pipeline.coco_detector import MODEL_FILE, WEIGHTS_FILE
+    from model.pipeline.coco_detector import default_dir as coco_dir
     from model.pipeline.detector import default_path
 
-    source = default_path()
-    if source is None or not source.is_file():
+    sources = [p for p in (default_path(),) if p is not None and p.is_file()]
+    coco = coco_dir()
+    if coco is not None and (coco / MODEL_FILE).is_file() and (coco / WEIGHTS_FILE).is_file():
+        sources += [coco / MODEL_FILE, coco / WEIGHTS_FILE]
+    if not sources:
         return None
     target = REPO / DETECTOR_DIR
     target.mkdir(exist_ok=True)
-    shutil.copy2(source, target / source.name)
+    for source in sources:
+        shutil.copy2(source, target / source.name)
     return DETECTOR_DIR
 
 

@@ -144,6 +144,7 @@ def test_dockerignore_keeps_the_context_small():
 
 
 IN_FLIGHT = 8
+BOX = [400.0, 160.0, 560.0, 240.0]  # a box prompt inside the KITTI frame
 
 
 @pytest.fixture(scope="module")
@@ -319,7 +320,11 @@ def test_docker_stop_answers_every_in_flight_request_and_exits_0(
     port = dockerkit.host_port(container)
     image = data_url(kitti_png)
     bodies = [
-        json.dumps({"image": image, "camera": KITTI_K, "prompt": {"text": f"r{i}"}}).encode()
+        # A box prompt: each answer carries its own caption as the label (a caption naming no
+        # object would be answered with no detection).
+        json.dumps(
+            {"image": image, "camera": KITTI_K, "prompt": {"text": f"r{i}", "box_2d": BOX}}
+        ).encode()
         for i in range(IN_FLIGHT)
     ]
     conns = [_hold_request(port, body) for body in bodies]

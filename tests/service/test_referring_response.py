@@ -58,3 +58,18 @@ async def test_the_response_says_how_it_was_chosen(grounder: Grounder) -> None:
     assert body["detections"] == []
     assert body["resolution"]["reason"] == "no dog was found"
     assert "resolution" not in boxed.json()  # box prompts: the response as before
+
+
+async def test_a_caption_that_names_no_object_is_answered_with_why(grounder: Grounder) -> None:
+    """A caption with no category, relation or colour ("r0", "friendship") is a 200 with no
+    detection and the reason, not a 500 (its resolution has no category)."""
+    camera = {"fx": 500.0, "fy": 510.0, "cx": 323.0, "cy": 238.0}
+    async with asgi_client(create_app(tiny_settings(), grounder=grounder)) as client:
+        for text in ("r0", "friendship"):
+            r = await client.post(
+                "/ground", json={"image": _png_url(), "camera": camera, "prompt": {"text": text}}
+            )
+            assert r.status_code == 200, r.text
+            body = r.json()
+            assert body["detections"] == [] and body["resolution"]["category"] is None
+            assert "names no object" in body["resolution"]["reason"]
