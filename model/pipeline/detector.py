@@ -459,15 +459,29 @@ def prompted_box(
     return None if found is None else detector.refine(image, found)
 
 
+def refine_all(detector: Any, image: np.ndarray, found: Sequence[Detection]) -> list[Detection]:
+    """Each of `found` (detections in `image`) read again zoomed (`refine`): in one
+    `refine_batch` where the detector reads in batches (the COCO one), else one by one."""
+    if not found:
+        return []
+    if hasattr(detector, "refine_batch"):
+        return list(detector.refine_batch([(image, d) for d in found]))
+    return [detector.refine(image, d) for d in found]
+
+
+def prompt_least_score(detector: Any, kind: str) -> float:
+    """The least score a detection needs for a prompt `kind` ("caption" or "point"): the
+    detector's own `prompt_min_score`, else `MIN_SCORE` (chosen for the Objectron detector)."""
+    return getattr(detector, "prompt_min_score", MIN_SCORE)[kind]
+
+
 def prompt_choice(
     detector: Any, detections: Sequence[Detection], caption: str, point: Sequence[float] | None
 ) -> Detection | None:
     """Of an image's detections, the one a caption or point prompt means among those scoring
     at least the prompt kind's least score (the detector's `prompt_min_score`, else
     `MIN_SCORE`), or None (`choose_detection`)."""
-    least = getattr(detector, "prompt_min_score", MIN_SCORE)[
-        "caption" if point is None else "point"
-    ]
+    least = prompt_least_score(detector, "caption" if point is None else "point")
     return choose_detection([d for d in detections if d.score >= least], caption, point)
 
 
@@ -542,4 +556,4 @@ def ground_from_detections(
 def ground_least_score(detector: Any) -> float:
     """The least score a detection needs to stand for the ground (`ground_from_detections`):
     the detector's caption threshold (its `prompt_min_score`, else `MIN_SCORE`)."""
-    return getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
+    return prompt_least_score(detector, "caption")

@@ -25,19 +25,20 @@ import torch
 from model import geometry
 from model.geometry.ground_plane import GroundEstimate, normalise_plane
 from model.geometry.size_priors import size_prior
-from model.language.referring import parse_caption
+from model.language.referring import ReferringExpression, parse_caption
 from model.network.config import LLMI3DConfig
 from model.network.inputs import PendingDetection, PreparedInput, Task
 from model.network.tokenizer import Tokenizer
 from model.pipeline.detector import (
-    MIN_SCORE,
     Detection,
     Detector,
     choose_detection,
     ground_from_detections,
     ground_least_score,
     prompt_choice,
+    prompt_least_score,
     prompted_box,
+    refine_all,
 )
 from model.pipeline.referring import ReferringPlan, keep_candidates, plan_caption
 from model.pipeline.region_reader import box_numbers, crop_region
@@ -271,19 +272,22 @@ def detect_pending(
         return out
     prompts = [p for i in waiting if (p := batch[i].pending) is not None]
     detections = detector.detect_batch([p.image for p in prompts])
-    least = getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
+    least = prompt_least_score(detector, "caption")
     scored: dict[int, list[Detection]] = {}
+    expressions: dict[int, ReferringExpression] = {}
+    chosen: dict[int, Detection | None] = {}  # a point prompt's detection
     to_refine: dict[int, tuple[np.ndarray, Detection]] = {}
     for k, p in enumerate(prompts):
         if not p.find_box:  # a box prompt: its own box stands
             continue
         if p.point_2d is not None:
-            found = prompt_choice(detector, detections[k], p.text, p.point_2d)
+            chosen[k] = found = prompt_choice(detector, detections[k], p.text, p.point_2d)
             wanted = [] if found is None else [found]
         else:
             scored[k] = [d for d in detections[k] if d.score >= least]
+            expressions[k] = parse_caption(p.text)
             top = choose_detection(scored[k], p.text)
-            kept = keep_candidates(parse_caption(p.text), scored[k])
+            kept = keep_candidates(expressions[k], scored[k])
             wanted = [d for d, _ in kept] + ([] if top is None else [top])
         for d in wanted:
             to_refine[id(d)] = (p.image, d)
@@ -310,9 +314,11 @@ def detect_pending(
                 text=p.text,
                 ground_plane=None if item.ground_plane is None else tuple(item.ground_plane),
             )
-            top, plan = caption_candidates(caption, scored[k], already, config, tokenizer, estimate)
+            top, plan = caption_candidates(
+                caption, scored[k], already, config, tokenizer, estimate, expressions[k]
+            )
             box = None if top is None else top.box
-        elif (found := prompt_choice(detector, detections[k], p.text, p.point_2d)) is not None:
+        elif (found := chosen[k]) is not None:
             box = refined[id(found)].box
         if box is None:
             out[i] = replace(item, pending=None, referring=plan, ground_estimate=estimate)
@@ -340,11 +346,11 @@ def _caption_candidates(
     """`caption_candidates` of the detector's detections of `item`'s image (one read, or
     `found_in` where the image was read already)."""
     found_in = detector.detect(item.image) if found_in is None else found_in
-    least = getattr(detector, "prompt_min_score", MIN_SCORE)["caption"]
+    least = prompt_least_score(detector, "caption")
     return caption_candidates(
         item,
         [d for d in found_in if d.score >= least],
-        lambda found: [detector.refine(item.image, d) for d in found],
+        lambda found: refine_all(detector, item.image, found),
         config,
         tokenizer,
         estimate,
@@ -358,13 +364,15 @@ def caption_candidates(
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
     estimate: GroundEstimate | None = None,
+    expression: ReferringExpression | None = None,
 ) -> tuple[Detection | None, ReferringPlan]:
     """A caption's detections (those above the caption score): the one today's rule picks
     (`choose_detection`: the top-scoring of its category, refined) and the plan that grounds
     every candidate as a box prompt (`model.pipeline.referring.plan_caption`); `refine` reads a
     list of detections again (zoomed) in one call, and each detection is refined at most once.
     A detector that reads a whole batch at once gives its detections of the image here too;
-    `estimate` is the image's estimated ground plane, which every candidate's box then uses."""
+    `estimate` is the image's estimated ground plane, which every candidate's box then uses;
+    `expression` the caption already parsed (`parse_caption`), if it was."""
     top = choose_detection(detections, item.text)
     memo: dict[int, Detection] = {}
 
@@ -379,7 +387,8 @@ def caption_candidates(
         prepared = prepare_input(boxed, config, tokenizer)
         return dataclasses.replace(prepared, detected=True, ground_estimate=estimate)
 
-    plan = plan_caption(parse_caption(item.text), detections, item.image, refine_all, read)
+    expression = parse_caption(item.text) if expression is None else expression
+    plan = plan_caption(expression, detections, item.image, refine_all, read)
     found = None if top is None else refine_all([top])[0]
     return found, plan
 

@@ -51,7 +51,13 @@ from model.pipeline.answers import (
     not_found,
     volume,
 )
-from model.pipeline.detector import MIN_SCORE, VEHICLES, Detection, Detector
+from model.pipeline.detector import (
+    VEHICLES,
+    Detection,
+    Detector,
+    prompt_least_score,
+    refine_all,
+)
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
@@ -319,7 +325,7 @@ class SceneQA:
         assert detector is not None
         # Every object of a named category is a candidate, resolved by where it is, as a point
         # prompt says where: the point prompt's least score (chosen on synthetic scenes).
-        least = getattr(detector, "prompt_min_score", MIN_SCORE)["point"]
+        least = prompt_least_score(detector, "point")
         found = [d for d in detector.detect(item.image) if d.score >= least]
         wanted: set[str | None] = {c for t in turns for c in t.categories}
         is_need = turns[-1].question.kind == "need"
@@ -346,11 +352,9 @@ class SceneQA:
             else:
                 reason = not_found(matches[0].category) if matches else UNANSWERABLE
         # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
-        keep = [
-            dataclasses.replace(c, detection=detector.refine(item.image, c.detection))
-            for c in candidates
-            if any(is_category(c, w) for w in wanted)
-        ]
+        kept = [c for c in candidates if any(is_category(c, w) for w in wanted)]
+        refined = refine_all(detector, item.image, [c.detection for c in kept])
+        keep = [dataclasses.replace(c, detection=d) for c, d in zip(kept, refined, strict=True)]
         inputs = tuple(
             self.grounder.prepare(
                 GroundingInput(
