@@ -192,6 +192,18 @@ def object_ref(words: str) -> ObjectRef:
         return ObjectRef(pronoun="it")
     if words in _OTHER:
         return ObjectRef(pronoun="other")
+    possessive = re.fullmatch(
+        r"(?:the (?:one|object|thing)|the (?P<noun>[a-z ]+?)|one)\s+(?:to|on|at) its\s+"
+        r"(?P<side>left|right)(?: side| hand side)?",
+        words,
+    )
+    if possessive:  # "the car to its left": left of it
+        noun = possessive.group("noun")
+        return ObjectRef(
+            caption=None if noun is None else f"the {noun}",
+            pronoun="it",
+            relation="left_of" if possessive.group("side") == "left" else "right_of",
+        )
     for said, relation in sorted(_RELATIONS.items(), key=lambda kv: -len(kv[0])):
         found = re.fullmatch(
             r"(?:the (?:one|object|thing)|the (?P<noun>[a-z ]+?)|one)\s+"
@@ -218,11 +230,13 @@ def _two(first: str, second: str) -> tuple[ObjectRef, ObjectRef]:
 _O = r"(?P<a>.+?)"
 _P = r"(?P<b>.+?)"
 _BE = r"(?:is|are|was|'s|s)"
-_FAR = r"(?:far(?: away| off| out)?|distant)"
+_FAR = r"(?:far(?: away| off| out| ahead| in front)?|distant)"
 _CLOSER = r"(?:closer|nearer|more near|less far)"
 _FARTHER = r"(?:farther|further|more distant|less close)(?: away| off| back)?"
 # "from the left" ends an ordinal ("the second car from the left"), it names no second object.
 _NOT_OBJECT = rf"(?:{_CAMERA}|the (?:left|right|front|back|far left|far right)(?: side| end)?)"
+# "to the left of it" places the object ("the car to the left of it"), it is not a second one.
+_SIDE_OF = r"the (?:left|right)(?: side| hand side)? of "
 _TO_CAMERA = r"(?:\s+(?:to|from)\s+" + _CAMERA + r")?"
 _BIGGER = r"(?:bigger|larger|greater|huger|more massive)"
 _SMALLER = r"(?:smaller|tinier|littler|less big)"
@@ -233,9 +247,20 @@ _RIGHT = r"(?:to the right of|right of|on the right of|on the right side of|righ
 _FRONT = r"(?:in front of|ahead of|before|nearer the camera than|closer to the camera than)"
 _BEHIND = r"(?:behind|in back of|at the back of|beyond|farther back than|further back than)"
 _METRES = r"(?:meters|m|feet|yards)"
+_WHICH = r"which(?: one| object| of (?:them|the two|these|those))?"
 _THAT_VERB = r"(?:is|are|does|do|can|could|would|will)"
 
 _FORMS: list[tuple[str, str]] = [
+    # -- one object's distance said as between the camera and it ("between me and the cyclist")
+    (
+        "distance",
+        rf"(?:(?:what|how much) {_BE} )?the (?:distance|space|gap) between {_CAMERA} and {_O}",
+    ),
+    (
+        "distance",
+        rf"(?:(?:what|how much) {_BE} )?the (?:distance|space|gap) between {_O} and {_CAMERA}",
+    ),
+    ("distance", rf"how {_FAR} apart {_BE} {_CAMERA} and {_O}"),
     # -- two objects: distance between
     (
         "distance_between",
@@ -244,13 +269,16 @@ _FORMS: list[tuple[str, str]] = [
     ("distance_between", rf"(?:the )?(?:distance|space|gap) between {_O} and {_P}"),
     ("distance_between", rf"how {_FAR} apart {_BE} {_O} and {_P}"),
     ("distance_between", rf"how many {_METRES} (?:apart )?{_BE} {_O} (?:from|and) {_P}(?: apart)?"),
-    ("distance_between", rf"how {_FAR} {_BE} {_O} (?:from|to) (?!{_NOT_OBJECT}$){_P}"),
-    ("distance_between", rf"what {_BE} the distance (?:from|of) {_O} to (?!{_NOT_OBJECT}$){_P}"),
+    ("distance_between", rf"how {_FAR} {_BE} {_O} (?:from|to) (?!{_NOT_OBJECT}$|{_SIDE_OF}){_P}"),
+    (
+        "distance_between",
+        rf"what {_BE} the distance (?:from|of) {_O} to (?!{_NOT_OBJECT}$|{_SIDE_OF}){_P}",
+    ),
     # -- comparisons asked as a choice
-    ("closer", rf"which {_BE} {_CLOSER}{_TO_CAMERA},? {_O},? or {_P}"),
-    ("farther", rf"which {_BE} {_FARTHER}{_TO_CAMERA},? {_O},? or {_P}"),
-    ("bigger", rf"which {_BE} {_BIGGER},? {_O},? or {_P}"),
-    ("taller", rf"which {_BE} {_TALLER},? {_O},? or {_P}"),
+    ("closer", rf"{_WHICH} {_BE} {_CLOSER}{_TO_CAMERA}[,:]? {_O},? or {_P}"),
+    ("farther", rf"{_WHICH} {_BE} {_FARTHER}{_TO_CAMERA}[,:]? {_O},? or {_P}"),
+    ("bigger", rf"{_WHICH} {_BE} {_BIGGER}[,:]? {_O},? or {_P}"),
+    ("taller", rf"{_WHICH} {_BE} {_TALLER}[,:]? {_O},? or {_P}"),
     # -- yes / no comparisons
     ("closer", rf"(?:is|are) {_O} {_CLOSER}{_TO_CAMERA} than {_P}"),
     ("closer", rf"(?:is|are) {_O} {_CLOSER} to {_CAMERA} than {_P}(?: is| are)?"),
@@ -269,6 +297,14 @@ _FORMS: list[tuple[str, str]] = [
     (
         "right_of",
         rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting )?{_RIGHT} {_P}",
+    ),
+    (
+        "left_of",
+        rf"(?:is|are) {_O} (?:further|farther|more) (?:to the )?left than {_P}(?: is| are)?",
+    ),
+    (
+        "right_of",
+        rf"(?:is|are) {_O} (?:further|farther|more) (?:to the )?right than {_P}(?: is| are)?",
     ),
     ("left_of", rf"(?:is|are) {_O} on {_P}'s left(?: side| hand side)?"),
     ("right_of", rf"(?:is|are) {_O} on {_P}'s right(?: side| hand side)?"),

@@ -152,3 +152,47 @@ def test_a_question_that_is_not_text_is_refused() -> None:
 def test_object_refs_need_words_or_a_pronoun() -> None:
     with pytest.raises(ValueError):
         ObjectRef()
+
+
+@pytest.mark.parametrize(
+    ("text", "kind", "objects"),
+    [
+        # the camera as one end of a "distance between" is a distance to the other
+        ("What's the distance between me and the cyclist?", "distance", ["the cyclist"]),
+        ("what is the distance between the van and the camera", "distance", ["the van"]),
+        ("How far ahead is the truck?", "distance", ["the truck"]),
+        # a choice with "which one" / "which of them" and a colon
+        (
+            "Which one is closer to us: the car or the pedestrian?",
+            "closer",
+            ["the car", "the pedestrian"],
+        ),
+        ("Which of them is bigger, the bus or the van?", "bigger", ["the bus", "the van"]),
+        # "further left than" compares sides, not depths
+        ("Is the car further left than the van?", "left_of", ["the car", "the van"]),
+        ("Is the bus more to the right than the truck is?", "right_of", ["the bus", "the truck"]),
+        # "to the left of X" places the object: not a distance between it and "the left of X"
+        (
+            "How far is the car to the left of the van?",
+            "distance",
+            ["the car to the left of the van"],
+        ),
+        ("How far is the van from the cyclist?", "distance_between", ["the van", "the cyclist"]),
+    ],
+)
+def test_other_wordings_of_distances_and_comparisons(
+    text: str, kind: str, objects: list[str]
+) -> None:
+    q = parse_question(text)
+    assert q.kind == kind, text
+    assert captions(q) == objects, text
+
+
+def test_the_one_to_its_side_is_a_relation_to_the_earlier_object() -> None:
+    q = parse_question(
+        "What about the car to its left?", previous=parse_question("How far is the van?")
+    )
+    assert q.kind == "distance"
+    assert q.objects == (ObjectRef(caption="the car", pronoun="it", relation="left_of"),)
+    q = parse_question("how tall is the one on its right")
+    assert q.objects == (ObjectRef(pronoun="it", relation="right_of"),)
