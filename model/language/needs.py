@@ -113,6 +113,7 @@ USES: dict[str, tuple[str, ...]] = {
     "van": (
         "a van to move furniture or carry goods in one trip",
         "a van for moving house or delivering parcels",
+        "a minivan that seats a large family or a group with their luggage",
     ),
     "truck": (
         "a truck that carries a heavy load of cargo",
@@ -134,6 +135,7 @@ USES: dict[str, tuple[str, ...]] = {
     "pedestrian": (
         "a pedestrian, a person walking",
         "someone on foot who could give directions",
+        "a person crossing the road or walking on the pavement",
     ),
     "traffic cone": ("a traffic cone marking road works or a closed lane",),
     "barrier": ("a barrier that blocks the road",),

@@ -33,6 +33,8 @@ def matcher() -> NeedMatcher:
         ("We are moving flat tomorrow, what would carry the sofa and the boxes?", STREET, "van"),
         ("Which vehicle could take fifty tourists on a tour?", STREET, "bus"),
         ("Who is pedalling along the street?", STREET, "cyclist"),
+        ("Which vehicle would fit eight people and their luggage?", STREET, "van"),
+        ("Who might be crossing the road?", STREET, "pedestrian"),
     ],
 )
 def test_a_need_finds_the_object_that_meets_it(
