@@ -360,9 +360,14 @@ async def ground_point(
 
 
 async def chat_point(
-    url: str, image: str, sessions: int, warmup_s: float, seconds: float
+    url: str,
+    image: str,
+    sessions: int,
+    warmup_s: float,
+    seconds: float,
+    question: str = QUESTION,
 ) -> dict[str, Any]:
-    """`sessions` WebSockets, each asking question after question until the stop time."""
+    """`sessions` WebSockets, each asking `question` again and again until the stop time."""
     now = time.perf_counter()
     window = Window(now + warmup_s, now + warmup_s + seconds)
     token_times: list[float] = []  # arrival of each streamed token (deltas + the box step)
@@ -386,7 +391,7 @@ async def chat_point(
                     await ws.send(update)
                     await ws.recv()  # session.updated
                     rid = f"s{i}-{turn}"
-                    text = f"{QUESTION} ({turn})"
+                    text = f"{question} ({turn})"
                     started = time.perf_counter()
                     await ws.send(
                         json.dumps({"type": "chat.message", "text": text, "request_id": rid})
@@ -416,6 +421,7 @@ async def chat_point(
     return {
         "sessions": sessions,
         "answers": len(answers),
+        "answers_per_s": round(len(answers) / seconds, 3),
         "tokens_per_s": round(tokens / seconds, 2),
         "ttft_p50_ms": ms(percentile(ttfts, 50)),
         "ttft_p99_ms": ms(percentile(ttfts, 99)),
