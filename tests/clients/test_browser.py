@@ -238,3 +238,60 @@ def _data_url(path: Path) -> str:
     import base64
 
     return "data:image/png;base64," + base64.b64encode(path.read_bytes()).decode()
+
+
+@pytest.fixture(scope="module")
+def structured_server():
+    """The shipped default: VQA answered from the 3D boxes (model/pipeline/scene_qa.py)."""
+    from tests.service.servicekit import serve, tiny_settings
+
+    with serve(tiny_settings(model="default", preprocess_processes=0, max_wait_ms=5)) as live:
+        assert live.app.state.grounding.structured_vqa
+        yield live
+
+
+def test_the_demo_chat_answers_from_the_boxes_as_the_api_does(
+    browser, structured_server, kitti_frame
+):
+    """The demo's chat, follow-up included, says what /v1/chat/completions says for the same
+    image bytes and history (the page sends the file as it is, with no camera)."""
+    import base64
+
+    from selenium.webdriver.common.by import By
+
+    driver = browser
+    _open(driver, structured_server, kitti_frame, None)
+    questions = ("How far away is the nearest car?", "And how tall is it?")
+    for n, question in enumerate(questions, start=1):
+        driver.find_element(By.ID, "chat-input").send_keys(question)
+        driver.find_element(By.ID, "chat-send").click()
+        _wait(
+            driver,
+            lambda d, n=n: (
+                len(d.find_elements(By.CSS_SELECTOR, ".msg.user")) == n
+                and not d.find_elements(By.CSS_SELECTOR, ".msg.assistant.streaming")
+            ),
+            timeout=120,
+        )
+    shown = driver.execute_script(
+        "return [...document.querySelectorAll('.msg.user ~ .msg.assistant')]"
+        ".map(b => b.firstChild.textContent);"
+    )
+    url = "data:image/png;base64," + base64.b64encode(kitti_frame.image_path.read_bytes()).decode()
+    said: list[str] = []
+    messages: list[dict] = []
+    for question in questions:
+        content: list[dict] = [{"type": "text", "text": question}]
+        if not messages:
+            content.insert(0, {"type": "image_url", "image_url": {"url": url}})
+        messages.append({"role": "user", "content": content})
+        with structured_server.client() as client:
+            r = client.post("/v1/chat/completions", json={"model": "x", "messages": messages})
+        assert r.status_code == 200, r.text
+        said.append(r.json()["llmi3d"]["answer"])  # the content adds the detections' JSON
+        messages.append(
+            {"role": "assistant", "content": r.json()["choices"][0]["message"]["content"]}
+        )
+    assert shown == said
+    assert " m" in said[0] and "tall" in said[1]  # a distance, then the same car's height
+    _screenshot(driver, "chat-structured.png")
