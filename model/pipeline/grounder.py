@@ -60,6 +60,7 @@ from model.network.tokenizer import Tokenizer
 from model.pipeline.detector import Detector, batch_detection
 from model.pipeline.detectors import load_detector
 from model.pipeline.generation import GenerationMixin
+from model.pipeline.indoor_finder import IndoorFinder
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import (
     ESTIMATE_GROUND_FOR_BOXES,
@@ -115,6 +116,9 @@ class Grounder(GenerationMixin):
         self.region: RegionModel | None = None
         # The 2D detector that gives captions and points a box to fit (model/pipeline/detector.py).
         self.detector: Detector | None = None
+        # Boxes of indoor categories the detector lacks, from the region reader's ImageNet head
+        # (model/pipeline/indoor_finder.py), for captions naming one.
+        self.finder: IndoorFinder | None = None
         # Whether a box prompt without a plane also runs the detector to estimate one
         # (`prepare_input`'s estimate_ground).
         self.estimate_ground = ESTIMATE_GROUND_FOR_BOXES
@@ -190,6 +194,7 @@ class Grounder(GenerationMixin):
         if region is not None:
             grounder.region = load_region(region).to(grounder.device)
             grounder.detector = load_detector(parallel=detector_threads)
+            grounder.finder = IndoorFinder(grounder.region.backbone)
         if answers == "structured" and grounder.detector is not None:
             grounder.vqa_answers = "structured"
         return grounder
@@ -214,8 +219,9 @@ class Grounder(GenerationMixin):
         for all of a batch's caption and point boxes in one batched forward."""
         later = self.detects_in_batches
         detector = None if later else self.detector
+        finder = None if detector is None else self.finder
         return prepare_input(
-            item, self.config, self.tokenizer, detector, later, self.estimate_ground
+            item, self.config, self.tokenizer, detector, later, self.estimate_ground, finder
         )
 
     @property
@@ -239,7 +245,7 @@ class Grounder(GenerationMixin):
         for item in batch:
             if item.task != "ground":
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
-        batch = detect_pending(batch, self.detector, self.config, self.tokenizer)
+        batch = detect_pending(batch, self.detector, self.config, self.tokenizer, self.finder)
         rows: list[PreparedInput] = []
         spans: list[tuple[int, int]] = []
         for item in batch:

@@ -67,11 +67,21 @@ def kinds(
 ) -> list[dict[str, float]]:
     """For each (x1, y1, x2, y2) box of `image` ((H, W, 3) uint8 RGB): each category's summed
     ImageNet probability."""
-    if not boxes:
+    return kinds_of_crops(backbone, [(image, box) for box in boxes], classes)
+
+
+def kinds_of_crops(
+    backbone: EfficientNetLite,
+    crops_of: Sequence[tuple[np.ndarray, Sequence[float]]],
+    classes: Mapping[str, tuple[int, ...]] = VEHICLE_CLASSES,
+) -> list[dict[str, float]]:
+    """`kinds` of (image, box) pairs from any images, all crops in one classifier call."""
+    if not crops_of:
         return []
-    crops = [crop_region(image, box, side=IMAGENET_SIDE) for box in boxes]
+    crops = [crop_region(image, box, side=IMAGENET_SIDE) for image, box in crops_of]
     with torch.inference_mode():
-        probs = backbone.classify(crop_tensor(crops)).softmax(-1).numpy()  # (N, 1000)
+        x = crop_tensor(crops).to(backbone._fc.weight.device)
+        probs = backbone.classify(x).softmax(-1).cpu().numpy()  # (N, 1000)
     return [{name: float(p[list(ids)].sum()) for name, ids in classes.items()} for p in probs]
 
 

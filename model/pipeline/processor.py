@@ -40,6 +40,7 @@ from model.pipeline.detector import (
     prompted_box,
     refine_all,
 )
+from model.pipeline.indoor_finder import FindRequest, IndoorFinder, missing_categories
 from model.pipeline.referring import ReferringPlan, keep_candidates, plan_caption
 from model.pipeline.region_reader import box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
@@ -184,6 +185,7 @@ def prepare_input(
     detector: Detector | None = None,
     detect_later: bool = False,
     estimate_ground: bool | None = None,
+    finder: IndoorFinder | None = None,
 ) -> PreparedInput:
     """`Grounder.prepare` without a Grounder (thread-safe, CPU only).
 
@@ -194,7 +196,9 @@ def prepare_input(
     request, the detector's ground-standing objects estimate one
     (`model.pipeline.detector.ground_from_detections`): wherever the detector runs for the
     prompt's box (here or in `detect_pending`), and for a box prompt here with `estimate_ground`
-    (default `ESTIMATE_GROUND_FOR_BOXES`)."""
+    (default `ESTIMATE_GROUND_FOR_BOXES`). With a `finder`, a caption naming an indoor
+    category the detector did not find also gets the finder's boxes of it
+    (model/pipeline/indoor_finder.py)."""
     if item.task not in ("ground", "vqa"):
         raise ValueError(f"task must be 'ground' or 'vqa', got {item.task!r}")
     if not item.text.strip() and item.box_2d is None and item.point_2d is None:
@@ -214,7 +218,7 @@ def prepare_input(
         if box is None:
             if item.point_2d is None:
                 found, plan = _caption_candidates(
-                    item, config, tokenizer, detector, detections, estimate
+                    item, config, tokenizer, detector, detections, estimate, finder
                 )
             else:
                 found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
@@ -252,7 +256,11 @@ def prepare_input(
 
 
 def detect_pending(
-    batch: list[PreparedInput], detector: Any, config: LLMI3DConfig, tokenizer: Tokenizer
+    batch: list[PreparedInput],
+    detector: Any,
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+    finder: IndoorFinder | None = None,
 ) -> list[PreparedInput]:
     """`batch` with every `pending` prompt's 2D box looked for, in two batched detector calls:
     ALL their images in one `detector.detect_batch`, then every box to read again (a point
@@ -261,7 +269,10 @@ def detect_pending(
     plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
     `prepare_input` makes it; where the request gave no ground plane, each image's detections
     also estimate it (`ground_from_detections`), for a box prompt that waits only for that
-    (`PendingDetection.find_box` False) too. Without a detector the prompts stay boxless."""
+    (`PendingDetection.find_box` False) too. Without a detector the prompts stay boxless.
+    With a `finder`, the captions naming indoor categories the detector did not find get its
+    boxes of them as candidates (model/pipeline/indoor_finder.py: all of the batch's in one
+    `find_batch`), which are not read again."""
     waiting = [i for i, item in enumerate(batch) if item.pending is not None]
     if not waiting:
         return batch
@@ -278,20 +289,25 @@ def detect_pending(
     chosen: dict[int, Detection | None] = {}  # a point prompt's detection
     to_refine: dict[int, tuple[np.ndarray, Detection]] = {}
     for k, p in enumerate(prompts):
+        if p.find_box and p.point_2d is None:
+            scored[k] = [d for d in detections[k] if d.score >= least]
+            expressions[k] = parse_caption(p.text)
+    found_indoors = _find_indoors(finder, prompts, scored, expressions)
+    for k, p in enumerate(prompts):
         if not p.find_box:  # a box prompt: its own box stands
             continue
         if p.point_2d is not None:
             chosen[k] = found = prompt_choice(detector, detections[k], p.text, p.point_2d)
             wanted = [] if found is None else [found]
         else:
-            scored[k] = [d for d in detections[k] if d.score >= least]
-            expressions[k] = parse_caption(p.text)
             top = choose_detection(scored[k], p.text)
             kept = keep_candidates(expressions[k], scored[k])
             wanted = [d for d, _ in kept] + ([] if top is None else [top])
         for d in wanted:
-            to_refine[id(d)] = (p.image, d)
+            if id(d) not in found_indoors:
+                to_refine[id(d)] = (p.image, d)
     refined = dict(zip(to_refine, detector.refine_batch(list(to_refine.values())), strict=True))
+    refined |= found_indoors
 
     def already(found: Sequence[Detection]) -> list[Detection]:
         return [refined[id(d)] for d in found]
@@ -335,6 +351,29 @@ def detect_pending(
     return out
 
 
+def _find_indoors(
+    finder: IndoorFinder | None,
+    prompts: Sequence[PendingDetection],
+    scored: dict[int, list[Detection]],
+    expressions: dict[int, ReferringExpression],
+) -> dict[int, Detection]:
+    """The finder's detections of each caption's indoor categories that its detections lack
+    (`missing_categories`), added to `scored` in place, all looked for in one `find_batch`;
+    → those detections by id (they stand as found: nothing reads them again)."""
+    if finder is None:
+        return {}
+    asks = {k: missing_categories(expressions[k], scored[k]) for k in expressions}
+    asks = {k: c for k, c in asks.items() if c}
+    if not asks:
+        return {}
+    found = finder.find_batch([FindRequest(prompts[k].image, c) for k, c in asks.items()])
+    out: dict[int, Detection] = {}
+    for k, extra in zip(asks, found, strict=True):
+        scored[k] = [*scored[k], *extra]
+        out |= {id(d): d for d in extra}
+    return out
+
+
 def _caption_candidates(
     item: GroundingInput,
     config: LLMI3DConfig,
@@ -342,19 +381,24 @@ def _caption_candidates(
     detector: Detector,
     found_in: Sequence[Detection] | None = None,
     estimate: GroundEstimate | None = None,
+    finder: IndoorFinder | None = None,
 ) -> tuple[Detection | None, ReferringPlan]:
     """`caption_candidates` of the detector's detections of `item`'s image (one read, or
-    `found_in` where the image was read already)."""
+    `found_in` where the image was read already), with the `finder`'s as `detect_pending`
+    adds them."""
     found_in = detector.detect(item.image) if found_in is None else found_in
     least = prompt_least_score(detector, "caption")
-    return caption_candidates(
-        item,
-        [d for d in found_in if d.score >= least],
-        lambda found: refine_all(detector, item.image, found),
-        config,
-        tokenizer,
-        estimate,
-    )
+    expression = parse_caption(item.text)
+    scored = {0: [d for d in found_in if d.score >= least]}
+    pending = PendingDetection(item.image, item.text, None)
+    indoors = _find_indoors(finder, [pending], scored, {0: expression})
+
+    def refine(found: Sequence[Detection]) -> list[Detection]:
+        again = refine_all(detector, item.image, [d for d in found if id(d) not in indoors])
+        read = iter(again)
+        return [indoors[id(d)] if id(d) in indoors else next(read) for d in found]
+
+    return caption_candidates(item, scored[0], refine, config, tokenizer, estimate, expression)
 
 
 def caption_candidates(

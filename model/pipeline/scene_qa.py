@@ -270,33 +270,28 @@ def _name(candidate: Candidate) -> str:
 
 
 class _Proposals:
-    """Objects of the categories the detector does not know (a lamp, a projector, a switch):
-    the detector's boxes at any class (its scores down to PROPOSAL_SCORE, the likeliest
-    MAX_PROPOSALS), each read by the ImageNet classifier (model/pipeline/imagenet_kinds.py)
-    once, on first use; a category's best box is taken at PRESUPPOSED_KIND or more."""
+    """Objects of the categories the detector does not know (a lamp, a projector, a switch),
+    found by the grounder's indoor finder (model/pipeline/indoor_finder.py: class activation
+    regions verified by the ImageNet classifier), with the detector's boxes at any class (its
+    scores down to PROPOSAL_SCORE, the likeliest MAX_PROPOSALS) verified beside them; each
+    category looked for once, on first use; its best verified box is taken."""
 
     def __init__(self, grounder: Grounder, detector: Detector, image: np.ndarray) -> None:
         self.grounder, self.detector, self.image = grounder, detector, image
-        self._read: list[tuple[Detection, dict[str, float]]] | None = None
+        self._boxes: list[tuple[float, float, float, float]] | None = None
+        self._found: dict[str, list[Detection]] = {}
 
     def best(self, category: str) -> list[Candidate]:
-        if category not in INDOOR_CLASSES or self.grounder.region is None:
+        finder = self.grounder.finder
+        if category not in INDOOR_CLASSES or finder is None:
             return []
-        if self._read is None:
-            if "min_score" not in inspect.signature(self.detector.detect).parameters:
-                self._read = []  # a detector that gives no low-score boxes: no proposals
-                return []
-            boxes = self.detector.detect(self.image, min_score=PROPOSAL_SCORE)[:MAX_PROPOSALS]
-            scores = kinds(
-                self.grounder.region.backbone, self.image, [d.box for d in boxes], INDOOR_CLASSES
-            )
-            self._read = list(zip(boxes, scores, strict=True))
-        if not self._read:
-            return []
-        box, scores = max(self._read, key=lambda read: read[1][category])
-        if scores[category] < PRESUPPOSED_KIND:
-            return []
-        return [Candidate(box, category, kinds=scores)]
+        if self._boxes is None:
+            low = "min_score" in inspect.signature(self.detector.detect).parameters
+            found = self.detector.detect(self.image, min_score=PROPOSAL_SCORE) if low else []
+            self._boxes = [d.box for d in found[:MAX_PROPOSALS]]
+        if category not in self._found:
+            self._found[category] = finder.find(self.image, [category], self._boxes)
+        return [Candidate(d, category) for d in self._found[category][:1]]
 
 
 class SceneQA:
