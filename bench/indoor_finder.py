@@ -4,8 +4,9 @@
 objects, never on real_dev: shared/data/kitti_000007 (a street) and the scikit-image
 photographs the training textures use (model/data/photos.py: an astronaut, a cat, a coffee cup,
 a rocket launch, brick, gravel and grass). Every category of `INDOOR_CLASSES` is looked for in
-each with no threshold; the highest verified score per category and overall is reported (a
-threshold above it accepts none of these false finds).
+each with no threshold, its proposals the activation regions and the 2D detector's boxes as
+the caption path gives them (`processor.detector_proposals`); the highest verified score per
+category and overall is reported (a threshold above it accepts none of these false finds).
 
 `--latency`: the extra time of a caption naming a category the detector lacks (the finder runs)
 over one it covers (the finder does not run), in-process through `Grounder.prepare` +
@@ -38,15 +39,19 @@ KITTI = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti_000007"
 def negatives() -> dict[str, Any]:
     from model.data.photos import PHOTO_FILES, load_photos
     from model.network.efficientnet import load_pretrained
+    from model.pipeline.detectors import load_detector
     from model.pipeline.indoor_finder import IndoorFinder
+    from model.pipeline.processor import detector_proposals
 
     images = {"kitti_000007": cv2.cvtColor(cv2.imread(str(KITTI)), cv2.COLOR_BGR2RGB)}
     images |= dict(zip(PHOTO_FILES, load_photos(), strict=False))
     finder = IndoorFinder(load_pretrained().fold_batch_norms(), least=0.0)
+    detector = load_detector()
     categories = sorted(finder.categories)
     best: dict[str, dict[str, Any]] = {}
     for name, image in images.items():
-        for d in finder.find(image, categories):
+        extra = detector_proposals(detector.detect(image)) if detector is not None else ()
+        for d in finder.find(image, categories, extra):
             if d.score > best.get(d.category or "", {}).get("score", -1.0):
                 best[d.category or ""] = {"score": d.score, "image": name, "box": d.box}
     overall = max(best.values(), key=lambda b: b["score"])

@@ -40,6 +40,13 @@ detection is the right object (`right_object`: 2D IoU >= 0.5 with the dataset bo
 
     python bench/real_photos.py --model default --prompt referring \
         --data ../shared/data/real_dev/annotations.json      # referring.json beside it
+
+`--prompt intents` (issue 25) asks real_dev's `intents.json` needs ("what should I switch on to
+read?") through the structured answerer (model/pipeline/scene_qa.py, in this process) and scores
+them as bench/vqa_real.py `--intents` does: the answer's first detection is the right object
+when the 2D IoU of its projected box (clipped to the image) with the object's dataset box is at
+least 0.5, and its 3D IoU gives Acc@0.25; beside it, the box prompt (the object's dataset box,
+"the <category>") on the same objects. Writes bench/results/real_photos_intents-MODEL.json.
 """
 
 from __future__ import annotations
@@ -355,20 +362,30 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--log", default=str(RESULTS / "real_photos_runs.jsonl"), help="run log")
     p.add_argument(
         "--prompt",
-        choices=("all", "referring"),
+        choices=("all", "referring", "intents"),
         default="all",
-        help="all: box, point and caption rows; referring: referring.json's captions (issue 23)",
+        help="all: box, point and caption rows; referring: referring.json's captions (issue 23); "
+        "intents: intents.json's needs through the structured answerer (issue 25)",
+    )
+    p.add_argument(
+        "--no-finder",
+        action="store_true",
+        help="turn the indoor finder off (model/pipeline/indoor_finder.py): the run before it",
     )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads or 1)
     samples = list(load_dataset(f"real:{args.data}"))
     grounder = load_grounder(args.model)
+    if args.no_finder:
+        grounder.finder = None
     if args.region:
         from model.pipeline.region_reader import load_region
 
         grounder.region = load_region(args.region).to(grounder.device)
     if args.prompt == "referring":
         return _main_referring(args, grounder, samples)
+    if args.prompt == "intents":
+        return _main_intents(args, grounder, samples)
     rows: dict[str, Any] = {}
     boxes: dict[str, list[Box3DPrediction]] = {}
     for kind in KINDS:
@@ -468,6 +485,107 @@ def _main_referring(args: argparse.Namespace, grounder: Any, samples: list[Groun
             f"|dZ| {row['DepthError']:.2f} (med {row['DepthErrorMedian']:.2f})  n {row['n']}\n"
         )
     sys.stdout.write(f"{json.dumps(result['shares'])}\n{json.dumps(result['ratios'])}\n")
+    return 0
+
+
+def intents(grounder: Any, samples: Sequence[GroundingSample], questions: Sequence[dict[str, Any]]):
+    """The `--prompt intents` rows (module docstring): `samples` are the questions' objects."""
+    import dataclasses
+
+    from model.geometry.box_fit import clip_extent, projected_extent
+    from model.geometry.iou3d import box3d_iou
+    from model.pipeline.processor import GroundingInput
+    from model.pipeline.scene_qa import SceneQA
+    from model.training.evaluate import BoxArrays
+
+    if grounder.detector is None:
+        raise SystemExit("--prompt intents needs the 2D detector (`make setup`)")
+    qa = SceneQA(grounder)
+    t = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+
+    def judge(pred: Box3DPrediction | None, s: GroundingSample) -> tuple[float, bool]:
+        if pred is None:
+            return 0.0, False
+        truth = BoxArrays.from_annotations([s.object]).corners().to(torch.float64)
+        mine = BoxArrays.from_predictions([pred]).corners().to(torch.float64)
+        extent = projected_extent(
+            t([pred.center]), t([pred.size]), t([pred.rotation]), t([s.scene.K])
+        )
+        drawn = clip_extent(extent, t([s.scene.image.shape[1::-1]]))[0].tolist()
+        return float(box3d_iou(mine, truth)[0]), _iou_2d(drawn, s.object.bbox_2d) >= 0.5
+
+    rows = []
+    boxed = [
+        dataclasses.replace(_with_box(s), text=f"the {q['category']}")
+        for s, q in zip(samples, questions, strict=True)
+    ]
+    box_preds, _ = ground_batched(grounder, boxed, "box")
+    for s, q, box_pred in zip(samples, questions, box_preds, strict=True):
+        item = GroundingInput(image=s.scene.image, K=s.scene.K, text=q["question"], task="vqa")
+        answer = qa.answer(item)
+        first = answer.used[0] if answer.used else None
+        iou, right = judge(first, s)
+        box_iou, _ = judge(box_pred, s)
+        rows.append(
+            {
+                **q,
+                "reply": answer.text,
+                "label": None if first is None else first.label,
+                "iou3d": iou,
+                "right_object": right,
+                "box_prompt_iou3d": box_iou,
+            }
+        )
+    n = len(rows)
+    return {
+        "right_object": sum(r["right_object"] for r in rows),
+        "n": n,
+        "acc25": sum(r["iou3d"] >= 0.25 for r in rows) / n,
+        "box_prompt_acc25": sum(r["box_prompt_iou3d"] >= 0.25 for r in rows) / n,
+        "rows": rows,
+    }
+
+
+def _main_intents(args: argparse.Namespace, grounder: Any, samples: list[GroundingSample]) -> int:
+    from model.training.metrics import json_safe
+
+    questions = json.loads((Path(args.data).parent / "intents.json").read_text())["questions"]
+    by_key = {}
+    for s in samples:
+        j = next(j for j, o in enumerate(s.scene.objects) if o is s.object)
+        by_key[(s.scene.image_id.split("/", 1)[-1], j)] = s
+    chosen = [by_key[(q["image"], int(q["index"]))] for q in questions]
+    result = {
+        "model": grounder.name,
+        "detector": type(grounder.detector).__name__,
+        "finder": type(grounder.finder).__name__ if grounder.finder is not None else None,
+        "data": args.data,
+        **intents(grounder, chosen, questions),
+    }
+    name = Path(args.model).stem if args.model.endswith(".safetensors") else args.model
+    out = Path(args.out) if args.out else RESULTS / f"real_photos_intents-{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(json_safe(result), indent=2) + "\n")
+    log = {
+        "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "model": grounder.name,
+        "data": args.data,
+        "prompt": "intents",
+        "note": args.note,
+        "intents_right_object": result["right_object"],
+        "intents_acc25": result["acc25"],
+    }
+    with Path(args.log).open("a") as f:
+        f.write(json.dumps(log) + "\n")
+    for r in result["rows"]:
+        sys.stdout.write(
+            f"{r['category']:14s} right {r['right_object']!s:5s} IoU3D {r['iou3d']:.2f} "
+            f"(box prompt {r['box_prompt_iou3d']:.2f})  {r['reply']}\n"
+        )
+    sys.stdout.write(
+        f"intents: right object {result['right_object']}/{result['n']}, Acc@0.25 "
+        f"{result['acc25']:.2f} (box prompt {result['box_prompt_acc25']:.2f})\n"
+    )
     return 0
 
 

@@ -49,6 +49,9 @@ from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt
 # objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
 # and point prompts); a box prompt only with this on: the detector pass makes it 3-5x slower.
 ESTIMATE_GROUND_FOR_BOXES = False
+# The most of an image's detections (any class) the indoor finder verifies beside its own
+# activation regions (model/pipeline/indoor_finder.py): each is one crop (a priori, not tuned).
+MAX_DETECTOR_PROPOSALS = 8
 
 
 @dataclass(frozen=True)
@@ -366,12 +369,23 @@ def _find_indoors(
     asks = {k: c for k, c in asks.items() if c}
     if not asks:
         return {}
-    found = finder.find_batch([FindRequest(prompts[k].image, c) for k, c in asks.items()])
+    found = finder.find_batch(
+        [FindRequest(prompts[k].image, c, detector_proposals(scored[k])) for k, c in asks.items()]
+    )
     out: dict[int, Detection] = {}
     for k, extra in zip(asks, found, strict=True):
         scored[k] = [*scored[k], *extra]
         out |= {id(d): d for d in extra}
     return out
+
+
+def detector_proposals(
+    detections: Sequence[Detection],
+) -> tuple[tuple[float, float, float, float], ...]:
+    """An image's detections of any class as the finder's class-agnostic proposals (a
+    bookshelf may be detected as an oven), the likeliest `MAX_DETECTOR_PROPOSALS`."""
+    ranked = sorted(detections, key=lambda d: -d.score)[:MAX_DETECTOR_PROPOSALS]
+    return tuple(d.box for d in ranked)
 
 
 def _caption_candidates(

@@ -274,10 +274,18 @@ class _Proposals:
     found by the grounder's indoor finder (model/pipeline/indoor_finder.py: class activation
     regions verified by the ImageNet classifier), with the detector's boxes at any class (its
     scores down to PROPOSAL_SCORE, the likeliest MAX_PROPOSALS) verified beside them; each
-    category looked for once, on first use; its best verified box is taken."""
+    category looked for once, on first use; its best verified box is taken. A detector that
+    gives no low-score boxes (the COCO one) lends the detections the plan read instead."""
 
-    def __init__(self, grounder: Grounder, detector: Detector, image: np.ndarray) -> None:
+    def __init__(
+        self,
+        grounder: Grounder,
+        detector: Detector,
+        image: np.ndarray,
+        seen: Sequence[Detection] = (),
+    ) -> None:
         self.grounder, self.detector, self.image = grounder, detector, image
+        self.seen = seen  # the image's detections already read, any class
         self._boxes: list[tuple[float, float, float, float]] | None = None
         self._found: dict[str, list[Detection]] = {}
 
@@ -288,6 +296,7 @@ class _Proposals:
         if self._boxes is None:
             low = "min_score" in inspect.signature(self.detector.detect).parameters
             found = self.detector.detect(self.image, min_score=PROPOSAL_SCORE) if low else []
+            found = found or sorted(self.seen, key=lambda d: -d.score)
             self._boxes = [d.box for d in found[:MAX_PROPOSALS]]
         if category not in self._found:
             self._found[category] = finder.find(self.image, [category], self._boxes)
@@ -331,7 +340,7 @@ class SceneQA:
         candidates = candidates_of(found, kinds_read)
         height, width = item.image.shape[:2]
         need_use = need_category = reason = None
-        indoor = _Proposals(self.grounder, detector, item.image)
+        indoor = _Proposals(self.grounder, detector, item.image, found)
         for category in sorted(c for c in wanted if c is not None):
             if not any(is_category(c, category) for c in candidates):
                 candidates += indoor.best(category)
