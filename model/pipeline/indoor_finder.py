@@ -26,7 +26,7 @@ never proposed.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -67,10 +67,14 @@ class FindRequest:
 
 
 def activation_maps(
-    backbone: EfficientNetLite, image: np.ndarray, categories: Sequence[str], side: int = CAM_SIDE
+    backbone: EfficientNetLite,
+    image: np.ndarray,
+    categories: Sequence[str],
+    side: int = CAM_SIDE,
+    classes: Mapping[str, tuple[int, ...]] = INDOOR_CLASSES,
 ) -> dict[str, np.ndarray]:
-    """Per category, its (h, w) map of per-cell probability (summed over its ImageNet classes)
-    of the whole `image` read at long side `side` (both sides multiples of STRIDE)."""
+    """Per category, its (h, w) map of per-cell probability (summed over its ImageNet classes
+    in `classes`) of the whole `image` read at long side `side` (sides multiples of STRIDE)."""
     height, width = image.shape[:2]
     scale = side / max(height, width)
     w = max(STRIDE, round(width * scale / STRIDE) * STRIDE)
@@ -83,7 +87,7 @@ def activation_maps(
         head = backbone.forward_features(x.contiguous(memory_format=torch.channels_last))[1]
         logits = F.conv2d(head, fc.weight[:, :, None, None], fc.bias)  # (1, 1000, h/32, w/32)
         probs = logits[0].softmax(0)  # (1000, h/32, w/32)
-    return {c: probs[list(INDOOR_CLASSES[c])].sum(0).cpu().numpy() for c in categories}
+    return {c: probs[list(classes[c])].sum(0).cpu().numpy() for c in categories}
 
 
 def regions(
@@ -153,13 +157,19 @@ def missing_categories(
 
 class IndoorFinder:
     """Proposals by class activation maps, verified by crop classification (module docstring),
-    over the region reader's EfficientNet-Lite0 (its ImageNet head)."""
+    over the region reader's EfficientNet-Lite0 (its ImageNet head); `classes` maps each
+    category it looks for to its ImageNet-1k classes."""
 
-    categories = frozenset(INDOOR_CLASSES)
-
-    def __init__(self, backbone: EfficientNetLite, least: float = VERIFY_MIN) -> None:
+    def __init__(
+        self,
+        backbone: EfficientNetLite,
+        least: float = VERIFY_MIN,
+        classes: Mapping[str, tuple[int, ...]] = INDOOR_CLASSES,
+    ) -> None:
         self.backbone = backbone
         self.least = least
+        self.classes = dict(classes)
+        self.categories = frozenset(self.classes)
 
     def find(
         self,
@@ -174,13 +184,13 @@ class IndoorFinder:
         """Each request's verified detections, highest score first: one whole-image pass per
         image that asks for a known category, then every proposal crop of every request in one
         classifier call."""
-        wanted = [tuple(c for c in r.categories if c in INDOOR_CLASSES) for r in requests]
+        wanted = [tuple(c for c in r.categories if c in self.classes) for r in requests]
         proposals: list[list[tuple[int, str, tuple[float, float, float, float]]]] = []
         for k, (request, cats) in enumerate(zip(requests, wanted, strict=True)):
             mine: list[tuple[int, str, tuple[float, float, float, float]]] = []
             if cats:
                 height, width = request.image.shape[:2]
-                maps = activation_maps(self.backbone, request.image, cats)
+                maps = activation_maps(self.backbone, request.image, cats, classes=self.classes)
                 for c in cats:
                     boxes = regions(maps[c], (width, height))
                     boxes += [b for b in request.extra_boxes if all(_iou(b, o) < SAME_REGION_IOU
@@ -195,7 +205,7 @@ class IndoorFinder:
         scores = [
             read[c]
             for (_, c, _), read in zip(
-                flat, kinds_of_crops(self.backbone, crops_of, INDOOR_CLASSES), strict=True
+                flat, kinds_of_crops(self.backbone, crops_of, self.classes), strict=True
             )
         ]
         for k in range(len(requests)):
