@@ -302,7 +302,9 @@ def referring(grounder: Any, samples: Sequence[GroundingSample]) -> dict[str, An
     for s in samples:
         item = grounder.prepare(grounding_input(s, "caption"))
         if item.pending is not None:  # a detector that reads batches: as `Grounder.ground` does
-            (item,) = detect_pending([item], grounder.detector, grounder.config, grounder.tokenizer)
+            (item,) = detect_pending(
+                [item], grounder.detector, grounder.config, grounder.tokenizer, grounder.finder
+            )
         truth = s.object.bbox_2d
         (old,) = grounder.ground([dataclasses.replace(item, referring=None)])
         today.append(old)
