@@ -9,6 +9,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from model.language.needs import NeedMatch
 from model.language.referring import parse_caption
 from model.pipeline.detector import Detection
 from model.pipeline.grounder import Grounder
@@ -24,6 +25,7 @@ from model.pipeline.indoor_finder import (
     verified,
 )
 from model.pipeline.processor import GroundingInput
+from model.pipeline.scene_qa import SceneQA
 from tests.model.pipeline.test_referring_pipeline import (
     DETECTIONS,
     BatchDetector,
@@ -195,3 +197,31 @@ def test_a_lamp_the_finder_does_not_find_is_not_found(grounder: Grounder) -> Non
     grounder.finder.lamps = []  # type: ignore[union-attr]
     pred = ground(grounder, text="the lamp")
     assert not pred.found and pred.resolution["reason"] == "no lamp was found"
+
+
+class LampNeeds:
+    """Stands in for `NeedMatcher`: every need is met by a lamp."""
+
+    def match(self, question: str) -> list[NeedMatch]:
+        return [NeedMatch("lamp", 0.9, "a lamp gives light to read by")]
+
+
+def test_a_need_for_a_lamp_is_answered_with_the_finders_lamp(grounder: Grounder) -> None:
+    qa = SceneQA(grounder, needs=LampNeeds())  # type: ignore[arg-type]
+    question = "I want to read but it is too dark. What should I switch on?"
+    item = GroundingInput(image(480, 640, 1), K, question, task="vqa")
+    plan = qa.plan(item)
+    assert grounder.finder.asked == [("lamp",)]  # type: ignore[union-attr]
+    assert [c.category for c in plan.candidates] == ["lamp"]
+    assert plan.candidates[0].detection.box in LAMPS
+    answer = qa.finish(plan, grounder.ground(list(plan.inputs)))
+    assert "lamp" in answer.text and len(answer.used) == 1
+
+
+def test_a_need_the_finder_cannot_meet_says_so(grounder: Grounder) -> None:
+    grounder.finder.lamps = []  # type: ignore[union-attr]
+    qa = SceneQA(grounder, needs=LampNeeds())  # type: ignore[arg-type]
+    item = GroundingInput(image(480, 640, 1), K, "What should I switch on to read?", task="vqa")
+    answer = qa.answer(item)
+    assert grounder.finder.asked == [("lamp",)]  # type: ignore[union-attr]
+    assert "could not find a lamp" in answer.text and answer.used == ()
