@@ -207,12 +207,17 @@ def estimate_ground(
     categories: Sequence[str],
     K: np.ndarray,
     image_height: int,
+    known_height: float | None = None,
 ) -> GroundEstimate | None:
     """The ground plane from the 2D boxes (x1, y1, x2, y2, pixels) of detections of
     `categories` (table names) in one image with intrinsics K, or None when fewer than two stand
     on the ground (`GROUND_CATEGORIES`, boxes not cut by the image's top or bottom edge), they
     do not constrain both unknowns, or the fit is not a camera's (height outside
-    MIN_HEIGHT..MAX_HEIGHT, |pitch| > MAX_PITCH)."""
+    MIN_HEIGHT..MAX_HEIGHT, |pitch| > MAX_PITCH).
+
+    With `known_height` (a rig's camera height, metres) only the pitch is fitted, the height
+    held (`_fit_pitch`): a fixed rig knows its height to a centimetre or so but not the road's
+    slope or the car's pitch under it, which are what move a far contact."""
     if len(boxes) != len(categories):
         raise ValueError(f"{len(boxes)} boxes for {len(categories)} categories")
     K = np.asarray(K, dtype=np.float64)
@@ -229,8 +234,10 @@ def estimate_ground(
     if len(rows) < 2:
         return None
     x, y, spread = (np.array(c, dtype=np.float64) for c in zip(*rows, strict=True))
-    A = np.stack([x, -np.ones_like(x)], axis=1)  # (N, 2) for (g, t)
     sigma_row = SIGMA_ROW_PX / fy
+    if known_height is not None:
+        return _fit_pitch(x, y, spread, sigma_row, known_height)
+    A = np.stack([x, -np.ones_like(x)], axis=1)  # (N, 2) for (g, t)
     robust = np.ones_like(x)
     g, t = 1.0, 0.0
     cov = np.zeros((2, 2))
@@ -242,8 +249,7 @@ def estimate_ground(
             return None  # all at one distance: the height and the pitch trade off
         cov = np.linalg.inv(normal)
         g, t = cov @ (A.T @ (w * y))
-        r = np.abs(y - A @ np.array([g, t])) / sigma
-        robust = np.where(r <= HUBER_K, 1.0, HUBER_K / np.maximum(r, 1e-12))
+        robust = _huber(np.abs(y - A @ np.array([g, t])) / sigma)
     if len(x) > 2:  # the residual scatter, where there is any to measure
         dof = max(float(robust.sum()) - 2.0, 1.0)
         chi2 = float((w * (y - A @ np.array([g, t])) ** 2).sum()) / dof
@@ -256,5 +262,42 @@ def estimate_ground(
         height=height,
         pitch=pitch,
         covariance=((float(cov[0, 0]), float(cov[0, 1])), (float(cov[1, 0]), float(cov[1, 1]))),
+        n_used=int((robust > 0.5).sum()),
+    )
+
+
+def _huber(r: np.ndarray) -> np.ndarray:
+    """Huber's IRLS weights of normalised residuals r (N,) → (N,)."""
+    return np.where(r <= HUBER_K, 1.0, HUBER_K / np.maximum(r, 1e-12))
+
+
+def _fit_pitch(
+    x: np.ndarray, y: np.ndarray, spread: np.ndarray, sigma_row: float, height: float
+) -> GroundEstimate | None:
+    """`estimate_ground`'s rows (x_i = η_i / H_i, ỹ_i, log-height spreads) fitted for the pitch
+    alone with the camera `height` held: t_i = g x_i − ỹ_i with g = h √(1 + t²), a weighted
+    Huber mean iterated with g; (g, t)'s covariance is t's variance carried to g by dg/dt."""
+    if not MIN_HEIGHT <= height <= MAX_HEIGHT:
+        return None
+    robust = np.ones_like(x)
+    t, var_t = 0.0, 0.0
+    for _ in range(ITERATIONS):
+        g = height * math.hypot(1.0, t)
+        sigma = np.sqrt(sigma_row**2 + (g * x * spread) ** 2)  # (N,)
+        w = robust / sigma**2
+        var_t = 1.0 / float(w.sum())
+        t = float((w * (g * x - y)).sum()) * var_t
+        robust = _huber(np.abs(g * x - y - t) / sigma)
+    if len(x) > 1:
+        dof = max(float(robust.sum()) - 1.0, 1.0)
+        var_t *= max(float((w * (g * x - y - t) ** 2).sum()) / dof, 1.0)
+    pitch = math.atan(t)
+    if abs(pitch) > MAX_PITCH:
+        return None
+    dg = height * t / math.hypot(1.0, t)  # dg/dt
+    return GroundEstimate(
+        height=height,
+        pitch=pitch,
+        covariance=((dg * dg * var_t, dg * var_t), (dg * var_t, var_t)),
         n_used=int((robust > 0.5).sum()),
     )

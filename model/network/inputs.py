@@ -77,6 +77,9 @@ class PreparedInput:
     ground_estimate: GroundEstimate | None = None
     # Set when the detector runs batched over a batch's prompts (`Grounder.ground`), not here.
     pending: PendingDetection | None = None
+    # A digest of the uploaded image (`model.pipeline.processor.image_digest`): the prompts of
+    # one image in a batch share its detector read and its ground plane.
+    image_key: str | None = None
     # A caption's candidates (model/pipeline/referring.py `ReferringPlan`: the detections of its
     # categories, one box-prompt read of each); None for every other prompt. Typed loosely: the
     # network room knows nothing of the pipeline's detector.

@@ -105,6 +105,11 @@ STD_BGR = np.array([57.375, 57.12, 58.395], dtype=np.float32)
 # `chunk_pixels=None` puts every input of a call in one forward (for an accelerator).
 CHUNK_PIXELS = 1248 * 384
 MAX_PIXELS = 1248 * 384  # the most pixels a whole-image read has (KITTI's frame at its own size)
+# An image read only for its ground plane (`detect_for_ground`) is read at half its sides: the
+# plane leans on the nearer objects, and a car 40 m from a KITTI camera (28 px tall at full
+# size) is still 14 px, about two cells of the finest (stride-8) level; a quarter of the pixels
+# is a quarter of the forward's time.
+GROUND_READ_PIXELS = MAX_PIXELS // 4
 MODES = ("native", "tiles")
 
 # The 80 COCO classes in the model's channel order.
@@ -313,10 +318,10 @@ def decode_level(bins: torch.Tensor, centres: torch.Tensor, stride: int) -> torc
     return torch.cat([centres - distance[..., :2], centres + distance[..., 2:]], dim=-1)
 
 
-def native_size(width: int, height: int) -> tuple[int, int]:
+def native_size(width: int, height: int, max_pixels: int = MAX_PIXELS) -> tuple[int, int]:
     """The input (w, h) a whole image is read at: its own size (scaled down to at most
-    MAX_PIXELS), each side rounded to a multiple of 32 (the model's coarsest stride)."""
-    scale = min(1.0, math.sqrt(MAX_PIXELS / (width * height)))
+    `max_pixels`), each side rounded to a multiple of 32 (the model's coarsest stride)."""
+    scale = min(1.0, math.sqrt(max_pixels / (width * height)))
     return tuple(max(STRIDES[-1], round(side * scale / STRIDES[-1]) * STRIDES[-1])
                  for side in (width, height))  # type: ignore[return-value]  # fmt: skip
 
@@ -378,10 +383,13 @@ class CocoDetector:
         self.letterbox = letterbox
         self.per_class_nms = per_class_nms
 
-    def reads(self, image: int, width: int, height: int) -> list[Read]:
-        """The reads of an image `width` × `height` (index `image` in its batch)."""
+    def reads(
+        self, image: int, width: int, height: int, max_pixels: int = MAX_PIXELS
+    ) -> list[Read]:
+        """The reads of an image `width` × `height` (index `image` in its batch); a native
+        read has at most `max_pixels` input pixels."""
         if self.mode == "native":
-            size = native_size(width, height)
+            size = native_size(width, height, max_pixels)
             return [Read(image, (0, 0, width, height), size, size)]
         out = []
         for window in tiles(width, height):
@@ -465,9 +473,12 @@ class CocoDetector:
                 out[k] = (box[whole], classes[whole], scores[row][cells, classes][whole])
         return out
 
-    def detect_batch(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
+    def detect_batch(
+        self, images: Sequence[np.ndarray], max_pixels: int = MAX_PIXELS
+    ) -> list[list[Detection]]:
         """Objects in each (H, W, 3) uint8 RGB image, highest score first; the reads of all
-        images go through the model together (one forward per input shape)."""
+        images go through the model together (one forward per input shape), a native read at
+        most `max_pixels` input pixels."""
         for image in images:
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(
@@ -478,7 +489,7 @@ class CocoDetector:
         reads = [
             read
             for i, image in enumerate(images)
-            for read in self.reads(i, image.shape[1], image.shape[0])
+            for read in self.reads(i, image.shape[1], image.shape[0], max_pixels)
         ]
         passes = self.read(images, reads) if reads else []
         out: list[list[Detection]] = []
@@ -491,6 +502,11 @@ class CocoDetector:
     def detect(self, image: np.ndarray) -> list[Detection]:
         """Objects in an (H, W, 3) uint8 RGB image, highest score first."""
         return self.detect_batch([image])[0]
+
+    def detect_for_ground(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
+        """`detect_batch` for images read only for their ground plane
+        (model/pipeline/processor.py `detect_pending`), at most GROUND_READ_PIXELS each."""
+        return self.detect_batch(images, GROUND_READ_PIXELS)
 
     def _merge(
         self, boxes: np.ndarray, classes: np.ndarray, scores: np.ndarray, width: int, height: int

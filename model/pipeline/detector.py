@@ -539,18 +539,32 @@ MIXED_HEIGHT_LABELS = frozenset({"Vehicle", "truck"})
 
 
 def ground_from_detections(
-    detections: Sequence[Detection], K: np.ndarray, image_height: int, least_score: float
+    detections: Sequence[Detection],
+    K: np.ndarray,
+    image_height: int,
+    least_score: float,
+    given: Sequence[tuple[Sequence[float], str]] = (),
+    known_height: float | None = None,
 ) -> GroundEstimate | None:
     """The camera's ground plane (`model.geometry.ground_plane.estimate_ground`) from the
     detections that score at least `least_score`; labels whose objects' heights differ by a
-    factor two are left out (`MIXED_HEIGHT_LABELS`)."""
+    factor two are left out (`MIXED_HEIGHT_LABELS`). `given`: the image's prompt boxes and the
+    categories their captions name, each standing in for the detections it overlaps (2D IoU
+    >= NMS_IOU: the same object, the client's box the better measurement of it);
+    `known_height` as `estimate_ground`'s."""
     kept = [
         d
         for d in detections
         if d.score >= least_score and d.category is not None and d.label not in MIXED_HEIGHT_LABELS
     ]
-    categories = [d.category for d in kept if d.category is not None]
-    return estimate_ground([d.box for d in kept], categories, K, image_height)
+    if given and kept:
+        prompts = torch.tensor([tuple(b) for b, _ in given], dtype=torch.float64)  # (P, 4)
+        boxes = torch.tensor([d.box for d in kept], dtype=torch.float64)  # (D, 4)
+        same = box_iou_2d(boxes[:, None], prompts[None]) >= NMS_IOU  # (D, P)
+        kept = [d for d, covered in zip(kept, same.any(-1).tolist(), strict=True) if not covered]
+    boxes_ = [d.box for d in kept] + [tuple(b) for b, _ in given]
+    categories = [d.category for d in kept if d.category is not None] + [c for _, c in given]
+    return estimate_ground(boxes_, categories, K, image_height, known_height)
 
 
 def ground_least_score(detector: Any) -> float:

@@ -66,6 +66,7 @@ from model.pipeline.processor import (
     GroundingInput,
     detect_pending,
     prepare_input,
+    share_ground,
 )
 from model.pipeline.referring import resolve_plan
 from model.pipeline.region_reader import BINS, RegionModel, load_region, yaw_hypotheses
@@ -239,7 +240,7 @@ class Grounder(GenerationMixin):
         for item in batch:
             if item.task != "ground":
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
-        batch = detect_pending(batch, self.detector, self.config, self.tokenizer)
+        batch = share_ground(detect_pending(batch, self.detector, self.config, self.tokenizer))
         rows: list[PreparedInput] = []
         spans: list[tuple[int, int]] = []
         for item in batch:
@@ -518,15 +519,17 @@ def _rest(
     """One box (3,), (3,), (3, 3) moved onto the request's ground plane, or onto the estimated
     one weighed by its uncertainty at the box's depth (`GroundEstimate.sigma_angle`), with the
     depth source it adds ("ground_plane" / "ground_plane_estimated"); unchanged without one."""
-    if item.ground_plane is not None:
+    est = item.ground_estimate
+    if item.ground_plane is not None and est is None:
         moved = rest_on_plane(center, size, rotation, torch.from_numpy(item.ground_plane))
         return *moved, ("ground_plane",)
-    est = item.ground_estimate
     if est is None:
         return center, size, ()
     sigma = math.hypot(SIGMA_ANGLE, est.sigma_angle(float(center[2])))
     plane = torch.tensor(est.plane, dtype=center.dtype)
     scale = ground_contact_scale(center, size, rotation, plane, sigma_angle=sigma)
+    if item.ground_plane is not None:  # the request's plane, its pitch refitted (`share_ground`)
+        return *scale_boxes(center, size, scale), ("ground_plane", "ground_pitch_estimated")
     return *scale_boxes(center, size, scale), ("ground_plane_estimated",)
 
 

@@ -14,6 +14,7 @@ prompt and, for a caption or point with no box, asks the 2D detector for one
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -24,7 +25,7 @@ import torch
 
 from model import geometry
 from model.geometry.ground_plane import GroundEstimate, normalise_plane
-from model.geometry.size_priors import size_prior
+from model.geometry.size_priors import canonical_category, size_prior
 from model.language.referring import ReferringExpression, parse_caption
 from model.network.config import LLMI3DConfig
 from model.network.inputs import PendingDetection, PreparedInput, Task
@@ -46,8 +47,20 @@ from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt
 
 # A request without a ground plane gets one estimated from the 2D detector's ground-standing
 # objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
-# and point prompts); a box prompt only with this on: the detector pass makes it 3-5x slower.
+# and point prompts), and from the box prompts of one image in one batch (`share_ground`); a
+# lone box prompt runs the detector for it only with this on: even read at a quarter of its
+# pixels (`CocoDetector.detect_for_ground`) the detector pass doubles a box prompt's time.
 ESTIMATE_GROUND_FOR_BOXES = False
+
+
+def image_digest(image: np.ndarray) -> str:
+    """A digest of an image's shape and pixels: the prompts of one image in a batch share its
+    detector read and its ground plane (`detect_pending`, `share_ground`), whichever request
+    or process prepared them."""
+    digest = hashlib.blake2b(digest_size=16)
+    digest.update(np.asarray(image.shape, dtype=np.int64).tobytes())
+    digest.update(np.ascontiguousarray(image).data)
+    return digest.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -247,6 +260,7 @@ def prepare_input(
         pending=pending,
         referring=plan,
         ground_estimate=estimate,
+        image_key=image_digest(item.image),
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
 
@@ -271,7 +285,17 @@ def detect_pending(
             out[i] = replace(batch[i], pending=None)
         return out
     prompts = [p for i in waiting if (p := batch[i].pending) is not None]
-    detections = detector.detect_batch([p.image for p in prompts])
+    keys = [batch[i].image_key or f"#{i}" for i in waiting]  # one read per image
+    images = dict(zip(keys, (p.image for p in prompts), strict=True))
+    boxless = {key for key, p in zip(keys, prompts, strict=True) if p.find_box}
+    full = [key for key in images if key in boxless]
+    ground_only = [key for key in images if key not in boxless]  # for the plane alone
+    read_for_ground = getattr(detector, "detect_for_ground", detector.detect_batch)
+    found_in: dict[str, list[Detection]] = {}
+    for keys_, read in ((full, detector.detect_batch), (ground_only, read_for_ground)):
+        if keys_:
+            found_in.update(zip(keys_, read([images[k] for k in keys_]), strict=True))
+    detections = [found_in[key] for key in keys]
     least = prompt_least_score(detector, "caption")
     scored: dict[int, list[Detection]] = {}
     expressions: dict[int, ReferringExpression] = {}
@@ -297,13 +321,22 @@ def detect_pending(
         return [refined[id(d)] for d in found]
 
     ground_least = ground_least_score(detector)
+    given = prompt_boxes(batch)
+    estimates: dict[tuple[str, bytes], GroundEstimate | None] = {}
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
         plan, box, estimate = None, None, None
         if item.ground_plane is None:  # the image's detections give its ground plane too
-            estimate = ground_from_detections(
-                detections[k], item.K_image, item.image_size[1], ground_least
-            )
+            camera = (keys[k], item.K_image.tobytes())
+            if camera not in estimates:
+                estimates[camera] = ground_from_detections(
+                    detections[k],
+                    item.K_image,
+                    item.image_size[1],
+                    ground_least,
+                    given.get(camera, ()),
+                )
+            estimate = estimates[camera]
         if not p.find_box:
             out[i] = replace(item, pending=None, ground_estimate=estimate)
             continue
@@ -333,6 +366,71 @@ def detect_pending(
             **geometry_,
         )
     return out
+
+
+def prompt_boxes(
+    batch: Sequence[PreparedInput],
+) -> dict[tuple[str, bytes], list[tuple[tuple[float, float, float, float], str]]]:
+    """The box prompts of each image in `batch` (by `image_key` and intrinsics) whose caption
+    names a table category: (box, category) pairs, the ground contacts the client gave."""
+    out: dict[tuple[str, bytes], list[tuple[tuple[float, float, float, float], str]]] = {}
+    for item in batch:
+        category = canonical_category(item.label)
+        if item.image_key is None or item.box_2d is None or item.detected or category is None:
+            continue
+        out.setdefault((item.image_key, item.K_image.tobytes()), []).append(
+            (item.box_2d, category)
+        )
+    return out
+
+
+def share_ground(batch: list[PreparedInput]) -> list[PreparedInput]:
+    """`batch` with each image's ground plane shared among its prompts (the same `image_key`
+    and intrinsics), after `detect_pending`:
+
+    - without a plane in the request, a prompt gets the plane the detector estimated for
+      another prompt of its image, else the one its image's box prompts estimate when two or
+      more of them stand on the ground (`ground_from_detections` of the prompt boxes and the
+      categories their captions name: the client's boxes are detections too);
+    - with the request's plane, two or more ground-standing box prompts refit its pitch with
+      its camera height held (`known_height`; the road's slope and the car's pitch under the
+      camera are what a fixed rig's plane does not know), for a plane with no roll.
+
+    Box prompts' own boxes, captions' candidates and everything else are unchanged."""
+    given = prompt_boxes(batch)
+    groups: dict[tuple[str, bytes, bytes], list[int]] = {}
+    for i, item in enumerate(batch):
+        if item.image_key is not None and item.task == "ground":
+            plane = b"" if item.ground_plane is None else item.ground_plane.tobytes()
+            groups.setdefault((item.image_key, item.K_image.tobytes(), plane), []).append(i)
+    out = list(batch)
+    for (key, camera, _), idx in groups.items():
+        first = batch[idx[0]]
+        found = [e for i in idx if (e := batch[i].ground_estimate) is not None]
+        estimate = found[0] if found else None
+        known = None if first.ground_plane is None else _rig_height(first.ground_plane)
+        if estimate is None and (first.ground_plane is None or known is not None):
+            estimate = ground_from_detections(
+                [], first.K_image, first.image_size[1], 0.0, given.get((key, camera), ()), known
+            )
+        if estimate is None:
+            continue
+        for i in idx:
+            if batch[i].ground_estimate is None:
+                out[i] = replace(batch[i], ground_estimate=estimate)
+    return out
+
+
+MAX_ROLL = 0.05  # sin of ~3°: a plane tilted sideways more than this keeps its own pitch
+
+
+def _rig_height(plane: np.ndarray) -> float | None:
+    """The camera's height above a request's plane (a, b, c, d), or None where the plane is
+    rolled (its normal's x part above MAX_ROLL) and a pitch alone cannot describe it."""
+    normal, distance = normalise_plane(torch.from_numpy(plane))
+    if abs(float(normal[0])) > MAX_ROLL or float(normal[1]) <= 0:
+        return None
+    return float(distance)
 
 
 def _caption_candidates(

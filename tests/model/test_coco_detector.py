@@ -283,9 +283,9 @@ class CountingCoco(CocoDetector):
         self.detect_calls: list[int] = []
         self.refine_calls: list[int] = []
 
-    def detect_batch(self, images):  # type: ignore[no-untyped-def]
+    def detect_batch(self, images, *args):  # type: ignore[no-untyped-def]
         self.detect_calls.append(len(images))
-        return super().detect_batch(images)
+        return super().detect_batch(images, *args)
 
     def refine_batch(self, found):  # type: ignore[no-untyped-def]
         self.refine_calls.append(len(found))
@@ -312,9 +312,10 @@ def test_a_batch_of_captions_is_detected_in_one_call_when_grounded() -> None:
     assert [i.pending is not None for i in items] == [True, True, True, False]
     assert not any(i.detected for i in items) and coco.detect_calls == []
     predictions = grounder.ground(items)
-    # One batched call each: every image read once, every box to read again (the point's
-    # detection, the caption's candidates and its top one) zoomed in one call.
-    assert coco.detect_calls == [3] and len(coco.refine_calls) == 1 and coco.refine_calls[0] >= 2
+    # One batched call each: every image read once (the three prompts' one image), every box
+    # to read again (the point's detection, the caption's candidates and its top one) zoomed
+    # in one call.
+    assert coco.detect_calls == [1] and len(coco.refine_calls) == 1 and coco.refine_calls[0] >= 2
     assert [p.depth_sources[-1] == "detector" for p in predictions] == [True, True, False, False]
     # The same boxes as detecting each prompt alone (`prompted_box`, model/pipeline/detector.py).
     resolved = detect_pending(items, coco, grounder.config, grounder.tokenizer)

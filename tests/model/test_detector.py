@@ -398,7 +398,7 @@ class FixedBatchDetector(FixedDetector):
 def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
     """With a detector that reads in batches, the plane comes from the batch's detection step:
     for a caption always, for a box prompt with `estimate_ground`; the caption's box and the
-    box prompt's own box are unchanged by it."""
+    box prompt's own box are unchanged by it, and two prompts of one image read it once."""
     from tests.model.test_ground_estimate import K as STREET_K
     from tests.model.test_ground_estimate import standing_box
 
@@ -415,7 +415,7 @@ def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
     ]
     assert detector.calls == 0 and all(i.pending is not None for i in items)
     predictions = grounder.ground(items)
-    assert detector.calls == 2
+    assert detector.calls == 1
     for p in predictions:
         assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
         assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)  # the camera's height
