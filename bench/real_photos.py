@@ -14,7 +14,10 @@ Reference rows, computed here on the same objects with the box prompt:
   fits the prompt box (`model/geometry/box_fit.py`).
 
 Box-prompt rows with the camera's ground plane (issue 24): `box` gives none (the benchmarks'
-requests), `box_plane` gives each frame its rig's published plane (`RIG_PLANES`: KITTI's camera
+requests, 16 to a batch in file order, so an image's objects mostly share one: its box prompts
+then estimate the plane from their own boxes, `model.pipeline.processor.share_ground`),
+`box_alone` the same prompts one request at a time (a batch of one: no other box of its image
+beside it), `box_plane` gives each frame its rig's published plane (`RIG_PLANES`: KITTI's camera
 1.65 m above the road; SUN RGB-D publishes no camera height, so its frames go without),
 `box_estimated` gives none but lets the grounder estimate one from the 2D detector's
 ground-standing objects (`Grounder.estimate_ground`, model/geometry/ground_plane.py). Every row and
@@ -377,12 +380,13 @@ def main(argv: list[str] | None = None) -> int:
         rows[kind] = score(boxes[kind], prompted)
         rows[kind]["depth_sources"] = _count_sources(boxes[kind])
     boxed = [_with_box(s) for s in samples]
+    boxes["box_alone"], _ = ground_batched(grounder, samples, "box", batch_size=1)
     boxes["box_plane"] = ground_with_rig_planes(grounder, samples)
     estimate = grounder.estimate_ground
     grounder.estimate_ground = True
     boxes["box_estimated"], _ = ground_batched(grounder, samples, "box")
     grounder.estimate_ground = estimate
-    for kind in ("box_plane", "box_estimated"):
+    for kind in ("box_alone", "box_plane", "box_estimated"):
         rows[kind] = score(boxes[kind], boxed)
         rows[kind]["depth_sources"] = _count_sources(boxes[kind])
     unique = unique_category(samples)
@@ -420,6 +424,7 @@ def main(argv: list[str] | None = None) -> int:
         "data": args.data,
         "note": args.note,
         "box_acc25": rows["box"]["Acc@0.25"],
+        "box_alone_acc25": rows["box_alone"]["Acc@0.25"],
         "box_plane_acc25": rows["box_plane"]["Acc@0.25"],
         "box_estimated_acc25": rows["box_estimated"]["Acc@0.25"],
     }

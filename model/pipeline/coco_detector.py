@@ -105,11 +105,6 @@ STD_BGR = np.array([57.375, 57.12, 58.395], dtype=np.float32)
 # `chunk_pixels=None` puts every input of a call in one forward (for an accelerator).
 CHUNK_PIXELS = 1248 * 384
 MAX_PIXELS = 1248 * 384  # the most pixels a whole-image read has (KITTI's frame at its own size)
-# An image read only for its ground plane (`detect_for_ground`) is read at half its sides: the
-# plane leans on the nearer objects, and a car 40 m from a KITTI camera (28 px tall at full
-# size) is still 14 px, about two cells of the finest (stride-8) level; a quarter of the pixels
-# is a quarter of the forward's time.
-GROUND_READ_PIXELS = MAX_PIXELS // 4
 MODES = ("native", "tiles")
 
 # The 80 COCO classes in the model's channel order.
@@ -502,11 +497,6 @@ class CocoDetector:
     def detect(self, image: np.ndarray) -> list[Detection]:
         """Objects in an (H, W, 3) uint8 RGB image, highest score first."""
         return self.detect_batch([image])[0]
-
-    def detect_for_ground(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
-        """`detect_batch` for images read only for their ground plane
-        (model/pipeline/processor.py `detect_pending`), at most GROUND_READ_PIXELS each."""
-        return self.detect_batch(images, GROUND_READ_PIXELS)
 
     def _merge(
         self, boxes: np.ndarray, classes: np.ndarray, scores: np.ndarray, width: int, height: int

@@ -48,8 +48,8 @@ from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt
 # A request without a ground plane gets one estimated from the 2D detector's ground-standing
 # objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
 # and point prompts), and from the box prompts of one image in one batch (`share_ground`); a
-# lone box prompt runs the detector for it only with this on: even read at a quarter of its
-# pixels (`CocoDetector.detect_for_ground`) the detector pass doubles a box prompt's time.
+# lone box prompt runs the detector for it only with this on: its pass makes a box prompt ~4x
+# slower (~2x read at a quarter of the pixels, which finds fewer objects; bench/box_latency.py).
 ESTIMATE_GROUND_FOR_BOXES = False
 
 
@@ -287,14 +287,7 @@ def detect_pending(
     prompts = [p for i in waiting if (p := batch[i].pending) is not None]
     keys = [batch[i].image_key or f"#{i}" for i in waiting]  # one read per image
     images = dict(zip(keys, (p.image for p in prompts), strict=True))
-    boxless = {key for key, p in zip(keys, prompts, strict=True) if p.find_box}
-    full = [key for key in images if key in boxless]
-    ground_only = [key for key in images if key not in boxless]  # for the plane alone
-    read_for_ground = getattr(detector, "detect_for_ground", detector.detect_batch)
-    found_in: dict[str, list[Detection]] = {}
-    for keys_, read in ((full, detector.detect_batch), (ground_only, read_for_ground)):
-        if keys_:
-            found_in.update(zip(keys_, read([images[k] for k in keys_]), strict=True))
+    found_in = dict(zip(images, detector.detect_batch(list(images.values())), strict=True))
     detections = [found_in[key] for key in keys]
     least = prompt_least_score(detector, "caption")
     scored: dict[int, list[Detection]] = {}
@@ -378,9 +371,7 @@ def prompt_boxes(
         category = canonical_category(item.label)
         if item.image_key is None or item.box_2d is None or item.detected or category is None:
             continue
-        out.setdefault((item.image_key, item.K_image.tobytes()), []).append(
-            (item.box_2d, category)
-        )
+        out.setdefault((item.image_key, item.K_image.tobytes()), []).append((item.box_2d, category))
     return out
 
 

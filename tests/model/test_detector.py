@@ -38,7 +38,7 @@ from model.pipeline.detector import (
 )
 from model.pipeline.detectors import load_detector
 from model.pipeline.grounder import Grounder
-from model.pipeline.processor import GroundingInput
+from model.pipeline.processor import GroundingInput, share_ground
 from tests.model.test_inference import image, intrinsics, projected_box_iou
 from tests.shared_data import shared_data_dir
 
@@ -419,6 +419,56 @@ def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
     for p in predictions:
         assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
         assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)  # the camera's height
+
+
+def test_box_prompts_of_one_image_in_a_batch_share_the_plane_their_boxes_give() -> None:
+    """By default, without a detector pass: two box prompts of one street image in a batch
+    (a near and a far car) estimate the camera's plane from their own boxes and both rest on
+    it; a lone box prompt, or two of different images, get none; a request's level plane,
+    given with boxes of a camera pitched 2° down, keeps its height and takes their pitch."""
+    from tests.model.test_ground_estimate import K as STREET_K
+    from tests.model.test_ground_estimate import standing_box
+
+    pitch = math.radians(2.0)
+    near = standing_box("car", -3.0, 10.0, 0.3, 1.65, pitch)
+    mid = standing_box("pedestrian", 2.0, 18.0, 0.0, 1.65, pitch)
+    far = standing_box("car", 3.0, 30.0, 1.2, 1.65, pitch)
+    grounder = Grounder.from_pretrained("tiny")
+    detector = FixedBatchDetector([])
+    grounder.detector = detector  # type: ignore[assignment]
+    street = image(375, 1242, 0)
+    other = image(375, 1242, 1)
+    pair = [
+        grounder.prepare(GroundingInput(street, STREET_K, "the car", box_2d=near)),
+        grounder.prepare(GroundingInput(street, STREET_K, "the person", box_2d=mid)),
+        grounder.prepare(GroundingInput(street, STREET_K, "the car", box_2d=far)),
+    ]
+    assert all(i.pending is None and i.ground_estimate is None for i in pair)
+    for p in grounder.ground(pair):
+        assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
+        assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)
+    assert detector.calls == 0
+    (lone,) = grounder.ground(pair[:1])
+    apart = [
+        pair[0],
+        grounder.prepare(GroundingInput(other, STREET_K, "the car", box_2d=far)),
+    ]
+    for p in (lone, *grounder.ground(apart)):
+        assert "ground_plane_estimated" not in p.depth_sources and p.estimated_plane is None
+    level = (0.0, -1.0, 0.0, 1.65)
+    planed = [
+        grounder.prepare(GroundingInput(street, STREET_K, t, box_2d=b, ground_plane=level))
+        for t, b in (("the car", near), ("the person", mid), ("the car", far))
+    ]
+    shared = share_ground(planed)
+    estimate = shared[0].ground_estimate
+    assert estimate is not None and estimate.height == pytest.approx(1.65)
+    assert math.degrees(estimate.pitch) == pytest.approx(2.0, abs=0.7)
+    for p in grounder.ground(planed):
+        assert p.depth_sources[-2:] == ("ground_plane", "ground_pitch_estimated")
+        assert p.estimated_plane is None  # the request's plane stands (its source "provided")
+    rolled = [dataclasses.replace(i, ground_plane=np.array([0.2, -1.0, 0.0, 1.65])) for i in planed]
+    assert all(i.ground_estimate is None for i in share_ground(rolled))
 
 
 def test_a_lower_min_score_gives_more_boxes_as_proposals(detector: Detector) -> None:

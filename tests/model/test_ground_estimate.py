@@ -125,3 +125,44 @@ def test_detections_feed_the_estimate_without_vehicles_or_weak_scores() -> None:
     assert ground_from_detections(weak, K, H, 0.5) is None
     vehicles = [Detection(d.box, "Vehicle", "car", 0.9) for d in dets]
     assert ground_from_detections(vehicles, K, H, 0.5) is None
+
+
+@pytest.mark.parametrize("pitch_deg", [0.0, 2.0, -1.5])
+def test_with_the_rigs_height_held_the_pitch_alone_comes_back(pitch_deg: float) -> None:
+    """`known_height`: a rig that knows its height (1.65 m) but not the road's slope under it
+    gets the pitch from the boxes, the height as given."""
+    pitch = math.radians(pitch_deg)
+    boxes = [standing_box(c, x, z, yaw, 1.65, pitch) for c, x, z, yaw in SCENE]
+    est = estimate_ground(boxes, [c for c, *_ in SCENE], K, H, known_height=1.65)
+    assert est is not None and est.height == 1.65
+    assert math.degrees(est.pitch) == pytest.approx(pitch_deg, abs=0.3)
+    (_, _), (_, var_t) = est.covariance
+    assert 0.0 < var_t < math.radians(0.5) ** 2  # six objects pin the pitch
+    # A wrong height is not what moves the pitch: the same boxes seen from 1.65 m, held at
+    # 1.65 m, agree with the free fit's pitch.
+    free = estimate_ground(boxes, [c for c, *_ in SCENE], K, H)
+    assert free is not None and est.pitch == pytest.approx(free.pitch, abs=math.radians(0.5))
+    assert estimate_ground(boxes[:1], ["car"], K, H, known_height=1.65) is None  # one object
+    assert estimate_ground(boxes, [c for c, *_ in SCENE], K, H, known_height=50.0) is None
+
+
+def test_prompt_boxes_stand_in_for_the_detections_they_overlap() -> None:
+    """`given`: the client's box of an object replaces the detector's (here a detection whose
+    bottom edge is 25 px too high, as an occluded car's is), and adds the objects it missed."""
+    pitch = math.radians(1.0)
+    boxes = [standing_box(c, x, z, yaw, 1.65, pitch) for c, x, z, yaw in SCENE]
+    cats = [c for c, *_ in SCENE]
+    label = {"car": "car", "pedestrian": "person"}
+    wrong = [(b[0], b[1], b[2], b[3] - 25.0) for b in boxes[:3]]
+    dets = [Detection(b, label[c], c, 0.9) for b, c in zip(wrong, cats[:3], strict=True)]
+    given = list(zip(boxes, cats, strict=True))
+    est = ground_from_detections(dets, K, H, 0.5, given=given)
+    truth = estimate_ground(boxes, cats, K, H)
+    assert est is not None and truth is not None
+    assert est.height == pytest.approx(truth.height, rel=1e-9)
+    assert est.pitch == pytest.approx(truth.pitch, abs=1e-9)
+    biased = ground_from_detections(dets, K, H, 0.5, given=given[3:])
+    assert biased is not None and abs(biased.height - truth.height) > 1e-3  # kept, they bias it
+    # Only prompt boxes: the same estimate as from the table's categories directly.
+    alone = ground_from_detections([], K, H, 0.5, given=given)
+    assert alone is not None and alone.height == pytest.approx(truth.height, rel=1e-9)
