@@ -20,7 +20,9 @@ then estimate the plane from their own boxes, `model.pipeline.processor.share_gr
 beside it), `box_plane` gives each frame its rig's published plane (`RIG_PLANES`: KITTI's camera
 1.65 m above the road; SUN RGB-D publishes no camera height, so its frames go without),
 `box_estimated` gives none but lets the grounder estimate one from the 2D detector's
-ground-standing objects (`Grounder.estimate_ground`, model/geometry/ground_plane.py). Every row and
+ground-standing objects (`Grounder.estimate_ground`, model/geometry/ground_plane.py), and
+`box_plane_estimated` the rig's plane with that setting on: the detections refit its pitch, its
+height held. Every row and
 the no-learning baseline also report the depth error by distance (`DISTANCE_BINS`) and by
 category (`depth_by_distance`, `depth_by_category`).
 
@@ -385,8 +387,9 @@ def main(argv: list[str] | None = None) -> int:
     estimate = grounder.estimate_ground
     grounder.estimate_ground = True
     boxes["box_estimated"], _ = ground_batched(grounder, samples, "box")
+    boxes["box_plane_estimated"] = ground_with_rig_planes(grounder, samples)
     grounder.estimate_ground = estimate
-    for kind in ("box_alone", "box_plane", "box_estimated"):
+    for kind in ("box_alone", "box_plane", "box_estimated", "box_plane_estimated"):
         rows[kind] = score(boxes[kind], boxed)
         rows[kind]["depth_sources"] = _count_sources(boxes[kind])
     unique = unique_category(samples)
@@ -427,6 +430,7 @@ def main(argv: list[str] | None = None) -> int:
         "box_alone_acc25": rows["box_alone"]["Acc@0.25"],
         "box_plane_acc25": rows["box_plane"]["Acc@0.25"],
         "box_estimated_acc25": rows["box_estimated"]["Acc@0.25"],
+        "box_plane_estimated_acc25": rows["box_plane_estimated"]["Acc@0.25"],
     }
     with Path(args.log).open("a") as f:
         f.write(json.dumps(log) + "\n")

@@ -204,7 +204,8 @@ def prepare_input(
     for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry. With
     `detect_later` (and no `detector`) such a prompt is marked `pending` instead, for
     `detect_pending` to look for its box with the rest of its batch. With no ground plane in the
-    request, the detector's ground-standing objects estimate one
+    request, the detector's ground-standing objects estimate one (with a rig's plane, no roll:
+    its pitch, the height held, `ground_from_detections`' `known_height`)
     (`model.pipeline.detector.ground_from_detections`): wherever the detector runs for the
     prompt's box (here or in `detect_pending`), and for a box prompt here with `estimate_ground`
     (default `ESTIMATE_GROUND_FOR_BOXES`)."""
@@ -216,13 +217,23 @@ def prepare_input(
     box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
     box, found, pending, plan, estimate = item.box_2d, None, None, None, None
     height, width = item.image.shape[:2]
-    unplaned = item.ground_plane is None
-    wanted = box is None or (box_estimate and unplaned)
+    plane = None
+    if item.ground_plane is not None:
+        plane = np.asarray(item.ground_plane, dtype=np.float64)
+        normalise_plane(torch.from_numpy(plane))  # raises ValueError on a degenerate plane
+    # The ground the detections can give: the whole plane, or a rig plane's pitch
+    unplaned, known = plane is None, None if plane is None else _rig_height(plane)
+    estimable = unplaned or known is not None
+    wanted = box is None or (box_estimate and estimable)
     if detector is not None and item.task == "ground" and wanted:
         detections = detector.detect(item.image)  # read once: the box and the ground
-        if unplaned:
+        if estimable:
             estimate = ground_from_detections(
-                detections, check_K(item.K), height, ground_least_score(detector)
+                detections,
+                check_K(item.K),
+                height,
+                ground_least_score(detector),
+                known_height=known,
             )
         if box is None:
             if item.point_2d is None:
@@ -241,10 +252,6 @@ def prepare_input(
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
     check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
-    plane = None
-    if item.ground_plane is not None:
-        plane = np.asarray(item.ground_plane, dtype=np.float64)
-        normalise_plane(torch.from_numpy(plane))  # raises ValueError on a degenerate plane
     return PreparedInput(
         hr_image=canvas.hr,
         lr_image=canvas.lr,
@@ -273,7 +280,8 @@ def detect_pending(
     prompt's chosen detection, `prompt_choice`; a caption's candidates, `keep_candidates`, and
     its top detection) in one `refine_batch`. A caption is then planned as `prepare_input`
     plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
-    `prepare_input` makes it; where the request gave no ground plane, each image's detections
+    `prepare_input` makes it; where the request gave no ground plane (or a rig's: its pitch),
+    each image's detections
     also estimate it (`ground_from_detections`), for a box prompt that waits only for that
     (`PendingDetection.find_box` False) too. Without a detector the prompts stay boxless."""
     waiting = [i for i, item in enumerate(batch) if item.pending is not None]
@@ -315,21 +323,23 @@ def detect_pending(
 
     ground_least = ground_least_score(detector)
     given = prompt_boxes(batch)
-    estimates: dict[tuple[str, bytes], GroundEstimate | None] = {}
+    estimates: dict[tuple[tuple[str, bytes], float | None], GroundEstimate | None] = {}
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
         plan, box, estimate = None, None, None
-        if item.ground_plane is None:  # the image's detections give its ground plane too
+        known = None if item.ground_plane is None else _rig_height(item.ground_plane)
+        if item.ground_plane is None or known is not None:  # the image's ground (or pitch) too
             camera = (keys[k], item.K_image.tobytes())
-            if camera not in estimates:
-                estimates[camera] = ground_from_detections(
+            if (camera, known) not in estimates:
+                estimates[camera, known] = ground_from_detections(
                     detections[k],
                     item.K_image,
                     item.image_size[1],
                     ground_least,
                     given.get(camera, ()),
+                    known,
                 )
-            estimate = estimates[camera]
+            estimate = estimates[camera, known]
         if not p.find_box:
             out[i] = replace(item, pending=None, ground_estimate=estimate)
             continue

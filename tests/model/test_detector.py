@@ -363,7 +363,8 @@ def test_box_prompts_and_questions_never_ask_the_detector(detecting_grounder: Gr
 def test_a_box_prompt_without_a_plane_may_estimate_one_from_the_detections() -> None:
     """With `estimate_ground`, a box prompt in an image where two cars stand at different
     distances gets the plane they imply (reported as "ground_plane_estimated"); a request that
-    gives its plane, or the default setting, never asks the detector."""
+    gives its plane gets the pitch they imply at its own height, or, with a rolled plane that
+    a pitch cannot describe, nothing; the default setting never asks the detector."""
     from tests.model.test_ground_estimate import K as STREET_K
     from tests.model.test_ground_estimate import standing_box
 
@@ -381,8 +382,15 @@ def test_a_box_prompt_without_a_plane_may_estimate_one_from_the_detections() -> 
     assert item.ground_estimate.height == pytest.approx(1.65, rel=0.1)
     (pred,) = grounder.ground([item])
     assert "ground_plane_estimated" in pred.depth_sources
-    planed = dataclasses.replace(prompt, ground_plane=(0.0, -1.0, 0.0, 1.65))
-    assert grounder.prepare(planed).ground_estimate is None and detector.calls == 1
+    planed = dataclasses.replace(prompt, ground_plane=(0.0, -1.0, 0.0, 1.7))
+    rig = grounder.prepare(planed)
+    assert detector.calls == 2 and rig.ground_estimate is not None
+    assert rig.ground_estimate.height == pytest.approx(1.7)  # the request's height, held
+    (pred,) = grounder.ground([rig])
+    assert pred.depth_sources[-2:] == ("ground_plane", "ground_pitch_estimated")
+    assert pred.estimated_plane is None
+    rolled = dataclasses.replace(prompt, ground_plane=(0.3, -1.0, 0.0, 1.65))
+    assert grounder.prepare(rolled).ground_estimate is None and detector.calls == 2
 
 
 class FixedBatchDetector(FixedDetector):
