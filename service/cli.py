@@ -34,8 +34,8 @@ _HELP = {
     "-1 = one per core of each worker (at most 4), 0 on one core",
     "detector_threads": "windows of one image the 2D detector reads at once (serving and "
     "preparing processes); -1 = one per core of each worker (at most 4)",
-    "estimate_ground": "box prompts without camera.ground_plane also run the 2D detector, whose "
-    "ground-standing objects estimate the camera's plane (captions and points always do)",
+    "estimate_ground": "box prompts also run the 2D detector, whose ground-standing objects "
+    "estimate the camera's plane, or a given plane's pitch (captions and points always do)",
 }
 
 

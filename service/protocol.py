@@ -199,8 +199,10 @@ class Detection(BaseModel):
     corners_in_front: list[bool] | None = None
     # What set the box: "model" (the heads' geometry projection), "box_fit" (the translation
     # fitted to the prompt box), "region" (yaw and size read from the prompted region),
-    # "ground_plane" (the request's plane), "ground_plane_estimated" (the plane estimated from
-    # the image's ground-standing objects, `CameraOut.ground_plane_source`).
+    # "ground_plane" (the request's plane), "ground_pitch_estimated" (beside it: the plane's
+    # pitch refitted from the image's ground-standing objects, its height held),
+    # "ground_plane_estimated" (the plane estimated from the image's ground-standing objects or
+    # its other box prompts, `CameraOut.ground_plane_source`).
     depth_sources: list[str] = Field(default_factory=lambda: ["model"])
 
     @model_serializer(mode="wrap")

@@ -45,9 +45,11 @@ class Settings(BaseSettings):
     detector_threads: int = Field(-1, ge=-1, le=16)
     # Box prompts of a request without `camera.ground_plane` also run the 2D detector, whose
     # ground-standing objects estimate the camera's height and pitch (the response then says
-    # `ground_plane_source: "estimated"`). Captions and points always do. Measured on real_dev
-    # (docs/RESULTS.md, issue 24): box prompts 0.378 -> 0.541 Acc@0.25, a lone box prompt
-    # ~4.5x slower (one detector pass); off by default.
+    # `ground_plane_source: "estimated"`; with a rig's plane, its pitch). Captions and points
+    # always do, and box prompts of one image in one batch share the plane their own boxes
+    # give without it. Measured on real_dev (docs/RESULTS.md, issue 24): box prompts 0.473 ->
+    # 0.554 Acc@0.25 (0.378 one request at a time), a lone box prompt ~4.7x slower (one
+    # detector pass); off by default.
     estimate_ground: bool = False
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
 
