@@ -202,7 +202,7 @@ def test_a_batched_detector_gives_the_same_resolution_in_ground() -> None:
     items = [batched.prepare(x) for x in inputs]
     assert all(i.pending is not None and i.referring is None for i in items)
     out = batched.ground(items)
-    assert batched.detector.batches == [4]  # one read of the batch's images
+    assert batched.detector.batches == [1]  # one read of the batch's one image
     for caption, got in zip(captions, out, strict=True):
         (want,) = inline.ground([inline.prepare(GroundingInput(image(480, 640, 1), K, caption))])
         assert got.resolution == want.resolution and got.found == want.found, caption
