@@ -38,7 +38,7 @@ from model.pipeline.detector import (
 )
 from model.pipeline.detectors import load_detector
 from model.pipeline.grounder import Grounder
-from model.pipeline.processor import GroundingInput, share_ground
+from model.pipeline.processor import GroundingInput, image_digest, share_ground
 from tests.model.test_inference import image, intrinsics, projected_box_iou
 from tests.shared_data import shared_data_dir
 
@@ -427,6 +427,17 @@ def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
     for p in predictions:
         assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
         assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)  # the camera's height
+
+
+def test_an_images_digest_names_its_pixels_and_shape() -> None:
+    """`image_digest` (what prompts of one image share by): a copy's is the same, a
+    one-pixel change or the same bytes in another shape are another image's."""
+    street = image(375, 1242, 0)
+    assert image_digest(street.copy()) == image_digest(street)
+    changed = street.copy()
+    changed[100, 200, 1] ^= 1
+    assert image_digest(changed) != image_digest(street)
+    assert image_digest(street.reshape(1242, 375, 3)) != image_digest(street)
 
 
 def test_box_prompts_of_one_image_in_a_batch_share_the_plane_their_boxes_give() -> None:
