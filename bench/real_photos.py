@@ -14,10 +14,16 @@ Reference rows, computed here on the same objects with the box prompt:
   fits the prompt box (`model/geometry/box_fit.py`).
 
 Box-prompt rows with the camera's ground plane (issue 24): `box` gives none (the benchmarks'
-requests), `box_plane` gives each frame its rig's published plane (`RIG_PLANES`: KITTI's camera
+requests, 16 to a batch in file order; each answered as if alone), `box_shared` the same with
+`Grounder.share_ground` on (an image's objects mostly meet in one batch: its box prompts then
+estimate the plane from their own boxes, `model.pipeline.processor.share_ground`),
+`box_plane` gives each frame its rig's published plane (`RIG_PLANES`: KITTI's camera
 1.65 m above the road; SUN RGB-D publishes no camera height, so its frames go without),
+`box_plane_shared` that with `share_ground` (the box prompts refit the rig's pitch),
 `box_estimated` gives none but lets the grounder estimate one from the 2D detector's
-ground-standing objects (`Grounder.estimate_ground`, model/geometry/ground_plane.py). Every row and
+ground-standing objects (`Grounder.estimate_ground`, model/geometry/ground_plane.py), and
+`box_plane_estimated` the rig's plane with that setting on: the detections refit its pitch, its
+height held. Every row and
 the no-learning baseline also report the depth error by distance (`DISTANCE_BINS`) and by
 category (`depth_by_distance`, `depth_by_category`).
 
@@ -397,11 +403,23 @@ def main(argv: list[str] | None = None) -> int:
         rows[kind]["depth_sources"] = _count_sources(boxes[kind])
     boxed = [_with_box(s) for s in samples]
     boxes["box_plane"] = ground_with_rig_planes(grounder, samples)
+    share = grounder.share_ground
+    grounder.share_ground = True
+    boxes["box_shared"], _ = ground_batched(grounder, samples, "box")
+    boxes["box_plane_shared"] = ground_with_rig_planes(grounder, samples)
+    grounder.share_ground = share
     estimate = grounder.estimate_ground
     grounder.estimate_ground = True
     boxes["box_estimated"], _ = ground_batched(grounder, samples, "box")
+    boxes["box_plane_estimated"] = ground_with_rig_planes(grounder, samples)
     grounder.estimate_ground = estimate
-    for kind in ("box_plane", "box_estimated"):
+    for kind in (
+        "box_shared",
+        "box_plane",
+        "box_plane_shared",
+        "box_estimated",
+        "box_plane_estimated",
+    ):
         rows[kind] = score(boxes[kind], boxed)
         rows[kind]["depth_sources"] = _count_sources(boxes[kind])
     unique = unique_category(samples)
@@ -439,8 +457,11 @@ def main(argv: list[str] | None = None) -> int:
         "data": args.data,
         "note": args.note,
         "box_acc25": rows["box"]["Acc@0.25"],
+        "box_shared_acc25": rows["box_shared"]["Acc@0.25"],
         "box_plane_acc25": rows["box_plane"]["Acc@0.25"],
+        "box_plane_shared_acc25": rows["box_plane_shared"]["Acc@0.25"],
         "box_estimated_acc25": rows["box_estimated"]["Acc@0.25"],
+        "box_plane_estimated_acc25": rows["box_plane_estimated"]["Acc@0.25"],
     }
     with Path(args.log).open("a") as f:
         f.write(json.dumps(log) + "\n")

@@ -182,6 +182,7 @@ async def _load(app: FastAPI) -> None:
             state.grounder = await anyio.to_thread.run_sync(load)
         grounder = state.grounder
         grounder.estimate_ground = settings.estimate_ground
+        grounder.share_ground = settings.share_ground
         state.max_prompt_chars = min(settings.max_prompt_chars, grounder.config.max_text_bytes)
         if settings.preprocess_processes > 0:
             from service.preprocess import start_pool

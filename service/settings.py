@@ -45,10 +45,15 @@ class Settings(BaseSettings):
     detector_threads: int = Field(-1, ge=-1, le=16)
     # Box prompts of a request without `camera.ground_plane` also run the 2D detector, whose
     # ground-standing objects estimate the camera's height and pitch (the response then says
-    # `ground_plane_source: "estimated"`). Captions and points always do. Measured on real_dev
-    # (docs/RESULTS.md, issue 24): box prompts 0.378 -> 0.541 Acc@0.25, a lone box prompt
-    # ~4.5x slower (one detector pass); off by default.
+    # `ground_plane_source: "estimated"`; with a rig's plane, its pitch). Captions and points
+    # always do. Measured on real_dev (docs/RESULTS.md, issue 24): box prompts 0.378 -> 0.554
+    # Acc@0.25, a lone box prompt ~4.7x slower (one detector pass); off by default.
     estimate_ground: bool = False
+    # The requests of one image (same pixels and intrinsics) in one batch share its ground
+    # plane, their box prompts standing as its ground contacts (no detector pass): real_dev box
+    # prompts 0.378 -> 0.473 Acc@0.25 when an image's prompts meet in a batch. One client's
+    # boxes then move another's answer, so only for a server with one tenant; off by default.
+    share_ground: bool = False
     log_level: Literal["critical", "error", "warning", "info", "debug", "trace"] = "info"
 
     # --- batcher (DESIGN section 6) ---

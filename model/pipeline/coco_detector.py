@@ -313,10 +313,10 @@ def decode_level(bins: torch.Tensor, centres: torch.Tensor, stride: int) -> torc
     return torch.cat([centres - distance[..., :2], centres + distance[..., 2:]], dim=-1)
 
 
-def native_size(width: int, height: int) -> tuple[int, int]:
+def native_size(width: int, height: int, max_pixels: int = MAX_PIXELS) -> tuple[int, int]:
     """The input (w, h) a whole image is read at: its own size (scaled down to at most
-    MAX_PIXELS), each side rounded to a multiple of 32 (the model's coarsest stride)."""
-    scale = min(1.0, math.sqrt(MAX_PIXELS / (width * height)))
+    `max_pixels`), each side rounded to a multiple of 32 (the model's coarsest stride)."""
+    scale = min(1.0, math.sqrt(max_pixels / (width * height)))
     return tuple(max(STRIDES[-1], round(side * scale / STRIDES[-1]) * STRIDES[-1])
                  for side in (width, height))  # type: ignore[return-value]  # fmt: skip
 
@@ -378,10 +378,13 @@ class CocoDetector:
         self.letterbox = letterbox
         self.per_class_nms = per_class_nms
 
-    def reads(self, image: int, width: int, height: int) -> list[Read]:
-        """The reads of an image `width` × `height` (index `image` in its batch)."""
+    def reads(
+        self, image: int, width: int, height: int, max_pixels: int = MAX_PIXELS
+    ) -> list[Read]:
+        """The reads of an image `width` × `height` (index `image` in its batch); a native
+        read has at most `max_pixels` input pixels."""
         if self.mode == "native":
-            size = native_size(width, height)
+            size = native_size(width, height, max_pixels)
             return [Read(image, (0, 0, width, height), size, size)]
         out = []
         for window in tiles(width, height):
@@ -465,9 +468,12 @@ class CocoDetector:
                 out[k] = (box[whole], classes[whole], scores[row][cells, classes][whole])
         return out
 
-    def detect_batch(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
+    def detect_batch(
+        self, images: Sequence[np.ndarray], max_pixels: int = MAX_PIXELS
+    ) -> list[list[Detection]]:
         """Objects in each (H, W, 3) uint8 RGB image, highest score first; the reads of all
-        images go through the model together (one forward per input shape)."""
+        images go through the model together (one forward per input shape), a native read at
+        most `max_pixels` input pixels."""
         for image in images:
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(
@@ -478,7 +484,7 @@ class CocoDetector:
         reads = [
             read
             for i, image in enumerate(images)
-            for read in self.reads(i, image.shape[1], image.shape[0])
+            for read in self.reads(i, image.shape[1], image.shape[0], max_pixels)
         ]
         passes = self.read(images, reads) if reads else []
         out: list[list[Detection]] = []

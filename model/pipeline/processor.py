@@ -14,6 +14,7 @@ prompt and, for a caption or point with no box, asks the 2D detector for one
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
@@ -24,7 +25,7 @@ import torch
 
 from model import geometry
 from model.geometry.ground_plane import GroundEstimate, normalise_plane
-from model.geometry.size_priors import size_prior
+from model.geometry.size_priors import canonical_category, size_prior
 from model.language.referring import ReferringExpression, parse_caption
 from model.network.config import LLMI3DConfig
 from model.network.inputs import PendingDetection, PreparedInput, Task
@@ -47,11 +48,23 @@ from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt
 
 # A request without a ground plane gets one estimated from the 2D detector's ground-standing
 # objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
-# and point prompts); a box prompt only with this on: the detector pass makes it 3-5x slower.
+# and point prompts), and from the box prompts of one image in one batch (`share_ground`); a
+# lone box prompt runs the detector for it only with this on: its pass makes a box prompt ~4x
+# slower (~2x read at a quarter of the pixels, which finds fewer objects; bench/box_latency.py).
 ESTIMATE_GROUND_FOR_BOXES = False
 # The most of an image's detections (any class) the indoor finder verifies beside its own
 # activation regions (model/pipeline/indoor_finder.py): each is one crop (a priori, not tuned).
 MAX_DETECTOR_PROPOSALS = 8
+
+
+def image_digest(image: np.ndarray) -> str:
+    """A digest of an image's shape and pixels: the prompts of one image in a batch share its
+    detector read and its ground plane (`detect_pending`, `share_ground`), whichever request
+    or process prepared them."""
+    digest = hashlib.blake2b(digest_size=16)
+    digest.update(np.asarray(image.shape, dtype=np.int64).tobytes())
+    digest.update(np.ascontiguousarray(image).data)
+    return digest.hexdigest()
 
 
 @dataclass(frozen=True)
@@ -196,7 +209,8 @@ def prepare_input(
     for it (`model.pipeline.detector.prompted_box`), if it finds one, as its geometry. With
     `detect_later` (and no `detector`) such a prompt is marked `pending` instead, for
     `detect_pending` to look for its box with the rest of its batch. With no ground plane in the
-    request, the detector's ground-standing objects estimate one
+    request, the detector's ground-standing objects estimate one (with a rig's plane, no roll:
+    its pitch, the height held, `ground_from_detections`' `known_height`)
     (`model.pipeline.detector.ground_from_detections`): wherever the detector runs for the
     prompt's box (here or in `detect_pending`), and for a box prompt here with `estimate_ground`
     (default `ESTIMATE_GROUND_FOR_BOXES`). With a `finder`, a caption naming an indoor
@@ -210,13 +224,23 @@ def prepare_input(
     box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
     box, found, pending, plan, estimate = item.box_2d, None, None, None, None
     height, width = item.image.shape[:2]
-    unplaned = item.ground_plane is None
-    wanted = box is None or (box_estimate and unplaned)
+    plane = None
+    if item.ground_plane is not None:
+        plane = np.asarray(item.ground_plane, dtype=np.float64)
+        normalise_plane(torch.from_numpy(plane))  # raises ValueError on a degenerate plane
+    # The ground the detections can give: the whole plane, or a rig plane's pitch
+    unplaned, known = plane is None, None if plane is None else _rig_height(plane)
+    estimable = unplaned or known is not None
+    wanted = box is None or (box_estimate and estimable)
     if detector is not None and item.task == "ground" and wanted:
         detections = detector.detect(item.image)  # read once: the box and the ground
-        if unplaned:
+        if estimable:
             estimate = ground_from_detections(
-                detections, check_K(item.K), height, ground_least_score(detector)
+                detections,
+                check_K(item.K),
+                height,
+                ground_least_score(detector),
+                known_height=known,
             )
         if box is None:
             if item.point_2d is None:
@@ -235,10 +259,6 @@ def prepare_input(
     ids += _box_tail_ids(tokenizer, config, item.task)
     generates = item.task == "vqa" or config.box_decoding == "text"
     check_length(len(ids), config.max_new_tokens + 1 if generates else 0, config)
-    plane = None
-    if item.ground_plane is not None:
-        plane = np.asarray(item.ground_plane, dtype=np.float64)
-        normalise_plane(torch.from_numpy(plane))  # raises ValueError on a degenerate plane
     return PreparedInput(
         hr_image=canvas.hr,
         lr_image=canvas.lr,
@@ -254,6 +274,7 @@ def prepare_input(
         pending=pending,
         referring=plan,
         ground_estimate=estimate,
+        image_key=image_digest(item.image),
         **_prompt_geometry(item.image, item.K, box, item.point_2d, item.text),
     )
 
@@ -264,18 +285,23 @@ def detect_pending(
     config: LLMI3DConfig,
     tokenizer: Tokenizer,
     finder: IndoorFinder | None = None,
+    share: bool = False,
 ) -> list[PreparedInput]:
     """`batch` with every `pending` prompt's 2D box looked for, in two batched detector calls:
     ALL their images in one `detector.detect_batch`, then every box to read again (a point
     prompt's chosen detection, `prompt_choice`; a caption's candidates, `keep_candidates`, and
     its top detection) in one `refine_batch`. A caption is then planned as `prepare_input`
     plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
-    `prepare_input` makes it; where the request gave no ground plane, each image's detections
+    `prepare_input` makes it; where the request gave no ground plane (or a rig's: its pitch),
+    each image's detections
     also estimate it (`ground_from_detections`), for a box prompt that waits only for that
     (`PendingDetection.find_box` False) too. Without a detector the prompts stay boxless.
     With a `finder`, the captions naming indoor categories the detector did not find get its
     boxes of them as candidates (model/pipeline/indoor_finder.py: all of the batch's in one
-    `find_batch`), which are not read again."""
+    `find_batch`), which are not read again. A request's plane stands on its image's detections
+    and its own prompt box only; with `share` (`Grounder.share_ground`, off by default) the
+    box prompts of every request of the same image and intrinsics in the batch are its ground
+    contacts too, so one request's boxes move another's plane."""
     waiting = [i for i, item in enumerate(batch) if item.pending is not None]
     if not waiting:
         return batch
@@ -285,7 +311,10 @@ def detect_pending(
             out[i] = replace(batch[i], pending=None)
         return out
     prompts = [p for i in waiting if (p := batch[i].pending) is not None]
-    detections = detector.detect_batch([p.image for p in prompts])
+    keys = [batch[i].image_key or f"#{i}" for i in waiting]  # one read per image
+    images = dict(zip(keys, (p.image for p in prompts), strict=True))
+    found_in = dict(zip(images, detector.detect_batch(list(images.values())), strict=True))
+    detections = [found_in[key] for key in keys]
     least = prompt_least_score(detector, "caption")
     scored: dict[int, list[Detection]] = {}
     expressions: dict[int, ReferringExpression] = {}
@@ -316,13 +345,27 @@ def detect_pending(
         return [refined[id(d)] for d in found]
 
     ground_least = ground_least_score(detector)
+    shared = prompt_boxes(batch) if share else {}
+    estimates: dict[tuple[object, ...], GroundEstimate | None] = {}
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
         plan, box, estimate = None, None, None
-        if item.ground_plane is None:  # the image's detections give its ground plane too
-            estimate = ground_from_detections(
-                detections[k], item.K_image, item.image_size[1], ground_least
-            )
+        known = None if item.ground_plane is None else _rig_height(item.ground_plane)
+        if item.ground_plane is None or known is not None:  # the image's ground (or pitch) too
+            camera = (keys[k], item.K_image.tobytes())
+            # Without `share`, a request's plane comes from its image and its own box alone.
+            key = (camera, known) if share else (i,)
+            if key not in estimates:
+                given = shared if share else prompt_boxes([item])
+                estimates[key] = ground_from_detections(
+                    detections[k],
+                    item.K_image,
+                    item.image_size[1],
+                    ground_least,
+                    given.get(camera, ()),
+                    known,
+                )
+            estimate = estimates[key]
         if not p.find_box:
             out[i] = replace(item, pending=None, ground_estimate=estimate)
             continue
@@ -386,6 +429,69 @@ def detector_proposals(
     bookshelf may be detected as an oven), the likeliest `MAX_DETECTOR_PROPOSALS`."""
     ranked = sorted(detections, key=lambda d: -d.score)[:MAX_DETECTOR_PROPOSALS]
     return tuple(d.box for d in ranked)
+
+
+def prompt_boxes(
+    batch: Sequence[PreparedInput],
+) -> dict[tuple[str, bytes], list[tuple[tuple[float, float, float, float], str]]]:
+    """The box prompts of each image in `batch` (by `image_key` and intrinsics) whose caption
+    names a table category: (box, category) pairs, the ground contacts the client gave."""
+    out: dict[tuple[str, bytes], list[tuple[tuple[float, float, float, float], str]]] = {}
+    for item in batch:
+        category = canonical_category(item.label)
+        if item.image_key is None or item.box_2d is None or item.detected or category is None:
+            continue
+        out.setdefault((item.image_key, item.K_image.tobytes()), []).append((item.box_2d, category))
+    return out
+
+
+def share_ground(batch: list[PreparedInput]) -> list[PreparedInput]:
+    """`batch` with each image's ground plane shared among its prompts (the same `image_key`
+    and intrinsics), after `detect_pending`:
+
+    - without a plane in the request, a prompt gets the plane the detector estimated for
+      another prompt of its image, else the one its image's box prompts estimate when two or
+      more of them stand on the ground (`ground_from_detections` of the prompt boxes and the
+      categories their captions name: the client's boxes are detections too);
+    - with the request's plane, two or more ground-standing box prompts refit its pitch with
+      its camera height held (`known_height`; the road's slope and the car's pitch under the
+      camera are what a fixed rig's plane does not know), for a plane with no roll.
+
+    Box prompts' own boxes, captions' candidates and everything else are unchanged."""
+    given = prompt_boxes(batch)
+    groups: dict[tuple[str, bytes, bytes], list[int]] = {}
+    for i, item in enumerate(batch):
+        if item.image_key is not None and item.task == "ground":
+            plane = b"" if item.ground_plane is None else item.ground_plane.tobytes()
+            groups.setdefault((item.image_key, item.K_image.tobytes(), plane), []).append(i)
+    out = list(batch)
+    for (key, camera, _), idx in groups.items():
+        first = batch[idx[0]]
+        found = [e for i in idx if (e := batch[i].ground_estimate) is not None]
+        estimate = found[0] if found else None
+        known = None if first.ground_plane is None else _rig_height(first.ground_plane)
+        if estimate is None and (first.ground_plane is None or known is not None):
+            estimate = ground_from_detections(
+                [], first.K_image, first.image_size[1], 0.0, given.get((key, camera), ()), known
+            )
+        if estimate is None:
+            continue
+        for i in idx:
+            if batch[i].ground_estimate is None:
+                out[i] = replace(batch[i], ground_estimate=estimate)
+    return out
+
+
+MAX_ROLL = 0.05  # sin of ~3°: a plane tilted sideways more than this keeps its own pitch
+
+
+def _rig_height(plane: np.ndarray) -> float | None:
+    """The camera's height above a request's plane (a, b, c, d), or None where the plane is
+    rolled (its normal's x part above MAX_ROLL) and a pitch alone cannot describe it."""
+    normal, distance = normalise_plane(torch.from_numpy(plane))
+    if abs(float(normal[0])) > MAX_ROLL or float(normal[1]) <= 0:
+        return None
+    return float(distance)
 
 
 def _caption_candidates(

@@ -38,7 +38,7 @@ from model.pipeline.detector import (
 )
 from model.pipeline.detectors import load_detector
 from model.pipeline.grounder import Grounder
-from model.pipeline.processor import GroundingInput
+from model.pipeline.processor import GroundingInput, image_digest, share_ground
 from tests.model.test_inference import image, intrinsics, projected_box_iou
 from tests.shared_data import shared_data_dir
 
@@ -363,7 +363,8 @@ def test_box_prompts_and_questions_never_ask_the_detector(detecting_grounder: Gr
 def test_a_box_prompt_without_a_plane_may_estimate_one_from_the_detections() -> None:
     """With `estimate_ground`, a box prompt in an image where two cars stand at different
     distances gets the plane they imply (reported as "ground_plane_estimated"); a request that
-    gives its plane, or the default setting, never asks the detector."""
+    gives its plane gets the pitch they imply at its own height, or, with a rolled plane that
+    a pitch cannot describe, nothing; the default setting never asks the detector."""
     from tests.model.test_ground_estimate import K as STREET_K
     from tests.model.test_ground_estimate import standing_box
 
@@ -381,8 +382,15 @@ def test_a_box_prompt_without_a_plane_may_estimate_one_from_the_detections() -> 
     assert item.ground_estimate.height == pytest.approx(1.65, rel=0.1)
     (pred,) = grounder.ground([item])
     assert "ground_plane_estimated" in pred.depth_sources
-    planed = dataclasses.replace(prompt, ground_plane=(0.0, -1.0, 0.0, 1.65))
-    assert grounder.prepare(planed).ground_estimate is None and detector.calls == 1
+    planed = dataclasses.replace(prompt, ground_plane=(0.0, -1.0, 0.0, 1.7))
+    rig = grounder.prepare(planed)
+    assert detector.calls == 2 and rig.ground_estimate is not None
+    assert rig.ground_estimate.height == pytest.approx(1.7)  # the request's height, held
+    (pred,) = grounder.ground([rig])
+    assert pred.depth_sources[-2:] == ("ground_plane", "ground_pitch_estimated")
+    assert pred.estimated_plane is None
+    rolled = dataclasses.replace(prompt, ground_plane=(0.3, -1.0, 0.0, 1.65))
+    assert grounder.prepare(rolled).ground_estimate is None and detector.calls == 2
 
 
 class FixedBatchDetector(FixedDetector):
@@ -398,7 +406,7 @@ class FixedBatchDetector(FixedDetector):
 def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
     """With a detector that reads in batches, the plane comes from the batch's detection step:
     for a caption always, for a box prompt with `estimate_ground`; the caption's box and the
-    box prompt's own box are unchanged by it."""
+    box prompt's own box are unchanged by it, and two prompts of one image read it once."""
     from tests.model.test_ground_estimate import K as STREET_K
     from tests.model.test_ground_estimate import standing_box
 
@@ -415,10 +423,79 @@ def test_a_batched_detector_estimates_the_plane_for_its_batch() -> None:
     ]
     assert detector.calls == 0 and all(i.pending is not None for i in items)
     predictions = grounder.ground(items)
-    assert detector.calls == 2
+    assert detector.calls == 1
     for p in predictions:
         assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
         assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)  # the camera's height
+
+
+def test_an_images_digest_names_its_pixels_and_shape() -> None:
+    """`image_digest` (what prompts of one image share by): a copy's is the same, a
+    one-pixel change or the same bytes in another shape are another image's."""
+    street = image(375, 1242, 0)
+    assert image_digest(street.copy()) == image_digest(street)
+    changed = street.copy()
+    changed[100, 200, 1] ^= 1
+    assert image_digest(changed) != image_digest(street)
+    assert image_digest(street.reshape(1242, 375, 3)) != image_digest(street)
+
+
+def test_box_prompts_of_one_image_in_a_batch_share_the_plane_their_boxes_give() -> None:
+    """By default each request is answered as if alone: three box prompts of one street image
+    in a batch get the boxes each gets by itself, no plane. With `share_ground`, without a
+    detector pass: they estimate the camera's plane from their own boxes and all rest on it;
+    a lone box prompt, or two of different images, get none; a request's level plane, given
+    with boxes of a camera pitched 2° down, keeps its height and takes their pitch."""
+    from tests.model.test_ground_estimate import K as STREET_K
+    from tests.model.test_ground_estimate import standing_box
+
+    pitch = math.radians(2.0)
+    near = standing_box("car", -3.0, 10.0, 0.3, 1.65, pitch)
+    mid = standing_box("pedestrian", 2.0, 18.0, 0.0, 1.65, pitch)
+    far = standing_box("car", 3.0, 30.0, 1.2, 1.65, pitch)
+    grounder = Grounder.from_pretrained("tiny")
+    detector = FixedBatchDetector([])
+    grounder.detector = detector  # type: ignore[assignment]
+    street = image(375, 1242, 0)
+    other = image(375, 1242, 1)
+    pair = [
+        grounder.prepare(GroundingInput(street, STREET_K, "the car", box_2d=near)),
+        grounder.prepare(GroundingInput(street, STREET_K, "the person", box_2d=mid)),
+        grounder.prepare(GroundingInput(street, STREET_K, "the car", box_2d=far)),
+    ]
+    assert all(i.pending is None and i.ground_estimate is None for i in pair)
+    assert grounder.share_ground is False
+    together = grounder.ground(pair)
+    for p, item in zip(together, pair, strict=True):
+        (alone,) = grounder.ground([item])
+        assert p.center == pytest.approx(alone.center) and p.estimated_plane is None
+        assert "ground_plane_estimated" not in p.depth_sources
+    grounder.share_ground = True
+    for p in grounder.ground(pair):
+        assert "ground_plane_estimated" in p.depth_sources and p.estimated_plane is not None
+        assert -p.estimated_plane[3] == pytest.approx(1.65, rel=0.1)
+    assert detector.calls == 0
+    (lone,) = grounder.ground(pair[:1])
+    apart = [
+        pair[0],
+        grounder.prepare(GroundingInput(other, STREET_K, "the car", box_2d=far)),
+    ]
+    for p in (lone, *grounder.ground(apart)):
+        assert "ground_plane_estimated" not in p.depth_sources and p.estimated_plane is None
+    level = (0.0, -1.0, 0.0, 1.65)
+    planed = [
+        grounder.prepare(GroundingInput(street, STREET_K, t, box_2d=b, ground_plane=level))
+        for t, b in (("the car", near), ("the person", mid), ("the car", far))
+    ]
+    shared = share_ground(planed)
+    estimate = shared[0].ground_estimate
+    assert estimate is not None and estimate.height == pytest.approx(1.65)
+    assert math.degrees(estimate.pitch) == pytest.approx(2.0, abs=0.7)
+    for p in grounder.ground(planed):
+        assert p.depth_sources[-2:] == ("ground_plane", "ground_pitch_estimated")
+        assert p.estimated_plane is None  # the request's plane stands (its source "provided")
+    rolled = [dataclasses.replace(i, ground_plane=np.array([0.2, -1.0, 0.0, 1.65])) for i in planed]
+    assert all(i.ground_estimate is None for i in share_ground(rolled))
 
 
 def test_a_lower_min_score_gives_more_boxes_as_proposals(detector: Detector) -> None:

@@ -372,12 +372,13 @@ async def test_the_estimate_ground_setting_reaches_the_served_grounder(make_app,
     the grounder the server loads (the grounder side: tests/model/test_detector.py)."""
     from servicekit import asgi_client
 
-    before = tiny_grounder.estimate_ground
+    before = tiny_grounder.estimate_ground, tiny_grounder.share_ground
     try:
         for setting in (True, False):
-            app = make_app(estimate_ground=setting, preprocess_processes=0)
+            app = make_app(estimate_ground=setting, share_ground=setting, preprocess_processes=0)
             async with asgi_client(app) as client:
                 assert (await client.get("/health/ready")).status_code == 200
                 assert tiny_grounder.estimate_ground is setting
+                assert tiny_grounder.share_ground is setting  # LLMI3D_SHARE_GROUND
     finally:
-        tiny_grounder.estimate_ground = before
+        tiny_grounder.estimate_ground, tiny_grounder.share_ground = before
