@@ -283,7 +283,6 @@ def referring(grounder: Any, samples: Sequence[GroundingSample]) -> dict[str, An
     """The `--prompt referring` rows (module docstring) for captioned `samples`."""
     import dataclasses
 
-    from model.pipeline.processor import detect_pending
     from model.pipeline.referring import resolve_plan
     from model.training.evaluate import grounding_input
 
@@ -294,8 +293,7 @@ def referring(grounder: Any, samples: Sequence[GroundingSample]) -> dict[str, An
     rows_right, today_right, recall, explained = [], [], [], []
     for s in samples:
         item = grounder.prepare(grounding_input(s, "caption"))
-        if item.pending is not None:  # a detector that reads batches: as `Grounder.ground` does
-            (item,) = detect_pending([item], grounder.detector, grounder.config, grounder.tokenizer)
+        (item,) = grounder.detect_pending([item])  # as `Grounder.ground` does
         truth = s.object.bbox_2d
         (old,) = grounder.ground([dataclasses.replace(item, referring=None)])
         today.append(old)

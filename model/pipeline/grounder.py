@@ -67,7 +67,8 @@ from model.pipeline.processor import (
     detect_pending,
     prepare_input,
 )
-from model.pipeline.referring import resolve_plan
+from model.pipeline.imagenet_kinds import classify
+from model.pipeline.referring import ReferringPlan, resolve_plan
 from model.pipeline.region_reader import BINS, RegionModel, load_region, yaw_hypotheses
 
 logger = logging.getLogger(__name__)
@@ -239,7 +240,7 @@ class Grounder(GenerationMixin):
         for item in batch:
             if item.task != "ground":
                 raise ValueError(f"ground() takes task 'ground' inputs, got {item.task!r}")
-        batch = detect_pending(batch, self.detector, self.config, self.tokenizer)
+        batch = self.detect_pending(batch)
         rows: list[PreparedInput] = []
         spans: list[tuple[int, int]] = []
         for item in batch:
@@ -257,6 +258,32 @@ class Grounder(GenerationMixin):
             else predictions[start]
             for item, (start, n) in zip(batch, spans, strict=True)
         ]
+
+    def detect_pending(self, batch: list[PreparedInput]) -> list[PreparedInput]:
+        """The batch's pending prompts' 2D boxes and caption candidates
+        (`model.pipeline.processor.detect_pending`), then the vehicle kinds its captions ask
+        for (`read_kinds`): what `ground` runs before its forward pass."""
+        batch = detect_pending(batch, self.detector, self.config, self.tokenizer)
+        return self.read_kinds(batch)
+
+    def read_kinds(self, batch: list[PreparedInput]) -> list[PreparedInput]:
+        """Every caption plan's vehicle crops (`ReferringPlan.kind_crops`: a caption naming a
+        vehicle kind) classified by the region reader's ImageNet head, all the batch's crops in
+        one forward (`model.pipeline.imagenet_kinds.classify`), into `ReferringPlan.kinds`.
+        Without a region reader the kinds stay unread (the detector's labels decide)."""
+        todo = [i for i, item in enumerate(batch) if _unread_kinds(item.referring)]
+        if not todo or self.region is None:
+            return batch
+        plans = [batch[i].referring for i in todo]
+        crops = [c for p in plans for c in p.kind_crops if c is not None]  # type: ignore[union-attr]
+        scores = iter(classify(self.region.backbone, crops))
+        out = list(batch)
+        for i, plan in zip(todo, plans, strict=True):
+            assert plan is not None
+            kinds = tuple(None if c is None else next(scores) for c in plan.kind_crops)
+            read = dataclasses.replace(plan, kind_crops=(), kinds=kinds)
+            out[i] = dataclasses.replace(batch[i], referring=read)
+        return out
 
     @staticmethod
     def _resolved(item: PreparedInput, predictions: list[Box3DPrediction]) -> Box3DPrediction:
@@ -510,6 +537,10 @@ class Grounder(GenerationMixin):
             zeros["rotation"] = torch.tensor([[1.0, 0, 0, 0, 1, 0]])
         boxes = self._decode(zeros, torch.from_numpy(item.K)[None])
         return self._prediction(item, boxes, 0, item.label)
+
+
+def _unread_kinds(plan: ReferringPlan | None) -> bool:
+    return plan is not None and bool(plan.kind_crops) and not plan.kinds
 
 
 def _rest(

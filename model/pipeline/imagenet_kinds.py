@@ -7,6 +7,9 @@ ImageNet-1000 classifier `_fc`, whose classes name vehicle kinds (minivan, movin
 truck, school bus, ...). `kinds` crops each box (`crop_region` of
 model/pipeline/region_reader.py, at the classifier's 224 px), classifies it and sums the softmax
 over each project category's ImageNet classes (indices in the standard ImageNet-1k order).
+`kind_crops` (CPU, no weights: the processor's) and `classify` (the backbone) are its two halves,
+so a caption's candidates are cropped where it is planned and classified with the batch's
+others in one backbone call (`Grounder.read_kinds`).
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ from model.network.efficientnet import EfficientNetLite
 from model.pipeline.region_reader import crop_region, crop_tensor
 
 IMAGENET_SIDE = 224  # the classifier's training resolution
+# "The van" presupposes a van: when no candidate's ImageNet kind is a van, the vehicle most likely
+# to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
+PRESUPPOSED_KIND = 0.1
 # Project vehicle categories → their ImageNet-1k classes.
 VEHICLE_CLASSES: dict[str, tuple[int, ...]] = {
     # beach wagon, cab, convertible, jeep, limousine, Model T, racer, sports car, car wheel, grille
@@ -67,11 +73,27 @@ def kinds(
 ) -> list[dict[str, float]]:
     """For each (x1, y1, x2, y2) box of `image` ((H, W, 3) uint8 RGB): each category's summed
     ImageNet probability."""
-    if not boxes:
+    return classify(backbone, kind_crops(image, boxes), classes)
+
+
+def kind_crops(image: np.ndarray, boxes: Sequence[Sequence[float]]) -> list[np.ndarray]:
+    """The classifier's (224, 224, 3) uint8 crop of each (x1, y1, x2, y2) box of `image`."""
+    return [crop_region(image, box, side=IMAGENET_SIDE) for box in boxes]
+
+
+def classify(
+    backbone: EfficientNetLite,
+    crops: Sequence[np.ndarray],
+    classes: Mapping[str, tuple[int, ...]] = VEHICLE_CLASSES,
+) -> list[dict[str, float]]:
+    """For each crop (`kind_crops`, of any images): each category's summed ImageNet
+    probability, all crops in one forward."""
+    if not crops:
         return []
-    crops = [crop_region(image, box, side=IMAGENET_SIDE) for box in boxes]
+    device = next(backbone.parameters()).device
     with torch.inference_mode():
-        probs = backbone.classify(crop_tensor(crops)).softmax(-1).numpy()  # (N, 1000)
+        logits = backbone.classify(crop_tensor(crops).to(device))  # (N, 1000)
+        probs = logits.float().softmax(-1).cpu().numpy()
     return [{name: float(p[list(ids)].sum()) for name, ids in classes.items()} for p in probs]
 
 

@@ -46,6 +46,7 @@ from model.language.referring import ReferringExpression, ordinal_word
 from model.language.vocabulary import category_of, same_category
 from model.network.inputs import PreparedInput
 from model.pipeline.detector import ALSO_MATCHES, VEHICLES, Detection
+from model.pipeline.imagenet_kinds import PRESUPPOSED_KIND, VEHICLE_CLASSES, kind_crops, kind_of
 
 
 class Grounded(Protocol):
@@ -65,6 +66,17 @@ MAX_CANDIDATES = 12
 # label (a detector that suppresses overlaps per class may call one vehicle "car" and "truck"):
 # it would count twice in "the second from the left".
 SAME_OBJECT_IOU = 0.7
+# The vehicle kinds the ImageNet head reads (model/pipeline/imagenet_kinds.py): a caption naming
+# one of them has its vehicle candidates' kinds read, since the 2D detector cannot tell them
+# apart (COCO has no van; a van is detected as a car or a truck), "car" included: a person does
+# not call a van "the car".
+READ_KINDS_FOR = frozenset(VEHICLE_CLASSES)
+# A vehicle is of the kind the ImageNet head reads only where the head gives that kind at least
+# this probability: more than every other class of its 1000 together (a priori, not tuned; a far
+# car's small crop gets almost none on any vehicle class, so its argmax says nothing).
+KIND_CONFIDENCE = 0.5
+# Detector labels that name a road vehicle without its kind (Open Images' "Car" and "Vehicle").
+_ANY_VEHICLE = frozenset({"Car", "Vehicle"})
 
 
 @dataclass(frozen=True)
@@ -301,6 +313,11 @@ class ReferringPlan:
     detections: tuple[Detection, ...]
     reads: tuple[PreparedInput, ...]
     colours: tuple[ColourReading | None, ...]
+    # Where the caption names a vehicle kind (`READ_KINDS_FOR`): the ImageNet crop of each
+    # vehicle detection (None for the others), until `Grounder.read_kinds` classifies them
+    # into `kinds` (each category's probability, model/pipeline/imagenet_kinds.py).
+    kind_crops: tuple[np.ndarray | None, ...] = ()
+    kinds: tuple[dict[str, float] | None, ...] = ()
 
 
 def keep_candidates(
@@ -341,12 +358,70 @@ def plan_caption(
     colours = tuple(
         crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in refined
     )
+    found = tuple(d for d, _ in refined)
+    crops: tuple[np.ndarray | None, ...] = ()
+    if reads_kinds(expression) and any(is_vehicle(d) for d in found):
+        vehicles = iter(kind_crops(image, [d.box for d in found if is_vehicle(d)]))
+        crops = tuple(next(vehicles) if is_vehicle(d) else None for d in found)
     return ReferringPlan(
         expression=expression,
-        detections=tuple(d for d, _ in refined),
+        detections=found,
         reads=tuple(read(d, f"the {name}") for d, name in refined),
         colours=colours,
+        kind_crops=crops,
     )
+
+
+def is_vehicle(detection: Detection) -> bool:
+    """A road vehicle's detection, whose kind the ImageNet head may read."""
+    return detection.label in _ANY_VEHICLE or detection.category in VEHICLES
+
+
+def reads_kinds(expression: ReferringExpression) -> bool:
+    """Whether the caption (or an object it is relative to) names a vehicle kind whose
+    candidates' kinds are read (`READ_KINDS_FOR`)."""
+    return any(c in READ_KINDS_FOR for c in _categories_named(expression))
+
+
+def kind_categories(
+    expression: ReferringExpression,
+    detections: Sequence[Detection],
+    kinds: Sequence[dict[str, float] | None],
+) -> list[frozenset[str]]:
+    """Each detection's categories (`detection_categories`) with its vehicle kind read
+    (`kinds`, one per detection, None where unread):
+
+    - a vehicle the ImageNet head reads as one kind with KIND_CONFIDENCE or more is of that
+      kind only (a van detected as a car is no "car"; a car is no "van");
+    - any other vehicle is of its detector's own label only ("car"), not of the kinds its label
+      may hide (`ALSO_MATCHES`: "van");
+    - a kind the caption names that no candidate is then of (no detector names vans): the
+      vehicle likeliest to be one among those not read as another kind, where the head gives
+      it PRESUPPOSED_KIND or more ("the van" presupposes a van); else, as without kinds, every
+      vehicle whose label may hide one."""
+    own = [detection_categories(d) for d in detections]
+    if not kinds:
+        return own
+    read: list[frozenset[str]] = []
+    unsure: list[int] = []
+    for i, (d, k) in enumerate(zip(detections, kinds, strict=True)):
+        kind = None if k is None else kind_of(k)
+        if k is not None and kind is not None and k[kind] >= KIND_CONFIDENCE:
+            read.append((own[i] - VEHICLES) | {kind})
+            continue
+        read.append(frozenset(c for c in own[i] if c not in READ_KINDS_FOR or c == d.category))
+        unsure.append(i)
+    for name in dict.fromkeys(_categories_named(expression)):
+        if name not in READ_KINDS_FOR or any(name in r for r in read):
+            continue
+        pool = [i for i in unsure if name in own[i]]
+        scored = [i for i in pool if kinds[i] is not None]
+        likeliest = max(scored, key=lambda i: kinds[i][name], default=None)  # type: ignore[index]
+        if likeliest is not None and kinds[likeliest][name] >= PRESUPPOSED_KIND:  # type: ignore[index]
+            pool = [likeliest]
+        for i in pool:
+            read[i] = read[i] | {name}
+    return read
 
 
 def _iou(a: Sequence[float], b: Sequence[float]) -> float:
@@ -362,16 +437,19 @@ def resolve_plan(
     the caption's category's candidates to return: the chosen first (empty when none is)."""
     if len(predictions) != len(plan.reads):
         raise ValueError(f"{len(predictions)} predictions for {len(plan.reads)} reads")
+    categories = kind_categories(plan.expression, plan.detections, plan.kinds)
     candidates = [
         Candidate(
             box_2d=d.box,
             center=p.center,
             size=p.size,
             score=d.score,
-            categories=detection_categories(d),
+            categories=kinds,
             colour=colour,
         )
-        for d, p, colour in zip(plan.detections, predictions, plan.colours, strict=True)
+        for d, p, colour, kinds in zip(
+            plan.detections, predictions, plan.colours, categories, strict=True
+        )
     ]
     resolution = resolve(plan.expression, candidates)
     if resolution.index is None:

@@ -58,7 +58,7 @@ from model.pipeline.detector import (
     prompt_least_score,
     refine_all,
 )
-from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
+from model.pipeline.imagenet_kinds import INDOOR_CLASSES, PRESUPPOSED_KIND, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
 
@@ -68,9 +68,6 @@ if TYPE_CHECKING:
 
 # A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
 CYCLIST_IOU = 0.2
-# "The van" presupposes a van: when no vehicle's ImageNet kind is a van, the vehicle most likely
-# to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
-PRESUPPOSED_KIND = 0.1
 # Open Images labels that name a road vehicle of any kind (the COCO detector names the kind).
 _ANY_VEHICLE = ("Vehicle", "Car")
 # Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
