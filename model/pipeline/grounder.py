@@ -60,6 +60,7 @@ from model.network.tokenizer import Tokenizer
 from model.pipeline.detector import Detector, batch_detection
 from model.pipeline.detectors import load_detector
 from model.pipeline.generation import GenerationMixin
+from model.pipeline.imagenet_kinds import classify
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import (
     ESTIMATE_GROUND_FOR_BOXES,
@@ -67,7 +68,6 @@ from model.pipeline.processor import (
     detect_pending,
     prepare_input,
 )
-from model.pipeline.imagenet_kinds import classify
 from model.pipeline.referring import ReferringPlan, resolve_plan
 from model.pipeline.region_reader import BINS, RegionModel, load_region, yaw_hypotheses
 

@@ -54,7 +54,7 @@ def plan(caption: str, kinds: tuple, detections: tuple = STREET) -> ReferringPla
 
 
 def chosen(caption: str, kinds: tuple) -> Detection | None:
-    resolution, order = resolve_plan(plan(caption, kinds), BOXES)
+    _, order = resolve_plan(plan(caption, kinds), BOXES)
     return STREET[order[0]] if order else None
 
 
@@ -126,6 +126,7 @@ def test_read_kinds_classifies_every_captions_vehicles_in_one_forward() -> None:
     assert backbone.calls == [4] and walker is items[2]
     assert van.referring.kind_crops == () and len(van.referring.kinds) == 2
     assert van.referring.kinds[1]["van"] > 0.9 and van.referring.kinds[0]["car"] > 0.9
+    assert car.referring.kinds == van.referring.kinds  # the same image's detections
     assert grounder.read_kinds([van]) == [van]  # read once
     grounder.region = None  # the box fit without the region reader
     (pred,) = grounder.ground([van])
