@@ -121,6 +121,11 @@ LABELS: tuple[str, ...] = (
     "teddy bear", "hair drier", "toothbrush",
 )  # fmt: skip
 RIDER_LABEL = "cyclist"  # a person on a bicycle or motorcycle (`riders`), not a COCO class
+# A rider is partly hidden by its bicycle, so it scores lower as a person than one standing
+# free: a person down to this share of the detector's least score may still ride a bicycle
+# that scores the least score (a priori: half; not tuned); such a person is no detection alone.
+RIDER_SCORE_SHARE = 0.5
+PERSON = 0  # the person class's channel
 # COCO names whose project name is not their own (None: no project category); the rest go
 # through `canonical_category` as they are ("person" → "pedestrian", "couch" → "sofa").
 COCO_NAMES: dict[str, str | None] = {
@@ -441,11 +446,15 @@ class CocoDetector:
         return torch.cat(scores), torch.cat(boxes)
 
     def read(
-        self, images: Sequence[np.ndarray], reads: Sequence[Read]
+        self, images: Sequence[np.ndarray], reads: Sequence[Read], riders: bool = False
     ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         """Every read, batched by input shape (one forward per canvas): per read the boxes
         (M, 4) in its image's pixels, classes (M,) and scores (M,) of the (cell, class) pairs
-        scoring at least `min_score` that no inner window edge cuts."""
+        scoring at least `min_score` (a person, with `riders`, RIDER_SCORE_SHARE of it) that
+        no inner window edge cuts."""
+        least = np.full(len(LABELS), self.min_score, dtype=np.float32)
+        if riders:
+            least[PERSON] = RIDER_SCORE_SHARE * self.min_score
         out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = [None] * len(reads)  # type: ignore[list-item]
         for canvas in dict.fromkeys(r.canvas for r in reads):
             group = [k for k, r in enumerate(reads) if r.canvas == canvas]
@@ -456,7 +465,7 @@ class CocoDetector:
             )  # fmt: skip
             for row, k in enumerate(group):
                 r = reads[k]
-                cells, classes = np.nonzero(scores[row] >= self.min_score)
+                cells, classes = np.nonzero(scores[row] >= least)
                 x, y, w, h = r.window
                 sx, sy = r.size[0] / w, r.size[1] / h
                 box = boxes[row][cells].astype(np.float64) / (sx, sy, sx, sy) + (x, y, x, y)
@@ -480,7 +489,7 @@ class CocoDetector:
             for i, image in enumerate(images)
             for read in self.reads(i, image.shape[1], image.shape[0])
         ]
-        passes = self.read(images, reads) if reads else []
+        passes = self.read(images, reads, riders=True) if reads else []
         out: list[list[Detection]] = []
         for i, image in enumerate(images):
             mine = [p for r, p in zip(reads, passes, strict=True) if r.image == i]
@@ -504,7 +513,9 @@ class CocoDetector:
         else:
             kept = non_max_suppression(boxes, scores, limit=MAX_DETECTIONS)
         found = [_detection(boxes[i], int(classes[i]), float(scores[i])) for i in kept]
-        return sorted(found + riders(found), key=lambda d: -d.score)
+        strong = [d for d in found if d.score >= self.min_score]
+        weak = [d for d in found if d.score < self.min_score]  # people who may only ride
+        return sorted(strong + riders(strong, weak), key=lambda d: -d.score)
 
     def refine(self, image: np.ndarray, found: Detection) -> Detection:
         """`found` read again, zoomed (`refine_batch`)."""
@@ -551,12 +562,17 @@ class CocoDetector:
         return out
 
 
-def riders(detections: Sequence[Detection]) -> list[Detection]:
+def riders(
+    detections: Sequence[Detection], riding: Sequence[Detection] = ()
+) -> list[Detection]:
     """Cyclists composed from the detections: COCO has no cyclist, and a KITTI-style cyclist box
     holds the rider and the bicycle. For each bicycle or motorcycle, the highest-scoring person
-    whose box's bottom lies within the vehicle's height and whose centre lies over its width:
-    their union, labelled "cyclist", at the lower of the two scores."""
-    people = [d for d in detections if d.label == "person"]
+    (of `detections`, or of `riding`: people too weak to stand alone, `RIDER_SCORE_SHARE`) whose
+    box's bottom lies within the vehicle's height and whose centre lies over its width: their
+    union, labelled "cyclist", at the vehicle's score (the person only says it is ridden). A
+    person beside the bicycle (centre off its width) or above it (feet over its top) rides
+    nothing."""
+    people = [d for d in (*detections, *riding) if d.label == "person"]
     out = []
     for bike in (d for d in detections if d.label in ("bicycle", "motorcycle")):
         bx1, by1, bx2, by2 = bike.box
@@ -568,8 +584,7 @@ def riders(detections: Sequence[Detection]) -> list[Detection]:
             continue
         rider = max(on, key=lambda p: p.score)
         box = (min(bx1, rider.box[0]), min(by1, rider.box[1]), max(bx2, rider.box[2]), by2)
-        score = min(bike.score, rider.score)
-        out.append(Detection(box, RIDER_LABEL, canonical_category(RIDER_LABEL), score))
+        out.append(Detection(box, RIDER_LABEL, canonical_category(RIDER_LABEL), bike.score))
     return out
 
 

@@ -21,6 +21,7 @@ from model.pipeline.coco_detector import (
     BINS,
     INPUT_SIDE,
     LABELS,
+    RIDER_SCORE_SHARE,
     MODEL_FILE,
     STRIDES,
     WEIGHTS_FILE,
@@ -342,7 +343,37 @@ def test_a_person_on_a_bicycle_is_also_a_cyclist() -> None:
     rider = Detection((305, 150, 375, 300), "person", "pedestrian", 0.5)
     walker = Detection((100, 150, 130, 300), "person", "pedestrian", 0.9)  # not on it
     (cyclist,) = riders([bike, rider, walker])
-    assert cyclist.box == (300, 150, 380, 330) and cyclist.score == 0.5
+    assert cyclist.box == (300, 150, 380, 330) and cyclist.score == 0.6  # the bicycle's
     assert cyclist.category == "cyclist" and cyclist.label == "cyclist"
     assert riders([rider, walker]) == [] and riders([bike, walker]) == []
     assert choose_detection([bike, rider, walker, cyclist], "the cyclist") is cyclist
+    beside = Detection((385, 150, 420, 320), "person", "pedestrian", 0.9)  # its feet by the wheel
+    above = Detection((310, 20, 370, 200), "person", "pedestrian", 0.9)  # feet over the saddle
+    assert riders([bike, beside, above]) == []
+
+
+def test_a_rider_too_weak_to_stand_alone_still_rides() -> None:
+    bike = Detection((300, 220, 380, 330), "bicycle", "bicycle", 0.5)
+    weak = Detection((305, 150, 375, 300), "person", "pedestrian", 0.3)
+    (cyclist,) = riders([bike], [weak])
+    assert cyclist.box == (300, 150, 380, 330) and cyclist.score == 0.5
+    assert riders([], [weak]) == []
+
+
+def test_the_detector_composes_cyclists_from_weak_riders(detector: CocoDetector) -> None:
+    """A weak person over a bicycle makes a cyclist, and is no detection of its own."""
+    coco = detector
+    frame = rgb(REAL_DEV / "kitti_tracking_0016_000002.png")  # a street with a cyclist
+    strict = coco.min_score
+    found = coco.detect(frame)
+    assert all(d.score >= strict for d in found)
+    coco.min_score = RIDER_SCORE_SHARE * strict  # what the riders were composed from
+    try:
+        everything = coco.detect(frame)
+    finally:
+        coco.min_score = strict
+    bikes = [d for d in everything if d.label in ("bicycle", "motorcycle") and d.score >= strict]
+    people = [d for d in everything if d.label == "person"]
+    want = riders(bikes, people)
+    got = [d for d in found if d.label == "cyclist"]
+    assert got and sorted(d.box for d in got) == sorted(d.box for d in want)
