@@ -95,6 +95,22 @@ def normalise_plane(plane: Tensor) -> tuple[Tensor, Tensor]:
     return plane[..., :3] / norm[..., None] * sign[..., None], offset.abs()
 
 
+def depth_at_height(uv: Tensor, K: Tensor, plane: Tensor, height: Tensor) -> Tensor:
+    """The depth Z along each pixel's ray at which the ray is `height` metres above the plane:
+    (..., 2) pixels, (..., 3, 3) K, (..., 4) planes, (...) heights → (...) Z. With `height`
+    half an object's, the depth of the centre of an object standing on the plane that the
+    pixel sees. NaN where the ray is never that high (above that height's horizon, behind
+    the camera).
+
+    With the plane n · X = h (`normalise_plane`, n pointing down to it) and the ray
+    X = Z · K⁻¹ (u, v, 1): h − Z (n · r) = height, so Z = (h − height) / (n · r)."""
+    n, h = normalise_plane(plane)
+    homogeneous = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)  # (..., 3)
+    ray = torch.linalg.solve(K, homogeneous.unsqueeze(-1)).squeeze(-1)  # (..., 3), r_z = 1
+    z = (h - height) / (n * ray).sum(-1)  # (...)
+    return torch.where(torch.isfinite(z) & (z > 0), z, torch.full_like(z, math.nan))
+
+
 def lowest_corners(center: Tensor, size: Tensor, rotation: Tensor, normal: Tensor) -> Tensor:
     """Each box's corner farthest along the ground normal, the one a box resting on the ground
     touches it with (any bottom corner of an upright box): (..., 3) × 2, (..., 3, 3), (..., 3)

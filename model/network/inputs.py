@@ -71,6 +71,9 @@ class PreparedInput:
     # the
     # box pipeline fits it as a box prompt's, the canvas keeps the caption / point prompt.
     detected: bool = False
+    # box_2d is no detection but a region read around a point prompt that no detection contains
+    # (model/pipeline/processor.py `point_region`); `detected` is set too.
+    point_region: bool = False
     # The camera's ground plane estimated from the 2D detector's ground-standing objects when the
     # request gave none (model/geometry/ground_plane.py `estimate_ground`); used as
     # `ground_plane` is, weighed by its own uncertainty.

@@ -336,6 +336,8 @@ class Grounder(GenerationMixin):
                 strict=True,
             ):
                 detected = ("detector",) if batch[i].detected else ()
+                if batch[i].point_region:  # no detection: a region read around the point
+                    detected = ("point_region",)
                 out[i] = dataclasses.replace(pred, depth_sources=(*pred.depth_sources, *detected))
         for i, item in enumerate(batch):
             learnt = self._knows(item) and self._plausible(item, out[i])

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from model import geometry
-from model.geometry.ground_plane import GroundEstimate, normalise_plane
+from model.geometry.ground_plane import GroundEstimate, depth_at_height, normalise_plane
 from model.geometry.size_priors import size_prior
 from model.language.referring import ReferringExpression, parse_caption
 from model.network.config import LLMI3DConfig
@@ -41,13 +41,20 @@ from model.pipeline.detector import (
     refine_all,
 )
 from model.pipeline.referring import ReferringPlan, keep_candidates, plan_caption
-from model.pipeline.region_reader import box_numbers, crop_region
+from model.pipeline.region_reader import FALLBACK_SIZE, box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
 # A request without a ground plane gets one estimated from the 2D detector's ground-standing
 # objects (model/geometry/ground_plane.py) wherever the detector reads the image anyway (caption
 # and point prompts); a box prompt only with this on: the detector pass makes it 3-5x slower.
 ESTIMATE_GROUND_FOR_BOXES = False
+# A point prompt that no detection contains is read as a box prompt around the point
+# (`point_region`): the category's prior size at the depth where the point's ray is half the
+# object's height above the ground (the request's plane, else the image's estimated one, else
+# a level camera this high above the ground: a person's eye height, a car's roof; KITTI's
+# rig is 1.65 m; a priori, not tuned).
+POINT_CAMERA_HEIGHT = 1.6
+MIN_POINT_REGION_PX = 2.0  # a region narrower or lower than this is no box to read
 
 
 @dataclass(frozen=True)
@@ -202,6 +209,7 @@ def prepare_input(
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
     box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
     box, found, pending, plan, estimate = item.box_2d, None, None, None, None
+    region = None  # a point prompt's `point_region`, where no detection contains the point
     height, width = item.image.shape[:2]
     unplaned = item.ground_plane is None
     wanted = box is None or (box_estimate and unplaned)
@@ -218,7 +226,13 @@ def prepare_input(
                 )
             else:
                 found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
+                if found is None:
+                    plane = item.ground_plane or (None if estimate is None else estimate.plane)
+                    region = point_region(
+                        item.point_2d, check_K(item.K), item.text, (width, height), plane
+                    )
             box = None if found is None else found.box
+            box = region if box is None else box
     elif detect_later and item.task == "ground" and wanted:
         point = (
             None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
@@ -243,7 +257,8 @@ def prepare_input(
         task=item.task,
         label=item.text,
         ground_plane=plane,
-        detected=found is not None,
+        detected=found is not None or region is not None,
+        point_region=region is not None,
         pending=pending,
         referring=plan,
         ground_estimate=estimate,
@@ -299,7 +314,7 @@ def detect_pending(
     ground_least = ground_least_score(detector)
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
-        plan, box, estimate = None, None, None
+        plan, box, estimate, region = None, None, None, False
         if item.ground_plane is None:  # the image's detections give its ground plane too
             estimate = ground_from_detections(
                 detections[k], item.K_image, item.image_size[1], ground_least
@@ -320,6 +335,11 @@ def detect_pending(
             box = None if top is None else top.box
         elif (found := chosen[k]) is not None:
             box = refined[id(found)].box
+        else:
+            plane = item.ground_plane
+            plane = (estimate.plane if estimate is not None else None) if plane is None else plane
+            box = point_region(p.point_2d, item.K_image, p.text, item.image_size, plane)
+            region = box is not None
         if box is None:
             out[i] = replace(item, pending=None, referring=plan, ground_estimate=estimate)
             continue
@@ -328,11 +348,52 @@ def detect_pending(
             item,
             pending=None,
             detected=True,
+            point_region=region,
             referring=plan,
             ground_estimate=estimate,
             **geometry_,
         )
     return out
+
+
+def point_region(
+    point: Sequence[float],
+    K: np.ndarray,
+    text: str,
+    image_size: tuple[int, int],
+    plane: Sequence[float] | np.ndarray | None,
+) -> tuple[float, float, float, float] | None:
+    """The box prompt read around a point prompt that no detection contains: centred on the
+    point, as wide as the caption's category's prior (L + W) / 2 (the size table, or
+    FALLBACK_SIZE; a mean over the views) and as tall as its H, both at the depth Z where the
+    point's ray is H / 2 above the ground (`depth_at_height`: the request's or estimated
+    `plane`, else a level camera POINT_CAMERA_HEIGHT above it): w = fx (L + W) / 2 / Z,
+    h = fy H / Z, clipped to the image. None where the ray never is that high, or the box would
+    be taller than the image (an object whose centre is near the camera's height: the depth is
+    ill-posed) or under MIN_POINT_REGION_PX."""
+    length, height, width = size_prior(text) or FALLBACK_SIZE
+    level = (0.0, 1.0, 0.0, -POINT_CAMERA_HEIGHT)  # y down: the ground at Y = +height
+    ground = torch.tensor(level if plane is None else tuple(plane), dtype=torch.float64)
+    z = float(
+        depth_at_height(
+            torch.tensor(point, dtype=torch.float64),
+            torch.as_tensor(K, dtype=torch.float64),
+            ground,
+            torch.tensor(height / 2, dtype=torch.float64),
+        )
+    )
+    if not np.isfinite(z):
+        return None
+    u, v = (float(c) for c in point)
+    half_w = K[0, 0] * (length + width) / 2 / z / 2
+    half_h = K[1, 1] * height / z / 2
+    if 2 * half_h > image_size[1]:  # nearer than the whole frame: the depth says nothing
+        return None
+    x1, x2 = max(u - half_w, 0.0), min(u + half_w, float(image_size[0]))
+    y1, y2 = max(v - half_h, 0.0), min(v + half_h, float(image_size[1]))
+    if x2 - x1 < MIN_POINT_REGION_PX or y2 - y1 < MIN_POINT_REGION_PX:
+        return None
+    return (x1, y1, x2, y2)
 
 
 def _caption_candidates(
