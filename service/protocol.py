@@ -200,7 +200,9 @@ class Detection(BaseModel):
     # What set the box: "model" (the heads' geometry projection), "box_fit" (the translation
     # fitted to the prompt box), "region" (yaw and size read from the prompted region),
     # "ground_plane" (the request's plane), "ground_plane_estimated" (the plane estimated from
-    # the image's ground-standing objects, `CameraOut.ground_plane_source`).
+    # the image's ground-standing objects, `CameraOut.ground_plane_source`), "detector" (the
+    # box fitted was the 2D detector's for a caption or point), "point_region" (no detection
+    # held the point: the box fitted was a region read around it at the category's prior size).
     depth_sources: list[str] = Field(default_factory=lambda: ["model"])
 
     @model_serializer(mode="wrap")

@@ -19,7 +19,8 @@ class Box3DPrediction:
     # that fits the prompt box, model/geometry/box_fit.py), "ground_plane"
     # (model/geometry/ground_plane.py);
     # "detector": the box fitted was the 2D detector's for a caption or point
-    # (model/pipeline/detector.py).
+    # (model/pipeline/detector.py); "point_region": no detection contained the point, the box
+    # fitted was a region read around it (model/pipeline/processor.py `point_region`).
     depth_sources: tuple[str, ...] = ("model",)
     # A caption resolved among its candidates (model/pipeline/referring.py): how it was chosen
     # (`Resolution.as_dict()`: category, relation, n_candidates, reason / note) and the other
