@@ -50,10 +50,9 @@ from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt
 ESTIMATE_GROUND_FOR_BOXES = False
 # A point prompt that no detection contains is read as a box prompt around the point
 # (`point_region`): the category's prior size at the depth where the point's ray is half the
-# object's height above the ground (the request's plane, else the image's estimated one, else
-# a level camera this high above the ground: a person's eye height, a car's roof; KITTI's
-# rig is 1.65 m; a priori, not tuned).
-POINT_CAMERA_HEIGHT = 1.6
+# object's height above the ground (the request's plane, else the image's estimated one). With
+# no plane the heads read the point alone: assuming a level camera 1.6 m above the ground
+# instead took synthetic held-out point Acc@0.25 from 0.31 to 0.12 (docs/RESULTS.md).
 MIN_POINT_REGION_PX = 2.0  # a region narrower or lower than this is no box to read
 
 
@@ -367,13 +366,14 @@ def point_region(
     point, as wide as the caption's category's prior (L + W) / 2 (the size table, or
     FALLBACK_SIZE; a mean over the views) and as tall as its H, both at the depth Z where the
     point's ray is H / 2 above the ground (`depth_at_height`: the request's or estimated
-    `plane`, else a level camera POINT_CAMERA_HEIGHT above it): w = fx (L + W) / 2 / Z,
-    h = fy H / Z, clipped to the image. None where the ray never is that high, or the box would
+    `plane`): w = fx (L + W) / 2 / Z, h = fy H / Z, clipped to the image. None without a plane,
+    where the ray never is that high, or where the box would
     be taller than the image (an object whose centre is near the camera's height: the depth is
     ill-posed) or under MIN_POINT_REGION_PX."""
+    if plane is None:
+        return None
     length, height, width = size_prior(text) or FALLBACK_SIZE
-    level = (0.0, 1.0, 0.0, -POINT_CAMERA_HEIGHT)  # y down: the ground at Y = +height
-    ground = torch.tensor(level if plane is None else tuple(plane), dtype=torch.float64)
+    ground = torch.tensor(tuple(plane), dtype=torch.float64)
     z = float(
         depth_at_height(
             torch.tensor(point, dtype=torch.float64),

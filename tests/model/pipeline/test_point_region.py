@@ -13,7 +13,7 @@ import torch
 from model.geometry.ground_plane import depth_at_height
 from model.geometry.size_priors import size_prior
 from model.pipeline.grounder import Grounder
-from model.pipeline.processor import POINT_CAMERA_HEIGHT, GroundingInput, point_region
+from model.pipeline.processor import GroundingInput, point_region
 from tests.model.pipeline.test_referring_kinds import found
 from tests.model.pipeline.test_referring_pipeline import BatchDetector, FixedDetector
 from tests.model.test_inference import image, intrinsics
@@ -49,9 +49,7 @@ def test_the_region_is_centred_on_the_point_and_scales_with_depth_and_prior() ->
     person = point_region(near, K, "the pedestrian", WH, KITTI_PLANE)
     assert person is not None and person[2] - person[0] < car_near[2] - car_near[0]
     assert point_region((600.0, 100.0), K, "the car", WH, KITTI_PLANE) is None  # in the sky
-    level = point_region(near, K, "the car", WH, None)  # no plane: a level camera
-    z = (POINT_CAMERA_HEIGHT - height / 2) / ((near[1] - K[1, 2]) / K[1, 1])
-    assert level is not None and level[3] - level[1] == pytest.approx(K[1, 1] * height / z)
+    assert point_region(near, K, "the car", WH, None) is None  # no plane: no depth for it
 
 
 def test_the_region_is_clipped_to_the_image_and_none_when_ill_posed() -> None:
@@ -83,6 +81,10 @@ def test_a_point_no_detection_contains_reads_the_region_and_says_so(batched: boo
     assert region.point_region and region.detected
     assert region.box_2d == point_region(off, K, "the car", WH, KITTI_PLANE)
     assert sky.box_2d is None and not sky.point_region  # the heads read the point alone
+    (planeless,) = grounder.detect_pending(
+        [grounder.prepare(GroundingInput(frame, K, "the car", point_2d=off))]
+    )  # the tiny frame's detections give no plane either
+    assert planeless.box_2d is None and not planeless.point_region
     preds = grounder.ground(items)
     assert "point_region" in preds[1].depth_sources and "detector" not in preds[1].depth_sources
     assert "detector" in preds[0].depth_sources and "point_region" not in preds[0].depth_sources
