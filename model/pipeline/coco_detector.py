@@ -562,9 +562,7 @@ class CocoDetector:
         return out
 
 
-def riders(
-    detections: Sequence[Detection], riding: Sequence[Detection] = ()
-) -> list[Detection]:
+def riders(detections: Sequence[Detection], riding: Sequence[Detection] = ()) -> list[Detection]:
     """Cyclists composed from the detections: COCO has no cyclist, and a KITTI-style cyclist box
     holds the rider and the bicycle. For each bicycle or motorcycle, the highest-scoring person
     (of `detections`, or of `riding`: people too weak to stand alone, `RIDER_SCORE_SHARE`) whose

@@ -109,6 +109,8 @@ OPENIMAGES_NAMES: dict[str, str | None] = {
 }
 # The caption categories a "Vehicle" detection may be (Open Images' Vehicle holds them all).
 VEHICLES = frozenset({"car", "van", "truck", "bus", "tram", "trailer", "construction vehicle"})
+# Detector labels that name a road vehicle without its kind (Open Images' "Car" and "Vehicle").
+ANY_VEHICLE = frozenset({"Car", "Vehicle"})
 # The caption categories a detection of another category may be: neither label set has "van",
 # which detectors see as a car or a truck (model/pipeline/coco_detector.py).
 ALSO_MATCHES: dict[str, frozenset[str]] = {
@@ -200,6 +202,11 @@ def best_class(logits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     scores = 1.0 / (1.0 + np.exp(-logits[:, 1:]))  # (N, C - 1), background dropped
     best = scores.argmax(axis=1)  # (N,)
     return best + 1, scores[np.arange(len(best)), best]
+
+
+def is_vehicle(detection: Detection) -> bool:
+    """A road vehicle's detection: the Open Images "Car" / "Vehicle" or a COCO car, bus, truck."""
+    return detection.label in ANY_VEHICLE or detection.category in VEHICLES
 
 
 def non_max_suppression(

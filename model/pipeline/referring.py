@@ -45,7 +45,7 @@ from model.language.colour import ColourReading, colour_distance, crop_colour
 from model.language.referring import ReferringExpression, ordinal_word
 from model.language.vocabulary import category_of, same_category
 from model.network.inputs import PreparedInput
-from model.pipeline.detector import ALSO_MATCHES, VEHICLES, Detection
+from model.pipeline.detector import ALSO_MATCHES, VEHICLES, Detection, is_vehicle
 from model.pipeline.imagenet_kinds import PRESUPPOSED_KIND, VEHICLE_CLASSES, kind_crops, kind_of
 
 
@@ -75,8 +75,6 @@ READ_KINDS_FOR = frozenset(VEHICLE_CLASSES)
 # this probability: more than every other class of its 1000 together (a priori, not tuned; a far
 # car's small crop gets almost none on any vehicle class, so its argmax says nothing).
 KIND_CONFIDENCE = 0.5
-# Detector labels that name a road vehicle without its kind (Open Images' "Car" and "Vehicle").
-_ANY_VEHICLE = frozenset({"Car", "Vehicle"})
 
 
 @dataclass(frozen=True)
@@ -370,11 +368,6 @@ def plan_caption(
         colours=colours,
         kind_crops=crops,
     )
-
-
-def is_vehicle(detection: Detection) -> bool:
-    """A road vehicle's detection, whose kind the ImageNet head may read."""
-    return detection.label in _ANY_VEHICLE or detection.category in VEHICLES
 
 
 def reads_kinds(expression: ReferringExpression) -> bool:

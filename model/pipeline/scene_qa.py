@@ -52,9 +52,11 @@ from model.pipeline.answers import (
     volume,
 )
 from model.pipeline.detector import (
+    ANY_VEHICLE,
     VEHICLES,
     Detection,
     Detector,
+    is_vehicle,
     prompt_least_score,
     refine_all,
 )
@@ -69,7 +71,7 @@ if TYPE_CHECKING:
 # A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
 CYCLIST_IOU = 0.2
 # Open Images labels that name a road vehicle of any kind (the COCO detector names the kind).
-_ANY_VEHICLE = ("Vehicle", "Car")
+_ANY_VEHICLE = ANY_VEHICLE
 # Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
 # down to this score, at most this many (a priori choices, not tuned).
 PROPOSAL_SCORE = 0.05
@@ -175,11 +177,6 @@ def candidates_of(
                 category = "cyclist"
         out.append(Candidate(d, category, kinds=scores))
     return out
-
-
-def is_vehicle(detection: Detection) -> bool:
-    """A road vehicle's detection: the Open Images "Car" / "Vehicle" or a COCO car, bus, truck."""
-    return detection.label in _ANY_VEHICLE or detection.category in VEHICLES
 
 
 def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate | None:
