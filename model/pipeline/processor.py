@@ -52,7 +52,8 @@ ESTIMATE_GROUND_FOR_BOXES = False
 # (`point_region`): the category's prior size at the depth where the point's ray is half the
 # object's height above the ground (the request's plane, else the image's estimated one). With
 # no plane the heads read the point alone: assuming a level camera 1.6 m above the ground
-# instead took synthetic held-out point Acc@0.25 from 0.31 to 0.12 (docs/RESULTS.md).
+# instead took synthetic held-out point Acc@0.25 from 0.30 to 0.12
+# (bench/results/synthetic_eval-van.json).
 MIN_POINT_REGION_PX = 2.0  # a region narrower or lower than this is no box to read
 
 
