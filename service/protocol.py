@@ -202,7 +202,9 @@ class Detection(BaseModel):
     # "ground_plane" (the request's plane), "ground_pitch_estimated" (beside it: the plane's
     # pitch refitted from the image's ground-standing objects, its height held),
     # "ground_plane_estimated" (the plane estimated from the image's ground-standing objects or
-    # its other box prompts, `CameraOut.ground_plane_source`).
+    # its other box prompts, `CameraOut.ground_plane_source`), "detector" (the box fitted was
+    # the 2D detector's for a caption or point), "point_region" (no detection held the point:
+    # the box fitted was a region read around it at the category's prior size).
     depth_sources: list[str] = Field(default_factory=lambda: ["model"])
 
     @model_serializer(mode="wrap")

@@ -38,7 +38,7 @@ from model.language.referring import ReferringExpression
 from model.language.vocabulary import same_category
 from model.network.efficientnet import EfficientNetLite
 from model.pipeline.detector import Detection, non_max_suppression
-from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kinds_of_crops
+from model.pipeline.imagenet_kinds import INDOOR_CLASSES, classify, kind_crops
 from model.pipeline.referring import _categories_named, detection_categories
 
 CAM_SIDE = 448  # the whole-image pass's long side, px (2x the classifier's 224: 14 cells)
@@ -201,11 +201,11 @@ class IndoorFinder:
         out: list[list[Detection]] = [[] for _ in requests]
         if not flat:
             return out
-        crops_of = [(requests[k].image, b) for k, _, b in flat]
+        crops = [crop for k, _, b in flat for crop in kind_crops(requests[k].image, [b])]
         scores = [
             read[c]
             for (_, c, _), read in zip(
-                flat, kinds_of_crops(self.backbone, crops_of, self.classes), strict=True
+                flat, classify(self.backbone, crops, self.classes), strict=True
             )
         ]
         for k in range(len(requests)):

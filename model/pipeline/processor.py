@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from model import geometry
-from model.geometry.ground_plane import GroundEstimate, normalise_plane
+from model.geometry.ground_plane import GroundEstimate, depth_at_height, normalise_plane
 from model.geometry.size_priors import canonical_category, size_prior
 from model.language.referring import ReferringExpression, parse_caption
 from model.network.config import LLMI3DConfig
@@ -43,7 +43,7 @@ from model.pipeline.detector import (
 )
 from model.pipeline.indoor_finder import FindRequest, IndoorFinder, missing_categories
 from model.pipeline.referring import ReferringPlan, keep_candidates, plan_caption
-from model.pipeline.region_reader import box_numbers, crop_region
+from model.pipeline.region_reader import FALLBACK_SIZE, box_numbers, crop_region
 from model.pipeline.visual_prompt import check_box, check_point, draw_box_prompt, draw_point_prompt
 
 # A request without a ground plane gets one estimated from the 2D detector's ground-standing
@@ -65,6 +65,15 @@ def image_digest(image: np.ndarray) -> str:
     digest.update(np.asarray(image.shape, dtype=np.int64).tobytes())
     digest.update(np.ascontiguousarray(image).data)
     return digest.hexdigest()
+
+
+# A point prompt that no detection contains is read as a box prompt around the point
+# (`point_region`): the category's prior size at the depth where the point's ray is half the
+# object's height above the ground (the request's plane, else the image's estimated one). With
+# no plane the heads read the point alone: assuming a level camera 1.6 m above the ground
+# instead took synthetic held-out point Acc@0.25 from 0.30 to 0.12
+# (bench/results/synthetic_eval-van.json).
+MIN_POINT_REGION_PX = 2.0  # a region narrower or lower than this is no box to read
 
 
 @dataclass(frozen=True)
@@ -223,6 +232,7 @@ def prepare_input(
     canvas = prepare_canvas(item.image, item.K, item.box_2d, item.point_2d, config)
     box_estimate = ESTIMATE_GROUND_FOR_BOXES if estimate_ground is None else estimate_ground
     box, found, pending, plan, estimate = item.box_2d, None, None, None, None
+    region = None  # a point prompt's `point_region`, where no detection contains the point
     height, width = item.image.shape[:2]
     plane = None
     if item.ground_plane is not None:
@@ -249,7 +259,13 @@ def prepare_input(
                 )
             else:
                 found = prompted_box(detector, item.image, item.text, item.point_2d, detections)
+                if found is None:
+                    on = plane if plane is not None else (estimate and estimate.plane)
+                    region = point_region(
+                        item.point_2d, check_K(item.K), item.text, (width, height), on
+                    )
             box = None if found is None else found.box
+            box = region if box is None else box
     elif detect_later and item.task == "ground" and wanted:
         point = (
             None if item.point_2d is None else (float(item.point_2d[0]), float(item.point_2d[1]))
@@ -270,7 +286,8 @@ def prepare_input(
         task=item.task,
         label=item.text,
         ground_plane=plane,
-        detected=found is not None,
+        detected=found is not None or region is not None,
+        point_region=region is not None,
         pending=pending,
         referring=plan,
         ground_estimate=estimate,
@@ -349,7 +366,7 @@ def detect_pending(
     estimates: dict[tuple[object, ...], GroundEstimate | None] = {}
     for k, i in enumerate(waiting):
         p, item = prompts[k], batch[i]
-        plan, box, estimate = None, None, None
+        plan, box, estimate, region = None, None, None, False
         known = None if item.ground_plane is None else _rig_height(item.ground_plane)
         if item.ground_plane is None or known is not None:  # the image's ground (or pitch) too
             camera = (keys[k], item.K_image.tobytes())
@@ -382,6 +399,11 @@ def detect_pending(
             box = None if top is None else top.box
         elif (found := chosen[k]) is not None:
             box = refined[id(found)].box
+        else:
+            plane = item.ground_plane
+            plane = (estimate.plane if estimate is not None else None) if plane is None else plane
+            box = point_region(p.point_2d, item.K_image, p.text, item.image_size, plane)
+            region = box is not None
         if box is None:
             out[i] = replace(item, pending=None, referring=plan, ground_estimate=estimate)
             continue
@@ -390,6 +412,7 @@ def detect_pending(
             item,
             pending=None,
             detected=True,
+            point_region=region,
             referring=plan,
             ground_estimate=estimate,
             **geometry_,
@@ -492,6 +515,47 @@ def _rig_height(plane: np.ndarray) -> float | None:
     if abs(float(normal[0])) > MAX_ROLL or float(normal[1]) <= 0:
         return None
     return float(distance)
+
+
+def point_region(
+    point: Sequence[float],
+    K: np.ndarray,
+    text: str,
+    image_size: tuple[int, int],
+    plane: Sequence[float] | np.ndarray | None,
+) -> tuple[float, float, float, float] | None:
+    """The box prompt read around a point prompt that no detection contains: centred on the
+    point, as wide as the caption's category's prior (L + W) / 2 (the size table, or
+    FALLBACK_SIZE; a mean over the views) and as tall as its H, both at the depth Z where the
+    point's ray is H / 2 above the ground (`depth_at_height`: the request's or estimated
+    `plane`): w = fx (L + W) / 2 / Z, h = fy H / Z, clipped to the image. None without a plane,
+    where the ray never is that high, or where the box would
+    be taller than the image (an object whose centre is near the camera's height: the depth is
+    ill-posed) or under MIN_POINT_REGION_PX."""
+    if plane is None:
+        return None
+    length, height, width = size_prior(text) or FALLBACK_SIZE
+    ground = torch.tensor(tuple(plane), dtype=torch.float64)
+    z = float(
+        depth_at_height(
+            torch.tensor(point, dtype=torch.float64),
+            torch.as_tensor(K, dtype=torch.float64),
+            ground,
+            torch.tensor(height / 2, dtype=torch.float64),
+        )
+    )
+    if not np.isfinite(z):
+        return None
+    u, v = (float(c) for c in point)
+    half_w = K[0, 0] * (length + width) / 2 / z / 2
+    half_h = K[1, 1] * height / z / 2
+    if 2 * half_h > image_size[1]:  # nearer than the whole frame: the depth says nothing
+        return None
+    x1, x2 = max(u - half_w, 0.0), min(u + half_w, float(image_size[0]))
+    y1, y2 = max(v - half_h, 0.0), min(v + half_h, float(image_size[1]))
+    if x2 - x1 < MIN_POINT_REGION_PX or y2 - y1 < MIN_POINT_REGION_PX:
+        return None
+    return (x1, y1, x2, y2)
 
 
 def _caption_candidates(

@@ -52,13 +52,15 @@ from model.pipeline.answers import (
     volume,
 )
 from model.pipeline.detector import (
+    ANY_VEHICLE,
     VEHICLES,
     Detection,
     Detector,
+    is_vehicle,
     prompt_least_score,
     refine_all,
 )
-from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
+from model.pipeline.imagenet_kinds import INDOOR_CLASSES, PRESUPPOSED_KIND, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
 
@@ -68,11 +70,8 @@ if TYPE_CHECKING:
 
 # A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
 CYCLIST_IOU = 0.2
-# "The van" presupposes a van: when no vehicle's ImageNet kind is a van, the vehicle most likely
-# to be one is taken if the classifier gives it at least this chance (one in ten; not tuned).
-PRESUPPOSED_KIND = 0.1
 # Open Images labels that name a road vehicle of any kind (the COCO detector names the kind).
-_ANY_VEHICLE = ("Vehicle", "Car")
+_ANY_VEHICLE = ANY_VEHICLE
 # Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
 # down to this score, at most this many (a priori choices, not tuned).
 PROPOSAL_SCORE = 0.05
@@ -178,11 +177,6 @@ def candidates_of(
                 category = "cyclist"
         out.append(Candidate(d, category, kinds=scores))
     return out
-
-
-def is_vehicle(detection: Detection) -> bool:
-    """A road vehicle's detection: the Open Images "Car" / "Vehicle" or a COCO car, bus, truck."""
-    return detection.label in _ANY_VEHICLE or detection.category in VEHICLES
 
 
 def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate | None:
