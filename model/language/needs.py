@@ -17,6 +17,7 @@ category and the highest score of a question that names no need.
 
 from __future__ import annotations
 
+import re
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,6 +27,11 @@ import numpy as np
 
 # Cosine similarity a category's best use sentence needs with the question (see the docstring).
 MIN_SIMILARITY = 0.40
+# The categories that are people, and a question that asks for one ("who ...", "which person").
+PEOPLE = frozenset({"pedestrian", "cyclist"})
+WHO = re.compile(
+    r"\s*(?:\W*\w+\W+){0,3}?(?:who|whom|whose|which (?:person|people|one of the people))\b", re.I
+)
 
 USES: dict[str, tuple[str, ...]] = {
     "backpack": ("a backpack to carry your things on your back", "a bag for a hike or school"),
@@ -198,8 +204,13 @@ class NeedMatcher:
     def match(self, question: str) -> list[NeedMatch]:
         """The categories whose use meets the need in `question` (at least `min_similarity`),
         best first; [] when it names no need this table knows. The answer takes the first of
-        them the image has (a van for the furniture on a street, though a box scores higher)."""
-        return [m for m in self.scores(question) if m.similarity >= self.min_similarity]
+        them the image has (a van for the furniture on a street, though a box scores higher).
+        A question asking "who" asks for a person (`PEOPLE`): "who is riding a bicycle?" is
+        the cyclist, not the bicycle."""
+        found = [m for m in self.scores(question) if m.similarity >= self.min_similarity]
+        if WHO.match(question):
+            return [m for m in found if m.category in PEOPLE]
+        return found
 
     def choose(self, question: str, present: Sequence[str]) -> NeedMatch | None:
         """The best-matching category among those `present` in the image, or None."""

@@ -92,3 +92,15 @@ def test_scores_rank_every_category_once_by_its_best_sentence() -> None:
     assert ranked[0].use == "zzz" and ranked[0].similarity == pytest.approx(1.0)
     assert m.match("zzzz") == ranked[:1]
     assert m.scores("   ") == [] and m.choose("   ", ["zz"]) is None
+
+
+def test_a_question_asking_who_is_answered_with_a_person(matcher: NeedMatcher) -> None:
+    """"Who is riding a bicycle?" names the bicycle but asks for its rider; a need with no
+    "who" may still be met by the bicycle itself."""
+    chosen = matcher.choose("Who here is riding a bicycle?", STREET)
+    assert chosen is not None and chosen.category == "cyclist"
+    chosen = matcher.choose("So, who is walking along the road?", STREET)
+    assert chosen is not None and chosen.category == "pedestrian"
+    assert all(m.category in ("pedestrian", "cyclist") for m in matcher.match("Who is here?"))
+    chosen = matcher.choose("Where can I park my bicycle?", ("bicycle", "bench", "cyclist"))
+    assert chosen is not None and chosen.category != "cyclist"
