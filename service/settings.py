@@ -46,7 +46,7 @@ class Settings(BaseSettings):
     # Box prompts of a request without `camera.ground_plane` also run the 2D detector, whose
     # ground-standing objects estimate the camera's height and pitch (the response then says
     # `ground_plane_source: "estimated"`; with a rig's plane, its pitch). Captions and points
-    # always do. Measured on real_dev (docs/RESULTS.md, issue 24): box prompts 0.378 -> 0.554
+    # always do. Measured on real_dev (docs/RESULTS.md, issue 24): box prompts 0.378 -> 0.500
     # Acc@0.25, a lone box prompt ~4.7x slower (one detector pass); off by default.
     estimate_ground: bool = False
     # The requests of one image (same pixels and intrinsics) in one batch share its ground
