@@ -75,6 +75,10 @@ READ_KINDS_FOR = frozenset(VEHICLE_CLASSES)
 # this probability: more than every other class of its 1000 together (a priori, not tuned; a far
 # car's small crop gets almost none on any vehicle class, so its argmax says nothing).
 KIND_CONFIDENCE = 0.5
+# A kind no detector class names, and the detector class it most resembles: COCO has no van,
+# and a boxy, tall van is what its "truck" (large goods vehicles, delivery vans) stands
+# nearest to, so where the ImageNet head names no van, "the van" looks first among trucks.
+NEAREST_DETECTOR_CLASS = {"van": "truck"}
 
 
 @dataclass(frozen=True)
@@ -390,8 +394,9 @@ def kind_categories(
       may hide (`ALSO_MATCHES`: "van");
     - a kind the caption names that no candidate is then of (no detector names vans): the
       vehicle likeliest to be one among those not read as another kind, where the head gives
-      it PRESUPPOSED_KIND or more ("the van" presupposes a van); else, as without kinds, every
-      vehicle whose label may hide one."""
+      it PRESUPPOSED_KIND or more ("the van" presupposes a van); else those the detector calls
+      the class nearest the kind (`NEAREST_DETECTOR_CLASS`: a van's is "truck"); else, as
+      without kinds, every vehicle whose label may hide one."""
     own = [detection_categories(d) for d in detections]
     if not kinds:
         return own
@@ -412,6 +417,10 @@ def kind_categories(
         likeliest = max(scored, key=lambda i: kinds[i][name], default=None)  # type: ignore[index]
         if likeliest is not None and kinds[likeliest][name] >= PRESUPPOSED_KIND:  # type: ignore[index]
             pool = [likeliest]
+        elif near := [
+            i for i in pool if detections[i].category == NEAREST_DETECTOR_CLASS.get(name)
+        ]:
+            pool = near
         for i in pool:
             read[i] = read[i] | {name}
     return read

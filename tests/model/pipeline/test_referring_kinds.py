@@ -74,13 +74,18 @@ def test_a_van_read_is_no_car_and_an_unsure_read_keeps_the_detectors_label() -> 
     assert resolution.n_candidates == 2 and {STREET[i] for i in order} == {CAR, FAR_CAR}
 
 
-def test_no_van_read_takes_the_likeliest_van_then_every_vehicle() -> None:
+def test_no_van_read_takes_the_likeliest_van_then_the_trucks_then_every_vehicle() -> None:
     weak = (read(car=0.3), read(van=0.05), read(van=0.2, truck=0.1), read())
     assert chosen("the van", weak) is VAN_AS_TRUCK  # likeliest, at PRESUPPOSED_KIND or more
+    weak = (read(car=0.3), read(van=0.2), read(van=0.05), read())
+    assert chosen("the van", weak) is VAN_AS_CAR  # the likeliest before the truck
     none = (read(car=0.3), read(van=0.05), read(van=0.02), read())
     categories = kind_categories(parse_caption("the van"), STREET, none)
-    assert ["van" in c for c in categories] == [True, True, True, True]
-    assert chosen("the van", none) is CAR  # as without kinds
+    assert ["van" in c for c in categories] == [False, False, True, False]  # the truck only
+    assert chosen("the van", none) is VAN_AS_TRUCK
+    cars = (CAR, VAN_AS_CAR, FAR_CAR)  # no truck: as without kinds, every vehicle
+    categories = kind_categories(parse_caption("the van"), cars, none[:2] + none[3:])
+    assert ["van" in c for c in categories] == [True, True, True]
     confident = (read(car=0.9), read(car=0.9), read(truck=0.9), read(car=0.9))
     resolution, order = resolve_plan(plan("the van", confident), BOXES)
     assert order == [] and resolution.reason == "no van was found"
