@@ -396,7 +396,9 @@ def kind_categories(
       vehicle likeliest to be one among those not read as another kind, where the head gives
       it PRESUPPOSED_KIND or more ("the van" presupposes a van); else those the detector calls
       the class nearest the kind (`NEAREST_DETECTOR_CLASS`: a van's is "truck"); else, as
-      without kinds, every vehicle whose label may hide one."""
+      without kinds, every vehicle whose label may hide one; and where every such vehicle was
+      read as another kind, the one likeliest to be the named kind, at PRESUPPOSED_KIND or
+      more (a car read 0.6 car, 0.3 van is "the van" where nothing else can be)."""
     own = [detection_categories(d) for d in detections]
     if not kinds:
         return own
@@ -421,6 +423,11 @@ def kind_categories(
             i for i in pool if detections[i].category == NEAREST_DETECTOR_CLASS.get(name)
         ]:
             pool = near
+        elif not pool:  # every vehicle that may be one was read as another kind
+            other = [i for i, k in enumerate(kinds) if k is not None and name in own[i]]
+            best = max(other, key=lambda i: kinds[i].get(name, 0.0), default=None)  # type: ignore[union-attr]
+            if best is not None and kinds[best].get(name, 0.0) >= PRESUPPOSED_KIND:  # type: ignore[union-attr]
+                pool = [best]
         for i in pool:
             read[i] = read[i] | {name}
     return read

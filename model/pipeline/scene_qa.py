@@ -18,17 +18,16 @@ runs the middle one on its inference worker, batched with other requests:
 same history gets the same answer through every transport: the history is plain text turns, and
 the earlier turns' objects are found again by resolving the earlier questions on this image.
 
-Captions are resolved by `resolve_caption` below: the category the caption names (model/language/
-vocabulary.py) and one relation to the camera or the image (nearest / farthest, leftmost /
-rightmost / the k-th from a side, biggest / smallest / tallest, in the middle). It is the seam
-for the caption resolver of model/pipeline/referring.py (issue 23), which will replace it.
+Captions are resolved by `resolve_caption` below with the caption resolver of
+model/pipeline/referring.py (issue 23), the one /ground's captions use: the category, colour,
+relation to another object and to the camera or the image, over the grounded candidates.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import inspect
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -49,7 +48,6 @@ from model.pipeline.answers import (
     compose,
     distance,
     not_found,
-    volume,
 )
 from model.pipeline.detector import (
     ANY_VEHICLE,
@@ -60,9 +58,11 @@ from model.pipeline.detector import (
     prompt_least_score,
     refine_all,
 )
-from model.pipeline.imagenet_kinds import INDOOR_CLASSES, PRESUPPOSED_KIND, kind_of, kinds
+from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
+from model.pipeline.referring import Candidate as ReferringCandidate
+from model.pipeline.referring import kind_categories, resolve
 
 if TYPE_CHECKING:
     from model.language.needs import NeedMatcher
@@ -184,79 +184,46 @@ def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate 
     return resolve_expression(parse_caption(caption), candidates)
 
 
-# A caption's relation → the key its candidates are ranked by (the k-th is taken).
-_RANK: dict[str, Callable[[Candidate], float]] = {
-    "nearest": lambda c: distance(c.box),  # type: ignore[arg-type]
-    "farthest": lambda c: -distance(c.box),  # type: ignore[arg-type]
-    "left": lambda c: c.u,
-    "right": lambda c: -c.u,
-    "largest": lambda c: -volume(c.box),  # type: ignore[arg-type]
-    "smallest": lambda c: volume(c.box),  # type: ignore[arg-type]
-    "tallest": lambda c: -c.box.size[1],  # type: ignore[union-attr]
-    "shortest": lambda c: c.box.size[1],  # type: ignore[union-attr]
-    "top": lambda c: c.detection.box[1] + c.detection.box[3],
-    "bottom": lambda c: -(c.detection.box[1] + c.detection.box[3]),
-}
-# A relation to an anchor object → whether a candidate's centre stands in it (camera frame).
-_TO_ANCHOR: dict[str, Callable[[np.ndarray, np.ndarray], bool]] = {
-    "left_of": lambda c, a: bool(c[0] < a[0]),
-    "right_of": lambda c, a: bool(c[0] > a[0]),
-    "in_front_of": lambda c, a: bool(c[2] < a[2]),
-    "behind": lambda c, a: bool(c[2] > a[2]),
-    "above": lambda c, a: bool(c[1] < a[1]),
-    "below": lambda c, a: bool(c[1] > a[1]),
-    "next_to": lambda c, a: True,
-    "far_from": lambda c, a: True,
-}
-
-
 def resolve_expression(
     expression: ReferringExpression, candidates: Sequence[Candidate]
 ) -> Candidate | None:
-    """The candidate a parsed caption names: its category's grounded candidates, those in the
-    relation to the anchor object (resolved the same way) if it names one, then the k-th by its
-    relation (nearest, leftmost, ...), else the nearest to the anchor, else the likeliest."""
-    category = expression.category
-    pool = [c for c in candidates if c.box is not None and is_category(c, category)]
-    if not pool and category in VEHICLES:
-        pool = _presupposed(category, [c for c in candidates if c.vehicle and c.box is not None])
-    anchor_at = None
-    if expression.anchor is not None and expression.anchor_relation in _TO_ANCHOR:
-        anchor = resolve_expression(expression.anchor, candidates)
-        if anchor is None or anchor.box is None:
-            return None
-        anchor_at = np.asarray(anchor.box.center)
-        related = _TO_ANCHOR[expression.anchor_relation]
-        pool = [
-            c
-            for c in pool
-            if c is not anchor and related(np.asarray(c.box.center), anchor_at)  # type: ignore[union-attr]
-        ]
-    if not pool:
+    """The grounded candidate a parsed caption names, resolved by the caption resolver
+    (model/pipeline/referring.py `resolve`, as captions over /ground are): each candidate's
+    categories are its detection's with its vehicle kind read (`kind_categories`), and where
+    this module gave it another category than its detector's (a person riding a bicycle is a
+    cyclist; the indoor finder's lamp), that one in place of the detector's."""
+    grounded = [c for c in candidates if c.box is not None]
+    if not grounded:
         return None
-    if expression.relation == "middle":
-        mid = float(np.mean([c.u for c in pool]))
-        return min(pool, key=lambda c: abs(c.u - mid))
-    if expression.relation in _RANK:
-        ranked = sorted(pool, key=_RANK[expression.relation])
-        k = expression.ordinal
-        return ranked[k - 1] if 1 <= k <= len(ranked) else None
-    if anchor_at is not None:
-        far = expression.anchor_relation == "far_from"
-        gap = [float(np.linalg.norm(np.subtract(c.box.center, anchor_at))) for c in pool]  # type: ignore[union-attr]
-        pick = int(np.argmax(gap) if far else np.argmin(gap))
-        return pool[pick]
-    return max(pool, key=lambda c: c.detection.score)
+    kinds = tuple(c.kinds for c in grounded)
+    read = kind_categories(
+        expression,
+        [c.detection for c in grounded],
+        kinds if any(k is not None for k in kinds) else (),
+    )
+    resolved = resolve(
+        expression,
+        [
+            ReferringCandidate(
+                box_2d=c.detection.box,
+                center=c.box.center,  # type: ignore[union-attr]
+                size=c.box.size,  # type: ignore[union-attr]
+                score=c.detection.score,
+                categories=_own_category(c, categories),
+            )
+            for c, categories in zip(grounded, read, strict=True)
+        ],
+    )
+    return None if resolved.index is None else grounded[resolved.index]
 
 
-def _presupposed(category: str, vehicles: Sequence[Candidate]) -> list[Candidate]:
-    """Vehicles a caption naming `category` may mean when none is of that kind: any for "the
-    car"; else the likeliest, at PRESUPPOSED_KIND or more (see the constant)."""
-    if category == "car":
-        return list(vehicles)
-    scored = [c for c in vehicles if c.kinds is not None and category in c.kinds]
-    best = max(scored, key=lambda c: c.kinds[category], default=None)  # type: ignore[index]
-    return [best] if best is not None and best.kinds[category] >= PRESUPPOSED_KIND else []  # type: ignore[index]
+def _own_category(candidate: Candidate, categories: frozenset[str]) -> frozenset[str]:
+    """`categories` with this module's category for the candidate in place of its detector's,
+    where they differ and it is no vehicle kind (those `kind_categories` has read)."""
+    own = candidate.category
+    if own is None or own == candidate.detection.category or own in VEHICLES:
+        return categories
+    return (categories - {candidate.detection.category}) | {own}
 
 
 def _name(candidate: Candidate) -> str:
