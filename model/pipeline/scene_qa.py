@@ -226,6 +226,26 @@ def _own_category(candidate: Candidate, categories: frozenset[str]) -> frozenset
     return (categories - {candidate.detection.category}) | {own}
 
 
+def of_category(candidates: Sequence[Candidate], category: str | None) -> list[Candidate]:
+    """The candidates that may be of `category` (None: all) as the caption resolver reads them
+    (`kind_categories`: a van is the vehicle read as one, else the likeliest, else a "truck",
+    ...), in order."""
+    if category is None:
+        return list(candidates)
+    expression = ReferringExpression(text=f"the {category}", category=category, noun=category)
+    kinds = tuple(c.kinds for c in candidates)
+    read = kind_categories(
+        expression,
+        [c.detection for c in candidates],
+        kinds if any(k is not None for k in kinds) else (),
+    )
+    return [
+        c
+        for c, categories in zip(candidates, read, strict=True)
+        if any(same_category(n, category) for n in _own_category(c, categories))
+    ]
+
+
 def _name(candidate: Candidate) -> str:
     return f"the {candidate.category or candidate.detection.label.lower()}"
 
@@ -303,21 +323,22 @@ class SceneQA:
         need_use = need_category = reason = None
         indoor = _Proposals(self.grounder, detector, item.image, found)
         for category in sorted(c for c in wanted if c is not None):
-            if not any(is_category(c, category) for c in candidates):
+            if not of_category(candidates, category):
                 candidates += indoor.best(category)
         if is_need:
             matches = self.needs.match(item.text)
             for match in matches:
-                if not any(is_category(c, match.category) for c in candidates):
+                if not of_category(candidates, match.category):
                     candidates += indoor.best(match.category)
-                if any(is_category(c, match.category) for c in candidates):
+                if of_category(candidates, match.category):
                     need_category, need_use = match.category, match.use
                     wanted.add(match.category)
                     break
             else:
                 reason = not_found(matches[0].category) if matches else UNANSWERABLE
         # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
-        kept = [c for c in candidates if any(is_category(c, w) for w in wanted)]
+        named = {id(c) for w in wanted for c in of_category(candidates, w)}
+        kept = [c for c in candidates if id(c) in named]
         refined = refine_all(detector, item.image, [c.detection for c in kept])
         keep = [dataclasses.replace(c, detection=d) for c, d in zip(kept, refined, strict=True)]
         inputs = tuple(
@@ -379,11 +400,10 @@ class SceneQA:
         for turn in plan.turns[:-1]:
             focus = self._focus(turn, plan, grounded, focus)
         question = plan.question
-        if question.kind == "need":
-            pool = [c for c in grounded if is_category(c, plan.need_category)]
-            if not pool:
+        if question.kind == "need":  # the need's category, resolved as "the <category>" is
+            chosen = resolve_caption(f"the {plan.need_category}", grounded)
+            if chosen is None:
                 return Answer(not_found(plan.need_category or "object"))
-            chosen = min(pool, key=lambda c: -c.detection.score)
             found = Found(_name(chosen), chosen.box, chosen.category)  # type: ignore[arg-type]
             return compose(question, [found], use=plan.need_use)
         if question.kind in ("count", "exists"):
@@ -391,7 +411,7 @@ class SceneQA:
             category = caption_category(ref.caption)
             if ref.caption is None and focus:
                 category = focus[0].category
-            group = [c.box for c in grounded if is_category(c, category) and c.box is not None]
+            group = [c.box for c in of_category(grounded, category) if c.box is not None]
             return compose(question, [], group=group, noun=noun_as_said(ref.caption))
         referents: list[Referent] = []
         for ref in question.objects:
@@ -419,7 +439,7 @@ class SceneQA:
             return focus
         if q.kind in ("count", "exists"):
             category = turn.categories[0] if turn.categories else None
-            group = [c for c in grounded if is_category(c, category)]
+            group = of_category(grounded, category)
             return sorted(group, key=lambda c: distance(c.box)) or focus  # type: ignore[arg-type]
         resolved = [self._resolve(o, grounded, focus) for o in q.objects]
         kept = [r for r in resolved if r is not None]
