@@ -521,7 +521,10 @@ class CocoDetector:
         found = [_detection(boxes[i], int(classes[i]), float(scores[i])) for i in kept]
         strong = [d for d in found if d.score >= self.min_score]
         weak = [d for d in found if d.score < self.min_score]  # people who may only ride
-        return sorted(strong + riders(strong, weak), key=lambda d: -d.score)
+        pairs = rides(strong, weak)
+        riding = {id(person) for _, person in pairs}  # a rider is the cyclist's, no pedestrian
+        cyclists = [cyclist(bike, person) for bike, person in pairs]
+        return sorted([d for d in strong if id(d) not in riding] + cyclists, key=lambda d: -d.score)
 
     def refine(self, image: np.ndarray, found: Detection) -> Detection:
         """`found` read again, zoomed (`refine_batch`)."""
@@ -570,10 +573,19 @@ class CocoDetector:
 
 def riders(detections: Sequence[Detection], riding: Sequence[Detection] = ()) -> list[Detection]:
     """Cyclists composed from the detections: COCO has no cyclist, and a KITTI-style cyclist box
-    holds the rider and the bicycle. For each bicycle or motorcycle, the highest-scoring person
+    holds the rider and the bicycle. Each bicycle or motorcycle and the person riding it
+    (`rides`): their union, labelled "cyclist", at the vehicle's score (the person only says it
+    is ridden). The detector reports the rider's own box no more: a person riding is the
+    cyclist, not a pedestrian."""
+    return [cyclist(bike, person) for bike, person in rides(detections, riding)]
+
+
+def rides(
+    detections: Sequence[Detection], riding: Sequence[Detection] = ()
+) -> list[tuple[Detection, Detection]]:
+    """Each bicycle or motorcycle of `detections` with its rider: the highest-scoring person
     (of `detections`, or of `riding`: people too weak to stand alone, `RIDER_SCORE_SHARE`) whose
-    box's bottom lies within the vehicle's height and whose centre lies over its width: their
-    union, labelled "cyclist", at the vehicle's score (the person only says it is ridden). A
+    box's bottom lies within the vehicle's height and whose centre lies over its width. A
     person beside the bicycle (centre off its width) or above it (feet over its top) rides
     nothing."""
     people = [d for d in (*detections, *riding) if d.label == "person"]
@@ -584,12 +596,16 @@ def riders(detections: Sequence[Detection], riding: Sequence[Detection] = ()) ->
             p for p in people
             if bx1 <= (p.box[0] + p.box[2]) / 2 <= bx2 and by1 <= p.box[3] <= by2
         ]  # fmt: skip
-        if not on:
-            continue
-        rider = max(on, key=lambda p: p.score)
-        box = (min(bx1, rider.box[0]), min(by1, rider.box[1]), max(bx2, rider.box[2]), by2)
-        out.append(Detection(box, RIDER_LABEL, canonical_category(RIDER_LABEL), bike.score))
+        if on:
+            out.append((bike, max(on, key=lambda p: p.score)))
     return out
+
+
+def cyclist(bike: Detection, rider: Detection) -> Detection:
+    """The cyclist's box: the union of the vehicle's and its rider's, at the vehicle's score."""
+    bx1, by1, bx2, by2 = bike.box
+    box = (min(bx1, rider.box[0]), min(by1, rider.box[1]), max(bx2, rider.box[2]), by2)
+    return Detection(box, RIDER_LABEL, canonical_category(RIDER_LABEL), bike.score)
 
 
 @contextlib.contextmanager

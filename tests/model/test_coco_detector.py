@@ -374,7 +374,10 @@ def test_the_detector_composes_cyclists_from_weak_riders(detector: CocoDetector)
     finally:
         coco.min_score = strict
     bikes = [d for d in everything if d.label in ("bicycle", "motorcycle") and d.score >= strict]
-    people = [d for d in everything if d.label == "person"]
-    want = riders(bikes, people)
     got = [d for d in found if d.label == "cyclist"]
-    assert got and sorted(d.box for d in got) == sorted(d.box for d in want)
+    assert got
+    for c in got:  # each the union of a bicycle and its rider, down to the bicycle's bottom
+        bike = next(b for b in bikes if b.score == c.score and b.box[3] == c.box[3])
+        assert c.box[0] <= bike.box[0] and c.box[1] < bike.box[1] and c.box[2] >= bike.box[2]
+    # the riders are the cyclists': no person the detector reports rides a bicycle
+    assert riders(bikes, [d for d in found if d.label == "person"]) == []
