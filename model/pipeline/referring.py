@@ -334,7 +334,7 @@ def keep_candidates(
     kept: list[tuple[Detection, str]] = []
     for d in sorted(detections, key=lambda d: -d.score):
         categories = detection_categories(d)
-        if not categories or any(_iou(d.box, k.box) >= SAME_OBJECT_IOU for k, _ in kept):
+        if not categories or any(box_overlap(d.box, k.box) >= SAME_OBJECT_IOU for k, _ in kept):
             continue
         for name in named:
             if name is None or any(same_category(c, name) for c in categories):
@@ -433,7 +433,8 @@ def kind_categories(
     return read
 
 
-def _iou(a: Sequence[float], b: Sequence[float]) -> float:
+def box_overlap(a: Sequence[float], b: Sequence[float]) -> float:
+    """The 2D IoU of two (x1, y1, x2, y2) boxes."""
     return float(
         box_iou_2d(torch.tensor(a, dtype=torch.float64), torch.tensor(b, dtype=torch.float64))
     )

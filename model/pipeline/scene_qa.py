@@ -61,8 +61,8 @@ from model.pipeline.detector import (
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
+from model.pipeline.referring import SAME_OBJECT_IOU, box_overlap, kind_categories, resolve
 from model.pipeline.referring import Candidate as ReferringCandidate
-from model.pipeline.referring import kind_categories, resolve
 
 if TYPE_CHECKING:
     from model.language.needs import NeedMatcher
@@ -246,6 +246,22 @@ def of_category(candidates: Sequence[Candidate], category: str | None) -> list[C
     ]
 
 
+def one_vehicle_per_object(candidates: Sequence[Candidate]) -> list[Candidate]:
+    """`candidates` less each road vehicle overlapping a higher-scoring one at SAME_OBJECT_IOU:
+    one vehicle the detector called both "car" and "truck" (as a caption's candidates are kept,
+    `keep_candidates`), in order."""
+    kept: list[Candidate] = []
+    for c in sorted(candidates, key=lambda c: -c.detection.score):
+        if c.vehicle and any(
+            k.vehicle and box_overlap(c.detection.box, k.detection.box) >= SAME_OBJECT_IOU
+            for k in kept
+        ):
+            continue
+        kept.append(c)
+    keep = {id(c) for c in kept}
+    return [c for c in candidates if id(c) in keep]
+
+
 def _name(candidate: Candidate) -> str:
     return f"the {candidate.category or candidate.detection.label.lower()}"
 
@@ -338,7 +354,7 @@ class SceneQA:
                 reason = not_found(matches[0].category) if matches else UNANSWERABLE
         # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
         named = {id(c) for w in wanted for c in of_category(candidates, w)}
-        kept = [c for c in candidates if id(c) in named]
+        kept = one_vehicle_per_object([c for c in candidates if id(c) in named])
         refined = refine_all(detector, item.image, [c.detection for c in kept])
         keep = [dataclasses.replace(c, detection=d) for c, d in zip(kept, refined, strict=True)]
         inputs = tuple(

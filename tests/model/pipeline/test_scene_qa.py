@@ -16,6 +16,8 @@ from model.pipeline.scene_qa import (
     SceneQA,
     candidates_of,
     caption_category,
+    of_category,
+    one_vehicle_per_object,
     resolve_caption,
 )
 
@@ -127,3 +129,26 @@ def test_a_plan_with_a_reason_answers_it() -> None:
     qa = SceneQA.__new__(SceneQA)
     plan = dataclasses.replace(plan_for(["thanks"], []), reason=UNANSWERABLE)
     assert qa.finish(plan, []).text == UNANSWERABLE
+
+
+def test_one_vehicle_the_detector_named_twice_is_one_candidate() -> None:
+    """A car and a truck box over one vehicle (per-class suppression) count once, the
+    higher-scoring kept; a person overlapping a vehicle is no second vehicle."""
+    car = candidate("car", "car", 500, 0.5, 25.0)
+    truck = dataclasses.replace(
+        car,
+        detection=dataclasses.replace(car.detection, label="truck", category="truck", score=0.5),
+    )
+    rider = dataclasses.replace(
+        PERSON, detection=dataclasses.replace(car.detection, label="person", category="pedestrian")
+    )
+    assert one_vehicle_per_object([truck, car, rider]) == [car, rider]
+    assert one_vehicle_per_object([CAR_NEAR, CAR_FAR]) == [CAR_NEAR, CAR_FAR]
+
+
+def test_a_named_category_is_found_as_the_caption_resolver_reads_it() -> None:
+    """ "The van" is the vehicle read as a van; "the car" then excludes it."""
+    assert of_category(STREET, "van") == [VAN]
+    assert VAN not in of_category(STREET, "car") and CAR_MID in of_category(STREET, "car")
+    assert of_category(STREET, "pedestrian") == [PERSON]
+    assert of_category(STREET, None) == STREET
