@@ -351,8 +351,39 @@ def referring(grounder: Any, samples: Sequence[GroundingSample]) -> dict[str, An
     return {"rows": rows, "shares": shares, "ratios": ratios, "captions": explained}
 
 
-def main(argv: list[str] | None = None) -> int:
+BOX_ROWS = (
+    "box",
+    "box_shared",
+    "box_plane",
+    "box_plane_shared",
+    "box_estimated",
+    "box_plane_estimated",
+)
+
+
+def save_run(
+    args: argparse.Namespace, grounder: Any, result: dict[str, Any], stem: str, **logged: Any
+) -> None:
+    """`result` to `--out` (default bench/results/<stem>-<model>.json) and the run's line, with
+    `logged`, appended to the run log (`--log`)."""
     from model.training.metrics import json_safe
+
+    name = Path(args.model).stem if args.model.endswith(".safetensors") else args.model
+    out = Path(args.out) if args.out else RESULTS / f"{stem}-{name}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(json_safe(result), indent=2) + "\n")
+    line = {
+        "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "model": grounder.name,
+        "data": args.data,
+        "note": args.note,
+        **logged,
+    }
+    with Path(args.log).open("a") as f:
+        f.write(json.dumps(line) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
     from model.training.run_setup import load_grounder
 
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -409,13 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     boxes["box_estimated"], _ = ground_batched(grounder, samples, "box")
     boxes["box_plane_estimated"] = ground_with_rig_planes(grounder, samples)
     grounder.estimate_ground = estimate
-    for kind in (
-        "box_shared",
-        "box_plane",
-        "box_plane_shared",
-        "box_estimated",
-        "box_plane_estimated",
-    ):
+    for kind in BOX_ROWS[1:]:
         rows[kind] = score(boxes[kind], boxed)
         rows[kind]["depth_sources"] = _count_sources(boxes[kind])
     unique = unique_category(samples)
@@ -442,25 +467,14 @@ def main(argv: list[str] | None = None) -> int:
         "model_rows": rows,
         "baselines": baselines,
     }
-    name = Path(args.model).stem if args.model.endswith(".safetensors") else args.model
-    out = Path(args.out) if args.out else RESULTS / f"real_photos-{name}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(json_safe(result), indent=2) + "\n")
-    log = {
-        "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "model": grounder.name,
-        "region": args.region or "the model card's",
-        "data": args.data,
-        "note": args.note,
-        "box_acc25": rows["box"]["Acc@0.25"],
-        "box_shared_acc25": rows["box_shared"]["Acc@0.25"],
-        "box_plane_acc25": rows["box_plane"]["Acc@0.25"],
-        "box_plane_shared_acc25": rows["box_plane_shared"]["Acc@0.25"],
-        "box_estimated_acc25": rows["box_estimated"]["Acc@0.25"],
-        "box_plane_estimated_acc25": rows["box_plane_estimated"]["Acc@0.25"],
-    }
-    with Path(args.log).open("a") as f:
-        f.write(json.dumps(log) + "\n")
+    save_run(
+        args,
+        grounder,
+        result,
+        "real_photos",
+        region=args.region or "the model card's",
+        **{f"{k}_acc25": rows[k]["Acc@0.25"] for k in BOX_ROWS},
+    )
     if args.picture:
         draw(samples, boxes["box"], Path(args.picture))
     for label, row in [*rows.items(), *((k, v) for k, v in baselines.items() if k[0] == "p")]:
@@ -474,7 +488,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main_referring(args: argparse.Namespace, grounder: Any, samples: list[GroundingSample]) -> int:
-    from model.training.metrics import json_safe
 
     captions = json.loads((Path(args.data).parent / "referring.json").read_text())["captions"]
     result = {
@@ -484,20 +497,14 @@ def _main_referring(args: argparse.Namespace, grounder: Any, samples: list[Groun
         "n_captions": len(captions),
         **referring(grounder, referring_samples(samples, captions)),
     }
-    name = Path(args.model).stem if args.model.endswith(".safetensors") else args.model
-    out = Path(args.out) if args.out else RESULTS / f"real_photos_referring-{name}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(json_safe(result), indent=2) + "\n")
-    log = {
-        "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "model": grounder.name,
-        "data": args.data,
-        "prompt": "referring",
-        "note": args.note,
-        "referring_acc25": result["rows"]["referring"]["Acc@0.25"],
-    }
-    with Path(args.log).open("a") as f:
-        f.write(json.dumps(log) + "\n")
+    save_run(
+        args,
+        grounder,
+        result,
+        "real_photos_referring",
+        prompt="referring",
+        referring_acc25=result["rows"]["referring"]["Acc@0.25"],
+    )
     for label, row in result["rows"].items():
         sys.stdout.write(
             f"{label:10s} Acc@0.25 {row['Acc@0.25']:.3f}  Acc@0.5 {row['Acc@0.5']:.3f}  "
@@ -566,7 +573,6 @@ def intents(grounder: Any, samples: Sequence[GroundingSample], questions: Sequen
 
 
 def _main_intents(args: argparse.Namespace, grounder: Any, samples: list[GroundingSample]) -> int:
-    from model.training.metrics import json_safe
 
     questions = json.loads((Path(args.data).parent / "intents.json").read_text())["questions"]
     by_key = {}
@@ -581,21 +587,15 @@ def _main_intents(args: argparse.Namespace, grounder: Any, samples: list[Groundi
         "data": args.data,
         **intents(grounder, chosen, questions),
     }
-    name = Path(args.model).stem if args.model.endswith(".safetensors") else args.model
-    out = Path(args.out) if args.out else RESULTS / f"real_photos_intents-{name}.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(json_safe(result), indent=2) + "\n")
-    log = {
-        "time": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "model": grounder.name,
-        "data": args.data,
-        "prompt": "intents",
-        "note": args.note,
-        "intents_right_object": result["right_object"],
-        "intents_acc25": result["acc25"],
-    }
-    with Path(args.log).open("a") as f:
-        f.write(json.dumps(log) + "\n")
+    save_run(
+        args,
+        grounder,
+        result,
+        "real_photos_intents",
+        prompt="intents",
+        intents_right_object=result["right_object"],
+        intents_acc25=result["acc25"],
+    )
     for r in result["rows"]:
         sys.stdout.write(
             f"{r['category']:14s} right {r['right_object']!s:5s} IoU3D {r['iou3d']:.2f} "
