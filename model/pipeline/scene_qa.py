@@ -353,8 +353,14 @@ class SceneQA:
             else:
                 reason = not_found(matches[0].category) if matches else UNANSWERABLE
         # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
-        named = {id(c) for w in wanted for c in of_category(candidates, w)}
+        # Each candidate read as the category the conversation names it by ("the van" detected
+        # as a car is read with the van's size), as a caption's candidates are (`plan_caption`).
+        named: dict[int, str | None] = {}
+        for w in sorted(wanted, key=lambda w: (w is None, w or "")):
+            for c in of_category(candidates, w):
+                named.setdefault(id(c), w)
         kept = one_vehicle_per_object([c for c in candidates if id(c) in named])
+        texts = [named[id(c)] or c.category or c.detection.label.lower() for c in kept]
         refined = refine_all(detector, item.image, [c.detection for c in kept])
         keep = [dataclasses.replace(c, detection=d) for c, d in zip(kept, refined, strict=True)]
         inputs = tuple(
@@ -362,12 +368,12 @@ class SceneQA:
                 GroundingInput(
                     image=item.image,
                     K=item.K,
-                    text=c.category or c.detection.label.lower(),
+                    text=text,
                     box_2d=c.detection.box,
                     ground_plane=item.ground_plane,
                 )
             )
-            for c in keep
+            for c, text in zip(keep, texts, strict=True)
         )
         return Plan(
             turns=tuple(turns),

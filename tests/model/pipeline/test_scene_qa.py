@@ -152,3 +152,26 @@ def test_a_named_category_is_found_as_the_caption_resolver_reads_it() -> None:
     assert VAN not in of_category(STREET, "car") and CAR_MID in of_category(STREET, "car")
     assert of_category(STREET, "pedestrian") == [PERSON]
     assert of_category(STREET, None) == STREET
+
+
+def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
+    """ "How far away is the van?" with a car and a truck detected and no kind read: the truck
+    is the van (`NEAREST_DETECTOR_CLASS`), and its box prompt is read with the van's size."""
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.processor import GroundingInput
+    from tests.model.pipeline.test_referring_pipeline import FixedDetector
+    from tests.model.test_inference import image, intrinsics
+
+    grounder = Grounder.from_pretrained("tiny")
+    car = Detection(box=(100, 200, 220, 280), label="car", category="car", score=0.9)
+    truck = Detection(box=(400, 180, 520, 290), label="truck", category="truck", score=0.5)
+    grounder.detector = FixedDetector([car, truck])  # type: ignore[assignment]
+    qa = SceneQA(grounder)
+    item = GroundingInput(
+        image(480, 640, 1), intrinsics(640, 480, 500.0), "How far away is the van?", task="vqa"
+    )
+    plan = qa.plan(item)
+    assert [i.label for i in plan.inputs] == ["van", "van"]
+    assert [c.detection.label for c in plan.candidates] == ["car", "truck"]
+    answer = qa.finish(plan, grounder.ground(list(plan.inputs)))
+    assert answer.text.startswith("The van is about") and answer.used
