@@ -357,6 +357,11 @@ class CocoDetector:
     keeping its aspect instead of stretching it; `per_class_nms`: suppress only within a class
     (bench/detector_recall.py measures each)."""
 
+    @staticmethod
+    def categories() -> frozenset[str]:
+        """The project categories this detector has a class for."""
+        return frozenset(c for label in LABELS if (c := project_category(label)) is not None)
+
     def __init__(
         self,
         folder: Path,

@@ -276,6 +276,11 @@ class Detector:
     windows on that many threads at once (the interpreter releases the GIL while it runs), so
     one request's passes use a machine's idle cores; the boxes are the same as with 1."""
 
+    @staticmethod
+    def categories() -> frozenset[str]:
+        """The project categories this detector has a class for."""
+        return frozenset(c for label in LABELS if (c := project_category(label)) is not None)
+
     def __init__(
         self,
         path: Path,

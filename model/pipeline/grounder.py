@@ -61,7 +61,7 @@ from model.pipeline.detector import Detector, batch_detection
 from model.pipeline.detectors import load_detector
 from model.pipeline.generation import GenerationMixin
 from model.pipeline.imagenet_kinds import classify
-from model.pipeline.indoor_finder import IndoorFinder
+from model.pipeline.indoor_finder import IndoorFinder, finder_classes
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import (
     ESTIMATE_GROUND_FOR_BOXES,
@@ -200,7 +200,8 @@ class Grounder(GenerationMixin):
         if region is not None:
             grounder.region = load_region(region).to(grounder.device)
             grounder.detector = load_detector(parallel=detector_threads)
-            grounder.finder = IndoorFinder(grounder.region.backbone)
+            classes = finder_classes(grounder.detector)
+            grounder.finder = IndoorFinder(grounder.region.backbone, classes=classes)
         if answers == "structured" and grounder.detector is not None:
             grounder.vqa_answers = "structured"
         return grounder

@@ -140,12 +140,26 @@ def verified(
     return [keep[int(j)] for j in order]
 
 
+def finder_classes(detector: object) -> dict[str, tuple[int, ...]]:
+    """`INDOOR_CLASSES` less the categories `detector` has a class of its own for (its
+    `categories()`): a bed the COCO detector did not find is not looked for again by the
+    ImageNet head, which on rendered scenes took two synthetic beds of 26 from the heads."""
+    known = getattr(detector, "categories", lambda: frozenset())()
+    return {
+        c: ids for c, ids in INDOOR_CLASSES.items() if not any(same_category(c, k) for k in known)
+    }
+
+
 def missing_categories(
-    expression: ReferringExpression, detections: Sequence[Detection]
+    expression: ReferringExpression,
+    detections: Sequence[Detection],
+    classes: Mapping[str, tuple[int, ...]] | None = None,
 ) -> tuple[str, ...]:
     """The categories a caption names (its own and its anchors') that the finder knows
-    (`INDOOR_CLASSES`) and none of `detections` may be: what `IndoorFinder` looks for."""
-    named = [c for c in _categories_named(expression) if c is not None and c in INDOOR_CLASSES]
+    (`classes`, default `INDOOR_CLASSES`) and none of `detections` may be: what
+    `IndoorFinder` looks for."""
+    known = INDOOR_CLASSES if classes is None else classes
+    named = [c for c in _categories_named(expression) if c is not None and c in known]
     return tuple(
         dict.fromkeys(
             c

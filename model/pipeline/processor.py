@@ -431,7 +431,8 @@ def _find_indoors(
     → those detections by id (they stand as found: nothing reads them again)."""
     if finder is None:
         return {}
-    asks = {k: missing_categories(expressions[k], scored[k]) for k in expressions}
+    classes = getattr(finder, "classes", None)
+    asks = {k: missing_categories(expressions[k], scored[k], classes) for k in expressions}
     asks = {k: c for k, c in asks.items() if c}
     if not asks:
         return {}

@@ -288,7 +288,7 @@ class _Proposals:
 
     def best(self, category: str) -> list[Candidate]:
         finder = self.grounder.finder
-        if category not in INDOOR_CLASSES or finder is None:
+        if finder is None or category not in getattr(finder, "classes", INDOOR_CLASSES):
             return []
         if self._boxes is None:
             low = "min_score" in inspect.signature(self.detector.detect).parameters

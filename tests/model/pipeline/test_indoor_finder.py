@@ -225,3 +225,16 @@ def test_a_need_the_finder_cannot_meet_says_so(grounder: Grounder) -> None:
     answer = qa.answer(item)
     assert grounder.finder.asked == [("lamp",)]  # type: ignore[union-attr]
     assert "could not find a lamp" in answer.text and answer.used == ()
+
+
+def test_the_finder_leaves_to_the_detector_the_categories_it_has_a_class_for() -> None:
+    """A bed the COCO detector did not find is not looked for by the ImageNet head; a lamp,
+    which COCO has no class for, is; a detector that says nothing of its classes leaves all."""
+    from model.pipeline.coco_detector import CocoDetector
+    from model.pipeline.indoor_finder import finder_classes
+
+    coco = finder_classes(CocoDetector)
+    assert "lamp" in coco and "switch" in coco and "bed" not in coco and "sofa" not in coco
+    assert finder_classes(object()) == dict(INDOOR_CLASSES)
+    assert missing_categories(parse_caption("the bed"), [], coco) == ()
+    assert missing_categories(parse_caption("the bed"), []) == ("bed",)
