@@ -95,7 +95,7 @@ def test_scores_rank_every_category_once_by_its_best_sentence() -> None:
 
 
 def test_a_question_asking_who_is_answered_with_a_person(matcher: NeedMatcher) -> None:
-    """"Who is riding a bicycle?" names the bicycle but asks for its rider; a need with no
+    """ "Who is riding a bicycle?" names the bicycle but asks for its rider; a need with no
     "who" may still be met by the bicycle itself."""
     chosen = matcher.choose("Who here is riding a bicycle?", STREET)
     assert chosen is not None and chosen.category == "cyclist"
