@@ -68,8 +68,10 @@ from model.pipeline.detector import (
     NMS_IOU,
     REFINE_ZOOM,
     Detection,
+    cyclist,
     inner_edge_cut,
     non_max_suppression,
+    rides,
     tiles,
 )
 
@@ -120,7 +122,6 @@ LABELS: tuple[str, ...] = (
     "microwave", "oven", "toaster", "sink", "refrigerator", "book", "clock", "vase", "scissors",
     "teddy bear", "hair drier", "toothbrush",
 )  # fmt: skip
-RIDER_LABEL = "cyclist"  # a person on a bicycle or motorcycle (`riders`), not a COCO class
 # A rider is partly hidden by its bicycle, so it scores lower as a person than one standing
 # free: a person down to this share of the detector's least score may still ride a bicycle
 # that scores the least score (a priori: half; not tuned); such a person is no detection alone.
@@ -574,43 +575,6 @@ class CocoDetector:
             else:
                 out.append(_detection(box, LABELS.index(detection.label), detection.score))
         return out
-
-
-def riders(detections: Sequence[Detection], riding: Sequence[Detection] = ()) -> list[Detection]:
-    """Cyclists composed from the detections: COCO has no cyclist, and a KITTI-style cyclist box
-    holds the rider and the bicycle. Each bicycle or motorcycle and the person riding it
-    (`rides`): their union, labelled "cyclist", at the vehicle's score (the person only says it
-    is ridden). The detector reports the rider's own box no more: a person riding is the
-    cyclist, not a pedestrian."""
-    return [cyclist(bike, person) for bike, person in rides(detections, riding)]
-
-
-def rides(
-    detections: Sequence[Detection], riding: Sequence[Detection] = ()
-) -> list[tuple[Detection, Detection]]:
-    """Each bicycle or motorcycle of `detections` with its rider: the highest-scoring person
-    (of `detections`, or of `riding`: people too weak to stand alone, `RIDER_SCORE_SHARE`) whose
-    box's bottom lies within the vehicle's height and whose centre lies over its width. A
-    person beside the bicycle (centre off its width) or above it (feet over its top) rides
-    nothing."""
-    people = [d for d in (*detections, *riding) if d.label == "person"]
-    out = []
-    for bike in (d for d in detections if d.label in ("bicycle", "motorcycle")):
-        bx1, by1, bx2, by2 = bike.box
-        on = [
-            p for p in people
-            if bx1 <= (p.box[0] + p.box[2]) / 2 <= bx2 and by1 <= p.box[3] <= by2
-        ]  # fmt: skip
-        if on:
-            out.append((bike, max(on, key=lambda p: p.score)))
-    return out
-
-
-def cyclist(bike: Detection, rider: Detection) -> Detection:
-    """The cyclist's box: the union of the vehicle's and its rider's, at the vehicle's score."""
-    bx1, by1, bx2, by2 = bike.box
-    box = (min(bx1, rider.box[0]), min(by1, rider.box[1]), max(bx2, rider.box[2]), by2)
-    return Detection(box, RIDER_LABEL, canonical_category(RIDER_LABEL), bike.score)
 
 
 @contextlib.contextmanager

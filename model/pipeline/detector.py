@@ -583,3 +583,44 @@ def ground_least_score(detector: Any) -> float:
     """The least score a detection needs to stand for the ground (`ground_from_detections`):
     the detector's caption threshold (its `prompt_min_score`, else `MIN_SCORE`)."""
     return prompt_least_score(detector, "caption")
+
+
+RIDER_LABEL = "cyclist"  # a person on a bicycle or motorcycle (`riders`), no detector class
+
+
+def riders(detections: Sequence[Detection], riding: Sequence[Detection] = ()) -> list[Detection]:
+    """Cyclists composed from the detections: no detector here has a cyclist class, and a
+    KITTI-style cyclist box holds the rider and the bicycle. Each bicycle or motorcycle and the
+    person riding it (`rides`): their union, labelled "cyclist", at the vehicle's score (the
+    person only says it is ridden). A person riding is the cyclist, not a pedestrian: the COCO
+    detector no longer reports the rider's own box, and the structured VQA counts it a cyclist."""
+    return [cyclist(bike, person) for bike, person in rides(detections, riding)]
+
+
+def rides(
+    detections: Sequence[Detection], riding: Sequence[Detection] = ()
+) -> list[tuple[Detection, Detection]]:
+    """Each bicycle or motorcycle of `detections` with its rider: the highest-scoring person
+    (of `detections`, or of `riding`: people too weak to stand alone, the COCO detector's
+    `RIDER_SCORE_SHARE`) whose box's bottom lies within the vehicle's height and whose centre
+    lies over its width. A
+    person beside the bicycle (centre off its width) or above it (feet over its top) rides
+    nothing."""
+    people = [d for d in (*detections, *riding) if d.category == "pedestrian"]
+    out = []
+    for bike in (d for d in detections if d.category in ("bicycle", "motorcycle")):
+        bx1, by1, bx2, by2 = bike.box
+        on = [
+            p for p in people
+            if bx1 <= (p.box[0] + p.box[2]) / 2 <= bx2 and by1 <= p.box[3] <= by2
+        ]  # fmt: skip
+        if on:
+            out.append((bike, max(on, key=lambda p: p.score)))
+    return out
+
+
+def cyclist(bike: Detection, rider: Detection) -> Detection:
+    """The cyclist's box: the union of the vehicle's and its rider's, at the vehicle's score."""
+    bx1, by1, bx2, by2 = bike.box
+    box = (min(bx1, rider.box[0]), min(by1, rider.box[1]), max(bx2, rider.box[2]), by2)
+    return Detection(box, RIDER_LABEL, canonical_category(RIDER_LABEL), bike.score)

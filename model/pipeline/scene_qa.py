@@ -32,9 +32,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
-from model.geometry.box_fit import box_iou_2d
 from model.language.questions import ObjectRef, Question, parse_question
 from model.language.referring import ReferringExpression, parse_caption
 from model.language.vocabulary import find_nouns, same_category, words_of
@@ -57,6 +55,7 @@ from model.pipeline.detector import (
     is_vehicle,
     prompt_least_score,
     refine_all,
+    rides,
 )
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
@@ -68,8 +67,6 @@ if TYPE_CHECKING:
     from model.language.needs import NeedMatcher
     from model.pipeline.grounder import Grounder
 
-# A person detection overlapping a bicycle detection this much (2D IoU) is a cyclist.
-CYCLIST_IOU = 0.2
 # Open Images labels that name a road vehicle of any kind (the COCO detector names the kind).
 _ANY_VEHICLE = ANY_VEHICLE
 # Class-agnostic proposals for categories the detector does not know (`_Proposals`): its boxes
@@ -156,10 +153,10 @@ def is_category(candidate: Candidate, category: str | None) -> bool:
 def candidates_of(
     detections: Sequence[Detection], vehicle_kinds: Sequence[dict[str, float]] | None = None
 ) -> list[Candidate]:
-    """The detections as candidates; a person riding a detected bicycle is a cyclist; a road
-    vehicle is of its most likely ImageNet kind when `vehicle_kinds` (one per vehicle
-    detection, in order) are given."""
-    bikes = [d for d in detections if d.category == "bicycle"]
+    """The detections as candidates; a person riding a detected bicycle (`rides`, the rule the
+    COCO detector composes its cyclists by) is a cyclist; a road vehicle is of its most likely
+    ImageNet kind when `vehicle_kinds` (one per vehicle detection, in order) are given."""
+    riding = {id(person) for _, person in rides(detections)}
     read = iter(vehicle_kinds) if vehicle_kinds is not None else None
     out = []
     for d in detections:
@@ -168,13 +165,8 @@ def candidates_of(
             scores = next(read)
             if d.label in _ANY_VEHICLE:  # a detector that names no kind: the classifier's
                 category = kind_of(scores)
-        if category == "pedestrian" and bikes:
-            overlap = box_iou_2d(
-                torch.tensor([d.box], dtype=torch.float64),
-                torch.tensor([b.box for b in bikes], dtype=torch.float64),
-            )
-            if float(overlap.max()) >= CYCLIST_IOU:
-                category = "cyclist"
+        if id(d) in riding:
+            category = "cyclist"
         out.append(Candidate(d, category, kinds=scores))
     return out
 

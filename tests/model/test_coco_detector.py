@@ -35,9 +35,8 @@ from model.pipeline.coco_detector import (
     native_size,
     project_category,
     read_graph_weights,
-    riders,
 )
-from model.pipeline.detector import Detection, choose_detection, prompted_box
+from model.pipeline.detector import Detection, choose_detection, prompted_box, riders
 from model.pipeline.grounder import Grounder
 from model.pipeline.processor import GroundingInput, detect_pending
 from tests.model.test_inference import intrinsics
