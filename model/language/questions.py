@@ -149,12 +149,16 @@ _TAIL = re.compile(
 _LEAD = re.compile(
     r"^(?:(?:and|so|ok|okay|now|then|well|also|hey|please|tell me|can you tell me|could you "
     r"tell me|do you know|i wonder|i'd like to know|i would like to know|roughly|approximately|"
-    r"about|exactly|quickly|guess|estimate)[, ]+)+"
+    r"about|exactly|quickly|guess|estimate|give me|let me know)[, ]+)+"
 )
 
 _END = re.compile(
     r"(?:,?\s+(?:please|roughly|approximately|approx|exactly|more or less|do you think|"
     r"would you say|would you guess|if you can|in meters|in m))+$"
+)
+_HEDGE = re.compile(
+    r"^(?P<wh>how (?:far(?: away| off)?|tall|high|wide|long|big|large|close|deep)|where|what size)"
+    r" (?:would you say|do you think|would you guess|do you reckon|would you estimate) "
 )
 _INDIRECT = re.compile(
     r"(?P<wh>how (?:far(?: away| off)?|tall|high|wide|long|big|large|close|deep)|where|"
@@ -176,6 +180,8 @@ def normalise(text: str, lead: bool = True) -> str:
     if not lead:
         return text
     text = _LEAD.sub("", text).strip()
+    # "how tall would you say the truck is": the hedge out, an indirect question left
+    text = _HEDGE.sub(r"\g<wh> ", text)
     # An indirect question ("(tell me) how tall the lamp is") in the direct order.
     indirect = _INDIRECT.fullmatch(text)
     if indirect is not None:
@@ -246,6 +252,12 @@ _LEFT = r"(?:to the left of|left of|on the left of|on the left side of|leftward 
 _RIGHT = r"(?:to the right of|right of|on the right of|on the right side of|rightward of)"
 _FRONT = r"(?:in front of|ahead of|before|nearer the camera than|closer to the camera than)"
 _BEHIND = r"(?:behind|in back of|at the back of|beyond|farther back than|further back than)"
+_MORE_LEFT = (
+    r"(?:(?:more|further|farther) (?:to the )?left|on the left|(?:the )?left ?most|to the left)"
+)
+_MORE_RIGHT = (
+    r"(?:(?:more|further|farther) (?:to the )?right|on the right|(?:the )?right ?most|to the right)"
+)
 _METRES = r"(?:meters|m|feet|yards)"
 _WHICH = r"which(?: one| object| of (?:them|the two|these|those))?"
 _THAT_VERB = r"(?:is|are|does|do|can|could|would|will)"
@@ -274,7 +286,14 @@ _FORMS: list[tuple[str, str]] = [
         "distance_between",
         rf"what {_BE} the distance (?:from|of) {_O} to (?!{_NOT_OBJECT}$|{_SIDE_OF}){_P}",
     ),
-    # -- comparisons asked as a choice
+    # -- comparisons asked as a choice ("further right" is a side, not a distance: first)
+    ("left_of", rf"{_WHICH} {_BE} {_MORE_LEFT}[,:]? {_O},? or {_P}"),
+    ("right_of", rf"{_WHICH} {_BE} {_MORE_RIGHT}[,:]? {_O},? or {_P}"),
+    ("in_front", rf"{_WHICH} {_BE} (?:in front|ahead|at the front)[,:]? {_O},? or {_P}"),
+    (
+        "behind",
+        rf"{_WHICH} {_BE} (?:behind|further back|farther back|at the back)[,:]? {_O},? or {_P}",
+    ),
     ("closer", rf"{_WHICH} {_BE} {_CLOSER}{_TO_CAMERA}[,:]? {_O},? or {_P}"),
     ("farther", rf"{_WHICH} {_BE} {_FARTHER}{_TO_CAMERA}[,:]? {_O},? or {_P}"),
     ("bigger", rf"{_WHICH} {_BE} {_BIGGER}[,:]? {_O},? or {_P}"),

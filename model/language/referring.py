@@ -123,12 +123,16 @@ _RELATION_PATTERNS: tuple[tuple[str, str], ...] = (
     ("farthest", rf"{_FAR}(?P<keep2> \w+)?(?: away)? from {_VIEWER}"),
     ("nearest", rf"in front of {_VIEWER}|right in front(?! of)|in (?:the )?front(?! of)"),
     ("nearest", r"at the (?:very )?front(?! of)|in the foreground|foreground|frontmost|front most"),
-    ("nearest", rf"foremost|{_NEAR}|near(?:by)?(?= (?:one|#|$))|ahead(?! of)"),
+    ("nearest", rf"foremost|{_NEAR}|near(?:by)?(?= (?:one|#|$))|ahead(?! of)|ahead of {_VIEWER}"),
     (
         "farthest",
         rf"{_FAR}|far (?:away|off|back)|in the (?:far )?distance|distant|in the background",
     ),
-    ("farthest", r"background|at the (?:very )?back(?! of)|at the rear(?! of)|deepest|far end"),
+    (
+        "farthest",
+        r"background|(?:at|in) the (?:very )?back(?! of)|(?:at|in) the rear(?! of)|deepest|far end"
+        r"|rear ?most|back ?most|hindmost|rear(?! of)",
+    ),
     (
         "left",
         r"left ?most|most (?:to the )?left|(?:far|furthest|farthest|extreme) (?:to the )?left",
@@ -146,7 +150,12 @@ _RELATION_PATTERNS: tuple[tuple[str, str], ...] = (
         r"under|above|on|over|up|down|across|along|away|outside|inside)\b)",
     ),
     ("middle", r"in the (?:very )?(?:middle|cent(?:er|re))(?! of)|(?:middle|cent(?:er|re))(?! of)"),
-    ("middle", r"cent(?:er|re) ?most|central|midmost|in between|between the others|mid"),
+    (
+        "middle",
+        r"cent(?:er|re) ?most|central|midmost|in between|mid"
+        r"|between the (?:other )?(?:others|ones|rest|two|#\d+|\w+s)(?: \w+s)?",
+    ),
+    ("nearest", r"front(?! of)|lead(?:ing)?(?= (?!of)\w)"),
     ("largest", r"largest|biggest|larger|bigger|huge|hugest|giant|massive|large|big"),
     ("smallest", r"smallest|tiniest|littlest|smaller|tinier|tiny|small|little|mini"),
     ("tallest", r"tallest|taller|tall"),
@@ -173,7 +182,10 @@ _ANCHOR_PATTERNS: tuple[tuple[str, str], ...] = (
         "in_front_of",
         rf"in front of|ahead of|(?:{_NEAR}) to the camera than|(?:{_NEAR}) than|before",
     ),
-    ("behind", rf"behind|in back of|at the back of|beyond|(?:{_FAR}) (?:away )?than|past"),
+    (
+        "behind",
+        rf"behind|in back of|at the back of|at the rear of|beyond|(?:{_FAR}) (?:away )?than|past",
+    ),
     ("far_from", rf"far(?: away)? from|(?:{_FAR}) (?:away )?from|away from"),
     (
         "next_to",
@@ -352,7 +364,33 @@ def parse_caption(text: str) -> ReferringExpression:
     if not isinstance(text, str):
         raise TypeError(f"caption must be a str, got {type(text).__name__}")
     words = _ordinals(words_of(text))
-    return _parse(text, " ".join(_IN_IMAGE.sub(" ", " ".join(words)).split()), depth=0)
+    joined = " ".join(_IN_IMAGE.sub(" ", " ".join(words)).split())
+    return _parse(text, _counted_from_the_end(joined), depth=0)
+
+
+# "second to last", "next to last", "penultimate", "last but one": the 2nd counted from the end.
+_FROM_THE_END = re.compile(
+    r"\b(?:#2 to last|next to last|penultimate|last but one|one before (?:the )?last)\b"
+)
+# "the #k last car from the left": the k-th from the other side; "on the left": that side.
+_LAST_SIDE = re.compile(
+    r"(?:#(?P<k>\d+) )?last(?P<mid>(?: [\w#]+){0,4}?) (?P<how>from|on|at|to) (?:the )?"
+    r"(?P<side>left|right)\b"
+)
+
+
+def _counted_from_the_end(text: str) -> str:
+    """Counting from the end written as counting from a side: "the second to last car from the
+    left" is "the #2 car from the right", "the last car on the left" "the #1 car from the left"."""
+    text = _FROM_THE_END.sub("#2 last", text)
+    m = _LAST_SIDE.search(text)
+    if m is None:
+        return text
+    side = m.group("side")
+    if m.group("how") == "from":
+        side = "right" if side == "left" else "left"
+    said = f"#{m.group('k') or 1}{m.group('mid')} from the {side}"
+    return text[: m.start()] + said + text[m.end() :]
 
 
 def _parse(text: str, joined: str, depth: int) -> ReferringExpression:

@@ -211,6 +211,9 @@ def _pair(question: Question, a: Found, b: Found) -> Answer:
         dx = b.box.center[0] - a.box.center[0]  # > 0: a is left of b
         side = "left" if dx > 0 else "right"
         yes = (side == "left") == (kind == "left_of")
+        if which:
+            word = f"further to the {'left' if kind == 'left_of' else 'right'}"
+            return _comparison(a, b, yes, which, word, f"about {metres(abs(dx))} apart across")
         return Answer(
             f"{'Yes' if yes else 'No'}, {a.name} is about {metres(abs(dx))} to the {side} of "
             f"{b.name}.",
@@ -220,6 +223,9 @@ def _pair(question: Question, a: Found, b: Found) -> Answer:
         dz = b.box.center[2] - a.box.center[2]  # > 0: a is in front of b
         where = "in front of" if dz > 0 else "behind"
         yes = (where == "in front of") == (kind == "in_front")
+        if which:
+            word = "further forward" if kind == "in_front" else "further back"
+            return _comparison(a, b, yes, which, word, f"about {metres(abs(dz))} apart in depth")
         return Answer(
             f"{'Yes' if yes else 'No'}, {a.name} is about {metres(abs(dz))} {where} {b.name}.",
             used,

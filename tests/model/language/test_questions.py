@@ -178,6 +178,16 @@ def test_object_refs_need_words_or_a_pronoun() -> None:
             ["the car to the left of the van"],
         ),
         ("How far is the van from the cyclist?", "distance_between", ["the van", "the cyclist"]),
+        # hedges and openers around a plain question
+        ("How tall would you say the truck is?", "height", ["the truck"]),
+        ("How far away do you think the van is?", "distance", ["the van"]),
+        ("Give me the distance of the nearest pedestrian.", "distance", ["the nearest pedestrian"]),
+        # sides and depth asked as a choice: "further right" is a side, not a distance
+        ("Which is more to the left, the van or the truck?", "left_of", ["the van", "the truck"]),
+        ("Which one is on the left, the van or the truck?", "left_of", ["the van", "the truck"]),
+        ("Which is further right: the car or the van?", "right_of", ["the car", "the van"]),
+        ("Which is in front, the car or the van?", "in_front", ["the car", "the van"]),
+        ("Which one is further back, the car or the van?", "behind", ["the car", "the van"]),
     ],
 )
 def test_other_wordings_of_distances_and_comparisons(

@@ -76,6 +76,18 @@ PARAPHRASES: dict[str, tuple[str | None, str | None, int]] = {
     "the one furthest away": (None, "farthest", 1),
     "the orange on the table": ("orange", None, 1),
     "the taxicab on the left": ("car", "left", 1),  # by the encoder
+    # counted from the end: the other side when said "from" a side, that side when "on" it
+    "the second-to-last car from the left": ("car", "right", 2),
+    "the penultimate car on the right": ("car", "right", 2),
+    "the next-to-last pedestrian on the left": ("pedestrian", "left", 2),
+    "the last car from the right": ("car", "left", 1),
+    # a driver's words for depth, and "between" for the middle
+    "the car ahead of us": ("car", "nearest", 1),
+    "the lead vehicle": ("car", "nearest", 1),
+    "the front car": ("car", "nearest", 1),
+    "the rear car": ("car", "farthest", 1),
+    "the pedestrian in the back": ("pedestrian", "farthest", 1),
+    "the car between the other two": ("car", "middle", 1),
 }
 
 

@@ -87,6 +87,22 @@ def test_a_which_question_names_the_object() -> None:
     assert a.text.startswith("The car is closer than the van")
 
 
+@pytest.mark.parametrize(
+    ("text", "first"),
+    [
+        ("Which is more to the left, the van or the car?", "The car is further to the left"),
+        ("Which is further right: the car or the van?", "The van is further to the right"),
+        ("Which is in front, the van or the car?", "The car is further forward"),
+        ("Which one is further back, the car or the van?", "The van is further back"),
+    ],
+)
+def test_a_which_question_about_sides_names_the_object(text: str, first: str) -> None:
+    q = parse_question(text)
+    names = {"car": Found("the car", NEAR), "van": Found("the van", FAR)}
+    a = compose(q, [names[o.caption.split()[-1]] for o in q.objects])
+    assert a.text.startswith(first), a.text
+
+
 def test_count_is_digits_and_uses_every_box() -> None:
     q = parse_question("How many cars are there?")
     a = compose(q, [], group=[FAR, NEAR, NEAR], noun="cars")
