@@ -356,7 +356,9 @@ def plan_caption(
     crop's colour read when the caption names a colour, and grounded by `read(detection, text)`:
     a box prompt on the detection's box, with the text "the <category>" it was kept for."""
     kept = keep_candidates(expression, detections)
-    refined = list(zip(refine([d for d, _ in kept]), [name for _, name in kept], strict=True))
+    refined = distinct_objects(
+        list(zip(refine([d for d, _ in kept]), [name for _, name in kept], strict=True))
+    )
     colours = tuple(
         crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in refined
     )
@@ -372,6 +374,18 @@ def plan_caption(
         colours=colours,
         kind_crops=crops,
     )
+
+
+def distinct_objects(found: list[tuple[Detection, str]]) -> list[tuple[Detection, str]]:
+    """`found` (refined detections, each with its category) less each one that overlaps a
+    higher-scoring one at SAME_OBJECT_IOU: two detections that were apart can be read again
+    (zoomed) onto the same object, which must not count twice in "the second from the left"."""
+    kept: list[tuple[Detection, str]] = []
+    for d, name in sorted(found, key=lambda f: -f[0].score):
+        if not any(box_overlap(d.box, k.box) >= SAME_OBJECT_IOU for k, _ in kept):
+            kept.append((d, name))
+    order = {id(d): i for i, (d, _) in enumerate(found)}
+    return sorted(kept, key=lambda f: order[id(f[0])])
 
 
 def reads_kinds(expression: ReferringExpression) -> bool:

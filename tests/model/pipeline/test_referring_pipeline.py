@@ -167,6 +167,30 @@ def test_one_object_under_two_labels_is_one_candidate() -> None:
     assert [d.box for d in item.referring.detections] == [LEFT, RIGHT]
 
 
+class ConvergingDetector(FixedDetector):
+    """Reads two apart detections again onto one object (as a zoomed re-read can)."""
+
+    def refine(self, image: np.ndarray, found: Detection) -> Detection:
+        self.refined += 1
+        if found.box == NEAR_LEFT:
+            return Detection(box=LEFT, label="Car", category="car", score=0.5)
+        return found
+
+
+NEAR_LEFT = (100.0, 180.0, 300.0, 320.0)  # IoU 0.45 with LEFT: apart before the re-read
+
+
+def test_two_detections_read_again_onto_one_object_are_one_candidate() -> None:
+    g = Grounder.from_pretrained("tiny")
+    apart = [found(LEFT, "Car", 0.8), found(NEAR_LEFT, "Car", 0.75), found(RIGHT, "Car", 0.7)]
+    g.detector = ConvergingDetector(apart)  # type: ignore[assignment]
+    item = g.prepare(GroundingInput(image(480, 640, 1), K, "the second car from the left"))
+    assert [d.box for d in item.referring.detections] == [LEFT, RIGHT]
+    (pred,) = g.ground([item])
+    overlaps = {b: projected_box_iou(pred, K, b, WH) for b in (LEFT, RIGHT)}
+    assert max(overlaps, key=overlaps.__getitem__) == RIGHT
+
+
 def test_a_caption_that_names_nothing_grounds_no_candidate(grounder: Grounder) -> None:
     item, pred = ground(grounder, "friendship")
     assert item.referring.reads == ()
