@@ -47,6 +47,11 @@ detection is the right object (`right_object`: 2D IoU >= 0.5 with the dataset bo
     python bench/real_photos.py --model default --prompt referring \
         --data ../shared/data/real_dev/annotations.json      # referring.json beside it
 
+With `--wording own` the same captions are said in other words of ours (`own_caption`: "the
+car closest to the camera", "counting from the left, the 2nd automobile", "the bedside table";
+several wordings per template, one per caption by a stable hash), and the results go to
+bench/results/real_photos_referring-own-MODEL.json.
+
 `--prompt intents` (issue 25) asks real_dev's `intents.json` needs ("what should I switch on to
 read?") through the structured answerer (model/pipeline/scene_qa.py, in this process) and scores
 them as bench/vqa_real.py `--intents` does: the answer's first detection is the right object
@@ -61,7 +66,9 @@ import argparse
 import datetime as dt
 import json
 import math
+import re
 import sys
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -267,9 +274,10 @@ def draw(
 
 
 def referring_samples(
-    samples: Sequence[GroundingSample], captions: Sequence[dict[str, Any]]
+    samples: Sequence[GroundingSample], captions: Sequence[dict[str, Any]], own: bool = False
 ) -> list[GroundingSample]:
-    """The sample of each `referring.json` caption (its image and object index), re-captioned."""
+    """The sample of each `referring.json` caption (its image and object index), re-captioned
+    (with `own`, in our words: `own_caption`)."""
     import dataclasses
 
     by_key = {}
@@ -277,9 +285,68 @@ def referring_samples(
         j = next(j for j, o in enumerate(s.scene.objects) if o is s.object)
         by_key[(s.scene.image_id.split("/", 1)[-1], j)] = s
     return [
-        dataclasses.replace(by_key[(c["image"], int(c["index"]))], text=c["canonical"])
+        dataclasses.replace(
+            by_key[(c["image"], int(c["index"]))],
+            text=own_caption(c["canonical"], c["image"]) if own else c["canonical"],
+        )
         for c in captions
     ]
+
+
+# `--wording own`: real_dev's caption templates said in other words of ours (several each, one
+# picked per caption by a stable hash), with other nouns for the category.
+OWN_RELATIONS: dict[str, tuple[str, ...]] = {
+    "nearest": ("the {n} closest to the camera", "the {n} in front", "the closest {n} to us"),
+    "farthest": ("the {n} furthest away", "the most distant {n}", "the {n} in the background"),
+    "leftmost": ("the {n} on the far left", "the {n} furthest to the left", "the left-most {n}"),
+    "rightmost": (
+        "the {n} on the far right",
+        "the {n} furthest to the right",
+        "the right-hand {n}",
+    ),
+    "second from the left": (
+        "counting from the left, the 2nd {n}",
+        "the {n} second from the left",
+        "the 2nd {n} from left",
+    ),
+    "second from the right": (
+        "counting from the right, the 2nd {n}",
+        "the {n} second from the right",
+        "the 2nd {n} from right",
+    ),
+    "": ("the {n} in the picture", "the {n}", "a {n}"),
+}
+OWN_NOUNS = {
+    "car": ("automobile", "car", "sedan"),
+    "pedestrian": ("person", "pedestrian", "person on foot"),
+    "cyclist": ("bike rider",),
+    "truck": ("lorry",),
+    "van": ("van",),
+    "dresser mirror": ("mirror",),
+    "night stand": ("bedside table",),
+    "ottoman": ("footstool",),
+    "bookshelf": ("bookcase",),
+    "switch": ("light switch",),
+}
+_TEMPLATE = re.compile(
+    r"the (?:(?P<rel>nearest|farthest|leftmost|rightmost) )?(?P<n>.+?)"
+    r"(?: (?P<from>from the (?:left|right)))?"
+)
+
+
+def own_caption(caption: str, image: str) -> str:
+    """A real_dev caption ("the second car from the left") in other words of ours."""
+    m = _TEMPLATE.fullmatch(caption)
+    if m is None:
+        return caption
+    noun, relation = m.group("n"), m.group("rel") or ""
+    if m.group("from"):
+        noun = noun.removeprefix("second ")
+        relation = f"second {m.group('from')}"
+    pick = zlib.crc32(f"{image}/{caption}".encode())
+    nouns = OWN_NOUNS.get(noun, (noun,))
+    templates = OWN_RELATIONS[relation]
+    return templates[pick % len(templates)].format(n=nouns[(pick // 7) % len(nouns)])
 
 
 def _iou_2d(a: Sequence[float] | None, b: Sequence[float]) -> float:
@@ -403,6 +470,13 @@ def main(argv: list[str] | None = None) -> int:
         "intents: intents.json's needs through the structured answerer (issue 25)",
     )
     p.add_argument(
+        "--wording",
+        choices=("canonical", "own"),
+        default="canonical",
+        help="--prompt referring: referring.json's captions as written, or in other words of ours "
+        "(`own_caption`)",
+    )
+    p.add_argument(
         "--no-finder",
         action="store_true",
         help="turn the indoor finder off (model/pipeline/indoor_finder.py): the run before it",
@@ -495,13 +569,14 @@ def _main_referring(args: argparse.Namespace, grounder: Any, samples: list[Groun
         "detector": type(grounder.detector).__name__,
         "data": args.data,
         "n_captions": len(captions),
-        **referring(grounder, referring_samples(samples, captions)),
+        "wording": args.wording,
+        **referring(grounder, referring_samples(samples, captions, own=args.wording == "own")),
     }
     save_run(
         args,
         grounder,
         result,
-        "real_photos_referring",
+        "real_photos_referring" + ("-own" if args.wording == "own" else ""),
         prompt="referring",
         referring_acc25=result["rows"]["referring"]["Acc@0.25"],
     )

@@ -152,3 +152,30 @@ def test_referring_rows_choose_among_detections(tmp_path: Path) -> None:
     assert result["shares"]["candidate_recall"] == 1.0
     assert set(result["rows"]) == {"referring", "box", "today", "point"}
     assert [c["relation"] for c in result["captions"]] == ["leftmost", "rightmost"]
+
+
+@pytest.mark.parametrize(
+    "caption",
+    [
+        "the car",
+        "the nearest pedestrian",
+        "the farthest car",
+        "the leftmost books",
+        "the rightmost car",
+        "the second car from the left",
+        "the second pedestrian from the right",
+        "the night stand",
+    ],
+)
+def test_own_wording_says_each_template_otherwise_and_means_the_same(caption: str) -> None:
+    """`--wording own`: other words of ours for real_dev's templates, parsed to the same
+    category, relation and ordinal, the same wording for a caption on every run."""
+    from bench.real_photos import own_caption
+    from model.language.referring import parse_caption
+
+    said = {own_caption(caption, f"frame_{i}.png") for i in range(12)}
+    assert len(said - {caption}) >= 2
+    for text in said:
+        a, b = parse_caption(caption), parse_caption(text)
+        assert (a.category, a.relation, a.ordinal) == (b.category, b.relation, b.ordinal), text
+    assert own_caption(caption, "frame_0.png") == own_caption(caption, "frame_0.png")
