@@ -29,7 +29,7 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 
-from model.language.vocabulary import category_of, find_nouns, words_of
+from model.language.vocabulary import category_of, find_nouns, head_noun, words_of
 
 RELATIONS = (
     "nearest",
@@ -332,13 +332,8 @@ def _colour(text: str) -> tuple[str | None, str]:
 def _category(text: str) -> tuple[str | None, str | None]:
     """(category, the words that named it) of what is left of a caption."""
     words = [w for w in text.split() if not w.startswith("#")]
-    found = find_nouns(words)
-    if found:
-        head = found[0]
-        for nxt in found[1:]:  # adjacent nouns are a compound named by its last noun
-            if nxt.start != head.end:
-                break
-            head = nxt
+    head = head_noun(words)  # adjacent nouns are a compound named by its last noun
+    if head is not None:
         return head.category, head.text
     content = [w for w in words if w not in _FUNCTION_WORDS]
     if not content:

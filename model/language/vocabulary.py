@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from model.geometry.size_priors import ALL_PRIORS, SYNONYMS
+from model.geometry.size_priors import ALL_PRIORS, SYNONYMS, canonical_category
 
 logger = logging.getLogger(__name__)
 
@@ -295,6 +295,37 @@ def find_nouns(words: list[str]) -> list[NounMatch]:
         else:
             i += 1
     return found
+
+
+def head_noun(words: list[str]) -> NounMatch | None:
+    """The noun phrase that names what `words` are about: the first known noun, and of nouns
+    adjacent to it the last ("the desk chair" is a chair, "the orange car" a car)."""
+    found = find_nouns(words)
+    if not found:
+        return None
+    head = found[0]
+    for nxt in found[1:]:
+        if nxt.start != head.end:
+            break
+        head = nxt
+    return head
+
+
+def prompt_category(text: str) -> str | None:
+    """The size table's category a prompt's text names, as a caption's is read: its head noun by
+    the vocabulary's tables ("the bike rider" is a cyclist, "the footstool" an ottoman, "the
+    kid" a pedestrian; no encoder, so a box or point prompt costs no more), else a table name
+    in it ("night_stand"), else None."""
+    head = head_noun(words_of(text))
+    if head is not None and head.category in ALL_PRIORS:
+        return head.category
+    return canonical_category(text)
+
+
+def prompt_size_prior(text: str) -> tuple[float, float, float] | None:
+    """Mean (length, height, width) of the category a prompt's text names (`prompt_category`)."""
+    category = prompt_category(text)
+    return None if category is None else ALL_PRIORS[category]
 
 
 class _NounIndex:

@@ -56,6 +56,7 @@ import torch
 from model.geometry.box_fit import box_iou_2d
 from model.geometry.ground_plane import GroundEstimate, estimate_ground
 from model.geometry.size_priors import canonical_category
+from model.language.vocabulary import prompt_category
 from model.loaders.checkpoint import sha256_file
 
 logger = logging.getLogger(__name__)
@@ -448,7 +449,7 @@ def choose_detection(
     detection that contains it (a point on a car in front of a bus is on the car), the highest
     score among equals; of the caption's category first when the caption names one, else of
     any class (issue 23: the point says which object; the detector may not know its class)."""
-    category = canonical_category(caption)
+    category = prompt_category(caption)
     if point is None:
         matching = [d for d in detections if d.matches(category)]
         return max(matching, key=lambda d: d.score, default=None)

@@ -49,7 +49,8 @@ from model.geometry.ground_plane import (
     rest_on_plane,
     scale_boxes,
 )
-from model.geometry.size_priors import SYNTHETIC_SIZES, canonical_category, plausible_size
+from model.geometry.size_priors import SYNTHETIC_SIZES, plausible_size
+from model.language.vocabulary import prompt_category
 from model.loaders.checkpoint import CHECKPOINT_DIR, resolve_checkpoint
 from model.network.config import CONFIGS, LLMI3DConfig
 from model.network.heads import decode_boxes, head_dims
@@ -364,12 +365,12 @@ class Grounder(GenerationMixin):
 
     def _knows(self, item: PreparedInput) -> bool:
         """Whether the caption's category is one the model was trained on."""
-        return canonical_category(item.label) in SYNTHETIC_SIZES
+        return prompt_category(item.label) in SYNTHETIC_SIZES
 
     def _plausible(self, item: PreparedInput, prediction: Box3DPrediction) -> bool:
         """Whether the heads' size lies within the caption's category's real-world spread
         (`model.geometry.size_priors.plausible_size`)."""
-        return plausible_size(prediction.size, canonical_category(item.label))
+        return plausible_size(prediction.size, prompt_category(item.label))
 
     @staticmethod
     def _choose_yaw(

@@ -25,8 +25,8 @@ import torch
 
 from model import geometry
 from model.geometry.ground_plane import GroundEstimate, depth_at_height, normalise_plane
-from model.geometry.size_priors import canonical_category, size_prior
 from model.language.referring import ReferringExpression, parse_caption
+from model.language.vocabulary import prompt_category, prompt_size_prior
 from model.network.config import LLMI3DConfig
 from model.network.inputs import PendingDetection, PreparedInput, Task
 from model.network.tokenizer import Tokenizer
@@ -462,7 +462,7 @@ def prompt_boxes(
     names a table category: (box, category) pairs, the ground contacts the client gave."""
     out: dict[tuple[str, bytes], list[tuple[tuple[float, float, float, float], str]]] = {}
     for item in batch:
-        category = canonical_category(item.label)
+        category = prompt_category(item.label)
         if item.image_key is None or item.box_2d is None or item.detected or category is None:
             continue
         out.setdefault((item.image_key, item.K_image.tobytes()), []).append((item.box_2d, category))
@@ -535,7 +535,7 @@ def point_region(
     ill-posed) or under MIN_POINT_REGION_PX."""
     if plane is None:
         return None
-    length, height, width = size_prior(text) or FALLBACK_SIZE
+    length, height, width = prompt_size_prior(text) or FALLBACK_SIZE
     ground = torch.tensor(tuple(plane), dtype=torch.float64)
     z = float(
         depth_at_height(
@@ -630,7 +630,7 @@ def _prompt_geometry(
     text: str,
 ) -> dict[str, Any]:
     """The `PreparedInput` fields that carry the prompt's geometry (already checked)."""
-    prior = size_prior(text)
+    prior = prompt_size_prior(text)
     out: dict[str, Any] = {"size_prior": prior}
     if point_2d is not None:
         out["point_2d"] = (float(point_2d[0]), float(point_2d[1]))

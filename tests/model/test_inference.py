@@ -587,3 +587,13 @@ def test_a_box_prompt_reaches_the_read_out_on_the_canvas(grounder: Grounder) -> 
         grounder.reconfigure(query_region=False)
     assert any(not torch.allclose(before[k][0], after[k][0]) for k in before)
     assert all(torch.allclose(before[k][1:], after[k][1:]) for k in before)
+
+
+def test_a_box_prompt_takes_the_prior_of_the_category_its_caption_names() -> None:
+    """The size prior a box prompt is read with is the caption's category as captions are read:
+    "the bike rider" is a cyclist (not a bicycle), "the footstool" an ottoman."""
+    grounder = Grounder.from_pretrained("tiny")
+    K = intrinsics(64, 48, 50.0)
+    for text, category in (("the bike rider", "cyclist"), ("the footstool", "ottoman")):
+        item = grounder.prepare(GroundingInput(image(48, 64, 0), K, text, box_2d=(10, 10, 30, 40)))
+        assert item.size_prior == ALL_PRIORS[category], text

@@ -12,6 +12,8 @@ from model.language.vocabulary import (
     category_of,
     find_nouns,
     nearest_noun,
+    prompt_category,
+    prompt_size_prior,
     same_category,
     singular,
     words_of,
@@ -156,3 +158,20 @@ def test_without_the_encoder_unknown_nouns_stay_unknown(
         assert "not loaded" in caplog.text
     finally:
         vocabulary.encoder_available.cache_clear()
+
+
+@pytest.mark.parametrize(
+    ("text", "category"),
+    [
+        ("the bike rider", "cyclist"),  # the size table's own names read "bike" as a bicycle
+        ("a person riding a bicycle", "cyclist"),
+        ("the footstool", "ottoman"),
+        ("the kid on the left", "pedestrian"),
+        ("the desk chair", "chair"),
+        ("night_stand", "night stand"),  # a detector label, by the table's names
+        ("the thing over there", None),
+    ],
+)
+def test_a_prompts_category_is_read_as_a_captions_is(text: str, category: str | None) -> None:
+    assert prompt_category(text) == category
+    assert prompt_size_prior(text) == (None if category is None else ALL_PRIORS[category])
