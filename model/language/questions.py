@@ -137,19 +137,26 @@ _RELATIONS: dict[str, Relation] = {
 }
 _CAMERA = (
     r"(?:the camera|the viewer|the observer|me|us|you|here|the car i am in|"
-    r"my position|our position|the ego(?: car| vehicle)?|this point)"
+    r"my position|our position|the ego(?: car| vehicle)?|this point|where i am|where we are|"
+    r"where i stand|where we stand|my location|our location)"
 )
 # Words before or after the object that carry no meaning for it.
 _TAIL = re.compile(
     r"(?:,?\s*(?:please|roughly|approximately|about|exactly|in (?:metres|meters|m)|"
     r"in total|right now|at the moment|in this (?:image|picture|photo|scene|frame|view)|"
     r"in the (?:image|picture|photo|scene|frame|view)|here|there|from (?:here|there)|"
-    r"do you think|would you say|would you guess|from " + _CAMERA + r"|away|off|approx))+$"
+    r"do you think|would you say|would you guess|from " + _CAMERA + r"|to " + _CAMERA + r"|"
+    r"away|off|approx|located|situated|positioned|placed|standing|parked|sitting|"
+    r"off the ground|is|are|does|do))+$"
 )
 _LEAD = re.compile(
     r"^(?:(?:and|so|ok|okay|now|then|well|also|hey|please|tell me|can you tell me|could you "
     r"tell me|do you know|i wonder|i'd like to know|i would like to know|roughly|approximately|"
-    r"about|exactly|quickly|guess|estimate|give me|let me know)[, ]+)+"
+    r"about|exactly|quickly|guess|estimate|give me|let me know|"
+    r"(?:can|could|would|will) you(?: please)? (?:tell me|estimate|guess|say|give me|work out)|"
+    r"from (?:my|our|the camera's) (?:viewpoint|point of view|perspective|view)|"
+    r"from (?:here|where i am|where we are)|seen from (?:here|the camera)|in (?:the|this) "
+    r"(?:image|picture|photo|scene|frame))[, ]+)+"
 )
 
 _END = re.compile(
@@ -177,6 +184,8 @@ def normalise(text: str, lead: bool = True) -> str:
     text = text.replace("what're", "what are").replace("isn't", "is not")
     text = text.replace("metres", "meters")
     text = _END.sub("", text).strip()
+    text = re.sub(r",\s*(?:roughly|approximately|about|more or less|exactly)\s*,\s*", " ", text)
+    text = text.replace("left-hand", "left hand").replace("right-hand", "right hand")
     if not lead:
         return text
     text = _LEAD.sub("", text).strip()
@@ -248,8 +257,14 @@ _BIGGER = r"(?:bigger|larger|greater|huger|more massive)"
 _SMALLER = r"(?:smaller|tinier|littler|less big)"
 _TALLER = r"(?:taller|higher)"
 _SHORTER = r"(?:shorter|lower|less tall)"
-_LEFT = r"(?:to the left of|left of|on the left of|on the left side of|leftward of)"
-_RIGHT = r"(?:to the right of|right of|on the right of|on the right side of|rightward of)"
+_LEFT = (
+    r"(?:to the left of|left of|on the left of|on the left(?: hand)? side of|leftward of|"
+    r"left from|to the left from)"
+)
+_RIGHT = (
+    r"(?:to the right of|right of|on the right of|on the right(?: hand)? side of|rightward of|"
+    r"right from|to the right from)"
+)
 _FRONT = r"(?:in front of|ahead of|before|nearer the camera than|closer to the camera than)"
 _BEHIND = r"(?:behind|in back of|at the back of|beyond|farther back than|further back than)"
 _MORE_LEFT = (
@@ -258,6 +273,7 @@ _MORE_LEFT = (
 _MORE_RIGHT = (
     r"(?:(?:more|further|farther) (?:to the )?right|on the right|(?:the )?right ?most|to the right)"
 )
+_POSE = r"(?:stand|sit|appear|lie|seem|look|seem to be|appear to be)"
 _METRES = r"(?:meters|m|feet|yards)"
 _WHICH = r"which(?: one| object| of (?:them|the two|these|those))?"
 _THAT_VERB = r"(?:is|are|does|do|can|could|would|will)"
@@ -273,6 +289,12 @@ _FORMS: list[tuple[str, str]] = [
         rf"(?:(?:what|how much) {_BE} )?the (?:distance|space|gap) between {_O} and {_CAMERA}",
     ),
     ("distance", rf"how {_FAR} apart {_BE} {_CAMERA} and {_O}"),
+    ("distance", rf"(?:what|how much) {_BE} the distance from {_CAMERA} to {_O}"),
+    ("distance", rf"how much (?:distance|space) {_BE} (?:there )?between {_CAMERA} and {_O}"),
+    ("distance", rf"how much (?:distance|space) {_BE} (?:there )?between {_O} and {_CAMERA}"),
+    ("distance", rf"how {_FAR} {_BE} it (?:to|until|from here to|from {_CAMERA} to) {_O}"),
+    ("distance", rf"how many {_METRES} {_BE} {_O} (?:away )?from {_CAMERA}"),
+    ("distance", rf"how {_FAR} {_BE} {_O} from {_CAMERA}"),
     # -- two objects: distance between
     (
         "distance_between",
@@ -302,6 +324,10 @@ _FORMS: list[tuple[str, str]] = [
     ("closer", rf"(?:is|are) {_O} {_CLOSER}{_TO_CAMERA} than {_P}"),
     ("closer", rf"(?:is|are) {_O} {_CLOSER} to {_CAMERA} than {_P}(?: is| are)?"),
     ("farther", rf"(?:is|are) {_O} {_FARTHER}{_TO_CAMERA} than {_P}"),
+    ("closer", rf"(?:does|do) {_O} (?:{_POSE} )?{_CLOSER}{_TO_CAMERA} than {_P}"),
+    ("farther", rf"(?:does|do) {_O} (?:{_POSE} )?{_FARTHER}{_TO_CAMERA} than {_P}"),
+    ("closer", rf"(?:is|are) {_O} at a (?:smaller|shorter|lesser) distance{_TO_CAMERA} than {_P}"),
+    ("farther", rf"(?:is|are) {_O} at a (?:greater|larger|bigger) distance{_TO_CAMERA} than {_P}"),
     ("farther", rf"(?:is|are) {_O} {_FARTHER} from {_CAMERA} than {_P}(?: is| are)?"),
     ("bigger", rf"(?:is|are) {_O} {_BIGGER} than {_P}"),
     ("smaller", rf"(?:is|are) {_O} {_SMALLER} than {_P}"),
@@ -311,11 +337,11 @@ _FORMS: list[tuple[str, str]] = [
     ("behind", rf"(?:is|are) {_O} {_BEHIND} {_P}"),
     (
         "left_of",
-        rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting )?{_LEFT} {_P}",
+        rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting |situated )?{_LEFT} {_P}",
     ),
     (
         "right_of",
-        rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting )?{_RIGHT} {_P}",
+        rf"(?:is|are) {_O} (?:standing |parked |located |placed |positioned |sitting |situated )?{_RIGHT} {_P}",
     ),
     (
         "left_of",
@@ -325,8 +351,8 @@ _FORMS: list[tuple[str, str]] = [
         "right_of",
         rf"(?:is|are) {_O} (?:further|farther|more) (?:to the )?right than {_P}(?: is| are)?",
     ),
-    ("left_of", rf"(?:is|are) {_O} on {_P}'s left(?: side| hand side)?"),
-    ("right_of", rf"(?:is|are) {_O} on {_P}'s right(?: side| hand side)?"),
+    ("left_of", rf"(?:is|are) {_O} (?:on|to|at) {_P}'s left(?: side| hand side)?"),
+    ("right_of", rf"(?:is|are) {_O} (?:on|to|at) {_P}'s right(?: side| hand side)?"),
     ("left_of", rf"does {_O} (?:stand|sit|lie|appear) {_LEFT} {_P}"),
     ("right_of", rf"does {_O} (?:stand|sit|lie|appear) {_RIGHT} {_P}"),
     # -- orientation
@@ -380,6 +406,7 @@ _FORMS: list[tuple[str, str]] = [
     ("depth", rf"(?:the )?depth of {_O}"),
     # -- sizes
     ("height", rf"how (?:tall|high) {_BE} {_O}"),
+    ("height", rf"what height {_BE} {_O}"),
     ("height", rf"what {_BE} the height of {_O}"),
     ("height", rf"what {_BE} {_O}'s? height"),
     ("height", rf"(?:the )?height of {_O}"),

@@ -188,6 +188,26 @@ def test_object_refs_need_words_or_a_pronoun() -> None:
         ("Which is further right: the car or the van?", "right_of", ["the car", "the van"]),
         ("Which is in front, the car or the van?", "in_front", ["the car", "the van"]),
         ("Which one is further back, the car or the van?", "behind", ["the car", "the van"]),
+        # the camera as one end, in other words: a distance to the other object
+        ("How far is it to the nearest car?", "distance", ["the nearest car"]),
+        ("What's the distance from the camera to the bus?", "distance", ["the bus"]),
+        ("How many meters is the nearest car from us?", "distance", ["the nearest car"]),
+        ("How much distance is there between us and the van?", "distance", ["the van"]),
+        ("How far is the van from where I am?", "distance", ["the van"]),
+        ("How far from the camera is the pedestrian located?", "distance", ["the pedestrian"]),
+        # comparisons with a verb, a distance, a tail or a viewpoint
+        ("Does the van stand closer to us than the truck?", "closer", ["the van", "the truck"]),
+        ("Is the van at a greater distance than the car?", "farther", ["the van", "the car"]),
+        ("Is the car closer than the van to the camera?", "closer", ["the car", "the van"]),
+        ("Is the van closer than the truck is?", "closer", ["the van", "the truck"]),
+        ("Is the van to the truck's left?", "left_of", ["the van", "the truck"]),
+        ("From my viewpoint, is the van left of the bus?", "left_of", ["the van", "the bus"]),
+        ("Is the van on the left-hand side of the bus?", "left_of", ["the van", "the bus"]),
+        ("Is the bus situated right from the van?", "right_of", ["the bus", "the van"]),
+        # heights asked otherwise
+        ("What height is the van?", "height", ["the van"]),
+        ("How tall, roughly, is the truck?", "height", ["the truck"]),
+        ("Could you estimate the height of the lamp?", "height", ["the lamp"]),
     ],
 )
 def test_other_wordings_of_distances_and_comparisons(
