@@ -72,6 +72,7 @@ class ReferringExpression:
     colour: str | None = None
     anchor_relation: str | None = None
     anchor: ReferringExpression | None = None
+    side: str | None = None  # "left" / "right": a depth or size relation within that half
 
     def describe(self) -> str:
         """The relation in words, for a response's explanation ("2nd from the left")."""
@@ -83,6 +84,8 @@ class ReferringExpression:
             else:
                 k = ordinal_word(self.ordinal)
                 parts.append(f"{k} from the {self.relation}" if side else f"{k} {self.relation}")
+        if self.side is not None:
+            parts.append(f"on the {self.side}")
         if self.colour is not None:
             parts.append(self.colour)
         if self.anchor_relation is not None and self.anchor is not None:
@@ -102,6 +105,10 @@ _ORDINAL_WORDS = {
     "first": 1, "second": 2, "third": 3, "fourth": 4, "fifth": 5, "sixth": 6, "seventh": 7,
     "eighth": 8, "ninth": 9, "tenth": 10, "eleventh": 11, "twelfth": 12,
 }  # fmt: skip
+_CARDINAL_WORDS = {
+    "one": 1, "two": 2, "three": 3, "four": 4, "five": 5, "six": 6, "seven": 7, "eight": 8,
+    "nine": 9, "ten": 10,
+}  # fmt: skip
 _ORDINAL_DIGITS = re.compile(r"^(\d{1,2})(?:st|nd|rd|th)?$")
 
 # Camera words: "nearest to the camera" is a relation to the viewer, not to an object.
@@ -116,8 +123,13 @@ _FAR = r"(?:farthest|furthest|farther|further|most distant|most far|remotest|lea
 # (relation, pattern) in priority order; patterns run over the words joined by single spaces,
 # ordinals already written "#k".
 _RELATION_PATTERNS: tuple[tuple[str, str], ...] = (
-    # "furthest to the left" is a side, not a depth: before the depth words
-    ("left", r"(?:far|furthest|farthest|extreme|most) (?:to the |on the )?left"),
+    # "furthest to the left", "closest to the left edge": a side, not a depth: before the depth
+    (
+        "left",
+        rf"(?:far|furthest|farthest|extreme|most|{_NEAR}) (?:to the |on the )?left"
+        r"(?: edge| side| border| end| margin)?",
+    ),
+    ("right", rf"{_NEAR} (?:to the |on the )?right(?: edge| side| border| end| margin)?"),
     ("right", r"(?:far|furthest|farthest|extreme|most) (?:to the |on the )?right"),
     ("nearest", rf"{_NEAR}(?P<keep> \w+)?(?: to| from)? {_VIEWER}"),
     ("farthest", rf"{_FAR}(?P<keep2> \w+)?(?: away)? from {_VIEWER}"),
@@ -170,6 +182,12 @@ _KTH_SIDE = re.compile(
     r"|#(?P<k2>\d+)(?: \w+)? (?P<side2>left|right) ?most"
     r"|(?:from|counting from|starting from|starting at) (?:the )?(?P<side3>left|right)\b"
     r"(?:(?: [\w#]+){0,4}? #(?P<k3>\d+))?"
+)
+# A side said beside a depth or size relation ("the nearest car on the left"): that relation
+# among the objects on that side of the image.
+_WITH_A_SIDE = frozenset({"nearest", "farthest", "largest", "smallest", "tallest", "shortest"})
+_SIDE_PHRASE = (
+    r"(?:on|to|at|in) the (?:far |very )?(?P<side>left|right)(?: hand)?(?: side| half| end)?(?! of)"
 )
 # k-th by depth or size: "#2 nearest", "#2 closest one", "#3 largest".
 _KTH_RANKED = re.compile(r"#(?P<k>\d+)(?: most)? (?P<word>[a-z]+(?: [a-z]+)?)")
@@ -231,10 +249,13 @@ _FUNCTION_WORDS = frozenset(
 
 
 def _ordinals(words: list[str]) -> list[str]:
-    """Ordinal words and digits written "#k" ("second" → "#2", "2nd" → "#2")."""
-    out = []
+    """Ordinal words and digits written "#k" ("second" → "#2", "2nd" → "#2", "number two" →
+    "#2")."""
+    out: list[str] = []
     for i, word in enumerate(words):
-        if word in _ORDINAL_WORDS:
+        if out[-1:] == ["number"] and (word in _CARDINAL_WORDS or word.isdigit()):
+            out[-1] = f"#{_CARDINAL_WORDS.get(word) or int(word)}"
+        elif word in _ORDINAL_WORDS:
             out.append(f"#{_ORDINAL_WORDS[word]}")
         elif (m := _ORDINAL_DIGITS.match(word)) and (
             word[-1].isalpha() or (i + 1 < len(words) and words[i + 1] in ("from", "one"))
@@ -281,9 +302,19 @@ def _names_an_object(words: str) -> bool:
     return bool(find_nouns(content)) or bool(content and category_of(" ".join(content[:3])))
 
 
+def _ranked_word(words: str) -> bool:
+    """Whether `words` hold a depth or size word ("nearest", "largest"): "the #2 nearest car on
+    the left" counts by depth, not from the left."""
+    return any(
+        _search(pattern, words) is not None
+        for relation, pattern in _RELATION_PATTERNS
+        if relation in _WITH_A_SIDE
+    )
+
+
 def _relation(text: str) -> tuple[str | None, int, str]:
     """(relation, ordinal, the text without the relation's words)."""
-    if (m := _KTH_SIDE.search(text)) is not None:
+    if (m := _KTH_SIDE.search(text)) is not None and not _ranked_word(m.group("mid") or ""):
         side = m.group("side") or m.group("side2") or m.group("side3")
         k = m.group("k") or m.group("k2") or m.group("k3") or "1"
         rest = " ".join((text[: m.start()] + (m.group("mid") or "") + text[m.end() :]).split())
@@ -395,6 +426,9 @@ def _parse(text: str, joined: str, depth: int) -> ReferringExpression:
     if anchor_relation is not None:  # "right next to", "just behind": intensifiers, not sides
         head = re.sub(r"(?: (?:right|just|directly|immediately|straight))+$", "", head)
     relation, ordinal, head = _relation(head)
+    side = None
+    if relation in _WITH_A_SIDE and (m := _search(_SIDE_PHRASE, head)) is not None:
+        side, head = m.group("side"), _cut(head, m)  # "the nearest car on the left"
     colour, head = _colour(head)
     category, noun = _category(head)
     anchor = None
@@ -409,4 +443,5 @@ def _parse(text: str, joined: str, depth: int) -> ReferringExpression:
         colour=colour,
         anchor_relation=anchor_relation if anchor is not None else None,
         anchor=anchor,
+        side=side,
     )

@@ -16,7 +16,9 @@ of the one meant with an explanation (`Resolution`) that the response carries:
 4. the relation to the camera or the image: nearest / farthest by the depth Z of the 3D centre
    (the k-th with an ordinal), left / right by the image column u of the 2D box centre (the k-th
    from that side), middle by the column nearest the group's median, largest / smallest by 3D
-   volume L·H·W, tallest / shortest by 3D height, top / bottom by the image row;
+   volume L·H·W, tallest / shortest by 3D height, top / bottom by the image row; a side said
+   beside a depth or size relation ("the nearest car on the left") first keeps the candidates
+   on that side of the image's middle column;
 5. no relation: the only candidate, or the highest-scoring one with a note that the caption did
    not single it out.
 
@@ -209,8 +211,26 @@ def _by_colour(
     return [nearest], f"no {colour} {name}: the one nearest {colour} ({readings[nearest].name})"
 
 
-def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) -> Resolution:
-    """The candidate `expression` means (see the module docstring)."""
+def _on_side(
+    side: str, group: list[int], candidates: Sequence[Candidate], image_width: float | None
+) -> tuple[list[int], str | None]:
+    """The candidates of `group` on `side` of the image's middle column (of the group's middle
+    column when the width is not known); all of them, with a note, when none is."""
+    c = candidates
+    middle = image_width / 2 if image_width else float(np.median([c[i].u for i in group]))
+    kept = [i for i in group if (c[i].u < middle if side == "left" else c[i].u > middle)]
+    if kept:
+        return kept, None
+    return group, f"none on the {side}: all of them counted"
+
+
+def resolve(
+    expression: ReferringExpression,
+    candidates: Sequence[Candidate],
+    image_width: float | None = None,
+) -> Resolution:
+    """The candidate `expression` means (see the module docstring); `image_width` (pixels) sets
+    the middle column a side ("the nearest car on the left") is counted from."""
     relation = expression.describe()
     category = expression.category
     if category is None and expression.relation is None and expression.colour is None:
@@ -224,10 +244,13 @@ def resolve(expression: ReferringExpression, candidates: Sequence[Candidate]) ->
     note = None
     if expression.colour is not None:
         group, note = _by_colour(expression.colour, group, candidates, name)
+    if expression.side is not None:
+        group, side_note = _on_side(expression.side, group, candidates, image_width)
+        note = note or side_note
 
     anchor_index = None
     if expression.anchor is not None and expression.anchor_relation is not None:
-        anchored = resolve(expression.anchor, candidates)
+        anchored = resolve(expression.anchor, candidates, image_width)
         if anchored.index is None:
             what = expression.anchor.category or "object"
             return Resolution(
@@ -320,6 +343,7 @@ class ReferringPlan:
     # into `kinds` (each category's probability, model/pipeline/imagenet_kinds.py).
     kind_crops: tuple[np.ndarray | None, ...] = ()
     kinds: tuple[dict[str, float] | None, ...] = ()
+    image_width: float | None = None  # pixels: the middle column a side is counted from
 
 
 def keep_candidates(
@@ -373,6 +397,7 @@ def plan_caption(
         reads=tuple(read(d, f"the {name}") for d, name in refined),
         colours=colours,
         kind_crops=crops,
+        image_width=float(image.shape[1]),
     )
 
 
@@ -475,7 +500,7 @@ def resolve_plan(
             plan.detections, predictions, plan.colours, categories, strict=True
         )
     ]
-    resolution = resolve(plan.expression, candidates)
+    resolution = resolve(plan.expression, candidates, plan.image_width)
     if resolution.index is None:
         return resolution, []
     category = plan.expression.category

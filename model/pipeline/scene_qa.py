@@ -171,13 +171,17 @@ def candidates_of(
     return out
 
 
-def resolve_caption(caption: str, candidates: Sequence[Candidate]) -> Candidate | None:
+def resolve_caption(
+    caption: str, candidates: Sequence[Candidate], image_width: float | None = None
+) -> Candidate | None:
     """The grounded candidate a caption names (see the module docstring), or None."""
-    return resolve_expression(parse_caption(caption), candidates)
+    return resolve_expression(parse_caption(caption), candidates, image_width)
 
 
 def resolve_expression(
-    expression: ReferringExpression, candidates: Sequence[Candidate]
+    expression: ReferringExpression,
+    candidates: Sequence[Candidate],
+    image_width: float | None = None,
 ) -> Candidate | None:
     """The grounded candidate a parsed caption names, resolved by the caption resolver
     (model/pipeline/referring.py `resolve`, as captions over /ground are): each candidate's
@@ -205,6 +209,7 @@ def resolve_expression(
             )
             for c, categories in zip(grounded, read, strict=True)
         ],
+        image_width,
     )
     return None if resolved.index is None else grounded[resolved.index]
 
@@ -415,7 +420,7 @@ class SceneQA:
             focus = self._focus(turn, plan, grounded, focus)
         question = plan.question
         if question.kind == "need":  # the need's category, resolved as "the <category>" is
-            chosen = resolve_caption(f"the {plan.need_category}", grounded)
+            chosen = resolve_caption(f"the {plan.need_category}", grounded, plan.image_size[0])
             if chosen is None:
                 return Answer(not_found(plan.need_category or "object"))
             found = Found(_name(chosen), chosen.box, chosen.category)  # type: ignore[arg-type]
@@ -429,7 +434,7 @@ class SceneQA:
             return compose(question, [], group=group, noun=noun_as_said(ref.caption))
         referents: list[Referent] = []
         for ref in question.objects:
-            chosen = self._resolve(ref, grounded, focus)
+            chosen = self._resolve(ref, grounded, focus, plan.image_size[0])
             if chosen is None or chosen.box is None:
                 referents.append(self._missing(ref, focus))
                 continue
@@ -455,16 +460,20 @@ class SceneQA:
             category = turn.categories[0] if turn.categories else None
             group = of_category(grounded, category)
             return sorted(group, key=lambda c: distance(c.box)) or focus  # type: ignore[arg-type]
-        resolved = [self._resolve(o, grounded, focus) for o in q.objects]
+        resolved = [self._resolve(o, grounded, focus, plan.image_size[0]) for o in q.objects]
         kept = [r for r in resolved if r is not None]
         return kept if len(kept) == len(resolved) and kept else focus
 
     def _resolve(
-        self, ref: ObjectRef, grounded: Sequence[Candidate], focus: Sequence[Candidate]
+        self,
+        ref: ObjectRef,
+        grounded: Sequence[Candidate],
+        focus: Sequence[Candidate],
+        image_width: float | None = None,
     ) -> Candidate | None:
         if ref.pronoun is None:
             assert ref.caption is not None
-            return resolve_caption(ref.caption, grounded)
+            return resolve_caption(ref.caption, grounded, image_width)
         if not focus:
             return None
         anchor = focus[0]

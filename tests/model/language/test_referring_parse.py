@@ -247,3 +247,28 @@ def test_relation_wordings_over_other_nouns(relation: tuple[str, int], templates
                 noun
             )
             assert e.anchor is None
+
+
+@pytest.mark.parametrize(
+    ("caption", "relation", "ordinal", "side"),
+    [
+        ("the nearest car on the left", "nearest", 1, "left"),
+        ("the second nearest car on the right", "nearest", 2, "right"),
+        ("the farthest pedestrian on the right side", "farthest", 1, "right"),
+        ("the second car on the left", "left", 2, None),  # a side alone stays the side
+        ("the car on the left", "left", 1, None),
+        ("the nearest car", "nearest", 1, None),
+        ("car number two from the left", "left", 2, None),
+        ("the car closest to the right edge", "right", 1, None),  # an edge is a side
+    ],
+)
+def test_a_side_beside_a_depth_relation(
+    caption: str, relation: str, ordinal: int, side: str | None
+) -> None:
+    e = parse_caption(caption)
+    assert (e.category, e.relation, e.ordinal, e.side) == (
+        "car" if "car" in caption else "pedestrian",
+        relation,
+        ordinal,
+        side,
+    )

@@ -137,3 +137,27 @@ def test_nothing_found_gives_a_reason_not_a_box(caption: str, reason: str) -> No
 def test_no_candidates_at_all() -> None:
     r = resolve(parse_caption("the nearest car"), [])
     assert r.index is None and r.n_candidates == 0 and r.reason == "no car was found"
+
+
+@pytest.mark.parametrize(
+    ("caption", "index"),
+    [
+        ("the nearest car on the left", 1),  # columns 100, 400 left of 600: 8 m before 20 m
+        ("the nearest car on the right", 3),  # columns 700, 1000: 14 m before 30 m
+        ("the car on the right closest to us", 3),
+        ("the farthest car on the left", 0),
+        ("the second nearest car on the right", 2),
+    ],
+)
+def test_a_side_beside_a_depth_relation_counts_within_that_half(caption: str, index: int) -> None:
+    expression = parse_caption(caption)
+    assert expression.side in ("left", "right")
+    assert resolve(expression, STREET, image_width=1200.0).index == index
+
+
+def test_a_side_with_nothing_on_it_counts_every_candidate_and_says_so() -> None:
+    right_only = [car(700, 30.0), car(1000, 14.0)]
+    r = resolve(parse_caption("the nearest car on the left"), right_only, image_width=1200.0)
+    assert r.index == 1
+    assert r.note is not None and "none on the left" in r.note
+    assert "on the left" in r.relation
