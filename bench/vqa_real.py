@@ -15,9 +15,11 @@ Constant baselines that learn nothing, on the same questions: the set's median d
 median height, and the more frequent answer of each yes/no kind. `answered` is the share of
 answers that carry a number with a unit (distance, height) or a yes / no.
 
-`--wording own` asks the same questions in other words (templates of ours, not vqa.json's: "What
-is the distance to ...", "What is the height of ...", "Is ... nearer to us than ...", "Is ... on
-the left of ..."), the check that the answers do not hang on vqa.json's templates.
+`--wording own` asks the same questions in other words (`OWN_TEMPLATES`, four of ours per kind,
+not vqa.json's: "How far is it to ...", "How tall would you say ... is?", "Does ... stand closer
+to the camera than ...?", "From my viewpoint, is ... left of ...?"), about the same objects said
+otherwise (bench/real_photos.py `own_caption`: "the car closest to the camera", "the 2nd person
+from right"), the check that the answers do not hang on vqa.json's wordings.
 
 `--intents` scores intents.json (a need, not an object) as grounding: the answer's first
 detection against the object the need calls for, its 3D IoU (Acc@0.25) and whether it is the
@@ -43,6 +45,7 @@ import re
 import statistics
 import sys
 import time
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -73,19 +76,50 @@ def first_yes_no(text: str) -> str | None:
     return None if found is None else found.group(1).lower()
 
 
+# `--wording own`: each kind asked in templates of ours, one per question by a stable hash.
+OWN_TEMPLATES: dict[str, tuple[str, ...]] = {
+    "distance": (
+        "What is the distance to {a}?",
+        "How far is it to {a}?",
+        "How many meters away is {a}?",
+        "Roughly how far from the camera is {a}?",
+    ),
+    "height": (
+        "What's the height of {a}, roughly?",
+        "How tall would you say {a} is?",
+        "What height is {a}?",
+        "Could you estimate the height of {a}?",
+    ),
+    "closer": (
+        "Is {a} nearer to us than {b}?",
+        "Does {a} stand closer to the camera than {b}?",
+        "Is {a} at a smaller distance than {b}?",
+        "Is {a} closer than {b} is?",
+    ),
+    "left": (
+        "Is {a} on the left of {b}?",
+        "From my viewpoint, is {a} left of {b}?",
+        "Is {a} on the left-hand side of {b}?",
+        "Is {a} further to the left than {b}?",
+    ),
+}
+
+
 def own_wording(question: dict[str, Any]) -> str:
-    """The question in words of ours: the objects of the canonical question, other templates."""
+    """The question in words of ours: its objects said otherwise (bench/real_photos.py
+    `own_caption`) in one of the kind's `OWN_TEMPLATES`."""
     from model.language.questions import parse_question
 
-    refs = [o.caption for o in parse_question(question["canonical"]).objects]
-    kind = question["kind"]
-    if kind == "distance":
-        return f"What is the distance to {refs[0]}?"
-    if kind == "height":
-        return f"What's the height of {refs[0]}, roughly?"
-    if kind == "closer":
-        return f"Is {refs[0]} nearer to us than {refs[1]}?"
-    return f"Is {refs[0]} on the left of {refs[1]}?"
+    try:
+        from bench.real_photos import own_caption
+    except ImportError:  # run as a script: bench/ is on sys.path
+        from real_photos import own_caption  # type: ignore[no-redef]
+
+    image = question["image"]
+    refs = [own_caption(o.caption, image) for o in parse_question(question["canonical"]).objects]
+    templates = OWN_TEMPLATES[question["kind"]]
+    pick = zlib.crc32(f"{image}/{question['canonical']}".encode())
+    return templates[pick % len(templates)].format(a=refs[0], b=refs[-1])
 
 
 def score(kind: str, answer: str, truth: Any) -> tuple[bool, bool]:

@@ -169,7 +169,7 @@ _HEDGE = re.compile(
 )
 _INDIRECT = re.compile(
     r"(?P<wh>how (?:far(?: away| off)?|tall|high|wide|long|big|large|close|deep)|where|"
-    r"which way|what direction|what size)\s+(?P<rest>(?:the|that|this|it)\b.*?)\s+(?P<be>is|are)"
+    r"which way|what direction|what size)\s+(?P<rest>(?:the|that|this|it|a|an)\b.*?)\s+(?P<be>is|are)"
 )
 
 
