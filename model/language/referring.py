@@ -53,6 +53,7 @@ ANCHOR_RELATIONS = (
     "far_from",
     "above",
     "below",
+    "between",
 )
 COLOURS = ("red", "orange", "yellow", "green", "blue", "purple", "pink", "brown")
 COLOURS += ("black", "white", "grey")
@@ -73,6 +74,15 @@ class ReferringExpression:
     anchor_relation: str | None = None
     anchor: ReferringExpression | None = None
     side: str | None = None  # "left" / "right": a depth or size relation within that half
+    anchor2: ReferringExpression | None = None  # "between" the anchor and this one
+
+    def expressions(self) -> list[ReferringExpression]:
+        """This expression and every object it is relative to, its anchors' anchors too."""
+        out: list[ReferringExpression] = [self]
+        for other in (self.anchor, self.anchor2):
+            if other is not None:
+                out += other.expressions()
+        return out
 
     def describe(self) -> str:
         """The relation in words, for a response's explanation ("2nd from the left")."""
@@ -88,7 +98,9 @@ class ReferringExpression:
             parts.append(f"on the {self.side}")
         if self.colour is not None:
             parts.append(self.colour)
-        if self.anchor_relation is not None and self.anchor is not None:
+        if self.anchor_relation == "between" and self.anchor is not None and self.anchor2:
+            parts.append(f"between the {self.anchor.category} and the {self.anchor2.category}")
+        elif self.anchor_relation is not None and self.anchor is not None:
             parts.append(f"{self.anchor_relation.replace('_', ' ')} the {self.anchor.category}")
         return ", ".join(parts) if parts else "the only one named"
 
@@ -210,6 +222,7 @@ _ANCHOR_PATTERNS: tuple[tuple[str, str], ...] = (
         rf"next to|beside|besides|alongside|adjacent to|near to|near|close to|by|neighbou?ring|"
         rf"(?:{_NEAR}) to|(?:{_NEAR})(?= the| a )|with",
     ),
+    ("between", r"(?:in )?between"),
     ("above", r"above|on top of|atop|over"),
     ("below", r"below|underneath|under|beneath"),
 )
@@ -285,6 +298,8 @@ def _split_anchor(text: str) -> tuple[str, str | None, str | None]:
                 continue  # "nearest to the camera", "in front of us": the camera relation
             if re.match(rf"{_VIEWER}(?: |$)", rest) and relation == "far_from":
                 continue  # "farthest from the camera"
+            if relation == "between" and not _two_objects(rest):
+                continue  # "between the others": the middle, no two objects named
             if not _names_an_object(rest):
                 continue  # "right in front", "near the edge": no object after it
             if best is None or m.start() < best[0]:
@@ -295,6 +310,14 @@ def _split_anchor(text: str) -> tuple[str, str | None, str | None]:
     _, relation, m = best
     head = text[: m.start()].strip()
     return head, relation, m.group("rest").strip()
+
+
+def _two_objects(words: str) -> tuple[str, str] | None:
+    """The two objects' words of "<A> and <B>", where both name an object."""
+    first, said, second = words.partition(" and ")
+    if said and _names_an_object(first) and _names_an_object(second):
+        return first.strip(), second.strip()
+    return None
 
 
 def _names_an_object(words: str) -> bool:
@@ -431,8 +454,12 @@ def _parse(text: str, joined: str, depth: int) -> ReferringExpression:
         side, head = m.group("side"), _cut(head, m)  # "the nearest car on the left"
     colour, head = _colour(head)
     category, noun = _category(head)
-    anchor = None
-    if anchor_relation is not None and anchor_text is not None:
+    anchor = anchor2 = None
+    if anchor_relation == "between" and anchor_text is not None:
+        first, second = _two_objects(anchor_text) or (anchor_text, anchor_text)
+        anchor = _parse(first, first, depth + 1)
+        anchor2 = _parse(second, second, depth + 1)
+    elif anchor_relation is not None and anchor_text is not None:
         anchor = _parse(anchor_text, anchor_text, depth + 1)
     return ReferringExpression(
         text=text,
@@ -444,4 +471,5 @@ def _parse(text: str, joined: str, depth: int) -> ReferringExpression:
         anchor_relation=anchor_relation if anchor is not None else None,
         anchor=anchor,
         side=side,
+        anchor2=anchor2,
     )

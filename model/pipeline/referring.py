@@ -249,6 +249,8 @@ def resolve(
         note = note or side_note
 
     anchor_index = None
+    if expression.anchor_relation == "between":
+        return _between(expression, candidates, group, image_width, note, n)
     if expression.anchor is not None and expression.anchor_relation is not None:
         anchored = resolve(expression.anchor, candidates, image_width)
         if anchored.index is None:
@@ -297,6 +299,46 @@ def resolve(
     return Resolution(pick, category, relation, n, note=note, anchor_index=anchor_index)
 
 
+def _between(
+    expression: ReferringExpression,
+    candidates: Sequence[Candidate],
+    group: list[int],
+    image_width: float | None,
+    note: str | None,
+    n: int,
+) -> Resolution:
+    """ "The car between the van and the truck": both objects resolved, then the candidates whose
+    image column lies between theirs; the one nearest the midpoint of the two in 3D, or the one
+    the caption's own relation picks."""
+    assert expression.anchor is not None and expression.anchor2 is not None
+    category, relation = expression.category, expression.describe()
+    ends = []
+    for other in (expression.anchor, expression.anchor2):
+        found = resolve(other, candidates, image_width)
+        if found.index is None:
+            what = other.category or "object"
+            reason = f"the {what} it is between: {found.reason}"
+            return Resolution(None, category, relation, n, reason=reason)
+        ends.append(found.index)
+    a, b = (candidates[i] for i in ends)
+    if ends[0] == ends[1]:
+        reason = "the two objects it is between are the same one"
+        return Resolution(None, category, relation, n, reason=reason, anchor_index=ends[0])
+    low, high = sorted((a.u, b.u))
+    inside = [i for i in group if i not in ends and low < candidates[i].u < high]
+    if not inside:
+        name = category or "object"
+        reason = f"no {name} {relation}"
+        return Resolution(None, category, relation, n, reason=reason, anchor_index=ends[0])
+    if expression.relation is not None:
+        pick = _rank(expression.relation, expression.ordinal, inside, candidates)
+        if pick is not None:
+            return Resolution(pick, category, relation, n, note=note, anchor_index=ends[0])
+    middle = tuple((p + q) / 2 for p, q in zip(a.center, b.center, strict=True))
+    pick = min(inside, key=lambda i: math.dist(candidates[i].center, middle))
+    return Resolution(pick, category, relation, n, note=note, anchor_index=ends[0])
+
+
 # --- the pipeline's plan ------------------------------------------------------------------------
 
 
@@ -313,21 +355,11 @@ def detection_categories(detection: Detection) -> frozenset[str]:
 
 def _categories_named(expression: ReferringExpression) -> list[str | None]:
     """The caption's category and its anchors' (None: any)."""
-    out: list[str | None] = []
-    e: ReferringExpression | None = expression
-    while e is not None:
-        out.append(e.category)
-        e = e.anchor
-    return out
+    return [e.category for e in expression.expressions()]
 
 
 def _colour_named(expression: ReferringExpression) -> bool:
-    e: ReferringExpression | None = expression
-    while e is not None:
-        if e.colour is not None:
-            return True
-        e = e.anchor
-    return False
+    return any(e.colour is not None for e in expression.expressions())
 
 
 @dataclass(frozen=True, eq=False)

@@ -272,3 +272,14 @@ def test_a_side_beside_a_depth_relation(
         ordinal,
         side,
     )
+
+
+def test_between_two_objects_names_both() -> None:
+    e = parse_caption("the car in between the white van and the bus")
+    assert (e.category, e.anchor_relation) == ("car", "between")
+    assert e.anchor is not None and e.anchor2 is not None
+    assert (e.anchor.category, e.anchor.colour, e.anchor2.category) == ("van", "white", "bus")
+    assert [x.category for x in e.expressions()] == ["car", "van", "bus"]
+    assert e.describe() == "between the van and the bus"
+    # "between the others" names no two objects: the middle, as before
+    assert parse_caption("the car between the other two").relation == "middle"

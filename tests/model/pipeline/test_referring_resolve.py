@@ -161,3 +161,14 @@ def test_a_side_with_nothing_on_it_counts_every_candidate_and_says_so() -> None:
     assert r.index == 1
     assert r.note is not None and "none on the left" in r.note
     assert "on the left" in r.relation
+
+
+def test_between_two_objects_takes_the_one_nearest_their_midpoint() -> None:
+    # the leftmost car (u 100, 20 m) and the bus (u 890, 25 m): cars at u 400 (8 m) and 700
+    # (30 m) lie between; the 700 one is nearer the two's 3D midpoint, the 400 one the nearest
+    assert chosen("the car between the leftmost car and the bus") == 2
+    assert chosen("the nearest car between the leftmost car and the bus") == 1
+    r = resolve(parse_caption("the car between the bus and the person"), STREET)
+    assert r.index is None and r.reason == "no car between the bus and the pedestrian"
+    r = resolve(parse_caption("the car between the van and the bus"), STREET)
+    assert r.index is None and r.reason is not None and "between" in r.reason
