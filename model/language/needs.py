@@ -56,10 +56,15 @@ USES: dict[str, tuple[str, ...]] = {
         "somewhere to rest or take a nap when you are tired",
     ),
     "sofa": ("a sofa to sit on and relax", "a couch where several people can sit together"),
-    "chair": ("a chair to sit down on", "a seat for one person"),
+    "chair": (
+        "a chair to sit down on",
+        "a seat for one person",
+        "a chair to sit on at the dinner table or at a desk",
+    ),
     "ottoman": (
         "an ottoman to rest your feet on",
         "a footstool to put your legs up while sitting",
+        "somewhere to put your feet up",
     ),
     "table": ("a table to put things on or to eat at", "a surface to set down plates and cups"),
     "desk": ("a desk to work or write at", "a place to put a computer and work"),
@@ -124,6 +129,7 @@ USES: dict[str, tuple[str, ...]] = {
     "truck": (
         "a truck that carries a heavy load of cargo",
         "a lorry for hauling freight and goods",
+        "a truck to deliver heavy building materials like bricks or sand",
     ),
     "bus": (
         "a bus that carries many passengers, forty or fifty people",

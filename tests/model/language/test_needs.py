@@ -11,6 +11,7 @@ from model.language.needs import MIN_SIMILARITY, USES, NeedMatcher
 STREET = ("car", "van", "truck", "bus", "pedestrian", "cyclist", "bicycle", "traffic cone")
 BEDROOM = ("bed", "night stand", "lamp", "ottoman", "mirror", "chair", "sofa", "switch", "books")
 OFFICE = ("desk", "chair", "projector", "monitor", "laptop", "bookshelf", "switch", "bin", "cup")
+KITCHEN = ("table", "chair", "oven", "refrigerator", "microwave", "sink", "cup", "box")
 
 
 @pytest.fixture(scope="module")
@@ -35,6 +36,11 @@ def matcher() -> NeedMatcher:
         ("Who is pedalling along the street?", STREET, "cyclist"),
         ("Which vehicle would fit eight people and their luggage?", STREET, "van"),
         ("Who might be crossing the road?", STREET, "pedestrian"),
+        ("Where can I sit at the dinner table?", KITCHEN, "chair"),
+        ("Where can I keep my milk cold?", KITCHEN, "refrigerator"),
+        ("I want to heat up my leftovers quickly.", KITCHEN, "microwave"),
+        ("I'd like to put my feet up.", BEDROOM + ("shoe",), "ottoman"),
+        ("What could deliver a pallet of bricks?", STREET + ("box",), "truck"),
     ],
 )
 def test_a_need_finds_the_object_that_meets_it(
