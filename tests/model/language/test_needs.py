@@ -39,8 +39,8 @@ def matcher() -> NeedMatcher:
         ("Where can I sit at the dinner table?", KITCHEN, "chair"),
         ("Where can I keep my milk cold?", KITCHEN, "refrigerator"),
         ("I want to heat up my leftovers quickly.", KITCHEN, "microwave"),
-        ("I'd like to put my feet up.", BEDROOM + ("shoe",), "ottoman"),
-        ("What could deliver a pallet of bricks?", STREET + ("box",), "truck"),
+        ("I'd like to put my feet up.", (*BEDROOM, "shoe"), "ottoman"),
+        ("What could deliver a pallet of bricks?", (*STREET, "box"), "truck"),
     ],
 )
 def test_a_need_finds_the_object_that_meets_it(
