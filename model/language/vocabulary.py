@@ -169,9 +169,9 @@ EVERYDAY: dict[str, str] = {
     "racket": "tennis racket",
     "glass": "wine glass",
     "doughnut": "donut",
-    **dict.fromkeys(("plant", "houseplant", "flower pot", "pot plant"), "potted plant"),
+    **dict.fromkeys(("houseplant", "flower pot", "pot plant", "potted plant"), "plant"),
     **dict.fromkeys(("remote control", "tv remote"), "remote"),
-    **dict.fromkeys(("phone", "mobile phone", "smartphone", "cellphone", "mobile"), "cell phone"),
+    **dict.fromkeys(("mobile phone", "smartphone", "cellphone", "mobile", "cell phone"), "phone"),
     **dict.fromkeys(("teddy",), "teddy bear"),
     **dict.fromkeys(("hair dryer", "hairdryer"), "hair drier"),
 }  # fmt: skip
@@ -190,6 +190,8 @@ COCO_TO_CATEGORY: dict[str, str] = {
     "couch": "sofa",
     "dining table": "table",
     "tv": "television",
+    "potted plant": "plant",
+    "cell phone": "phone",
 }
 
 
@@ -205,7 +207,7 @@ def _nouns() -> dict[str, str]:
 
 NOUNS: dict[str, str] = _nouns()
 CATEGORIES: frozenset[str] = frozenset(NOUNS.values())
-assert all(v in NOUNS for v in CATEGORIES), "every category is a noun of its own"
+assert all(NOUNS[v] == v for v in CATEGORIES), "every category is a noun that names itself"
 
 # Plurals the suffix rules below get wrong.
 IRREGULAR_PLURALS: dict[str, str] = {

@@ -175,3 +175,20 @@ def test_without_the_encoder_unknown_nouns_stay_unknown(
 def test_a_prompts_category_is_read_as_a_captions_is(text: str, category: str | None) -> None:
     assert prompt_category(text) == category
     assert prompt_size_prior(text) == (None if category is None else ALL_PRIORS[category])
+
+
+@pytest.mark.parametrize("said", ["the plant", "a houseplant", "the phone", "the smartphone"])
+def test_a_caption_and_the_coco_label_it_names_read_as_one_category(said: str) -> None:
+    """ "The plant" once read as "potted plant" while COCO's "potted plant" detections read as
+    "plant": no caption could find one. Every category names itself."""
+    from model.pipeline.coco_detector import project_category
+    from model.pipeline.detector import Detection
+    from model.pipeline.referring import detection_categories
+
+    label = {"plant": "potted plant", "houseplant": "potted plant"}.get(
+        said.split()[-1], "cell phone"
+    )
+    found = Detection((0.0, 0.0, 10.0, 10.0), label, project_category(label), 0.9)
+    wanted = category_of(said)
+    assert wanted is not None and any(same_category(c, wanted) for c in detection_categories(found))
+    assert all(category_of(c, use_encoder=False) == c for c in CATEGORIES)
