@@ -111,6 +111,7 @@ class Question:
     which: bool = False
     elliptical: bool = False
     plural: bool = field(default=False, compare=False)  # "how many cars", "are there any buses"
+    sides: bool = False  # "is A on the left or the right of B?": answered with the side
 
 
 # ---- words -----------------------------------------------------------------------------------
@@ -147,7 +148,8 @@ _TAIL = re.compile(
     r"in the (?:image|picture|photo|scene|frame|view)|here|there|from (?:here|there)|"
     r"do you think|would you say|would you guess|from " + _CAMERA + r"|to " + _CAMERA + r"|"
     r"away|off|approx|located|situated|positioned|placed|standing|parked|sitting|"
-    r"off the ground|is|are|does|do))+$"
+    r"off the ground|is|are|does|do|from (?:the )?(?:viewer's|camera's|my|our|your) "
+    r"(?:perspective|point of view|viewpoint|view|side)))+$"
 )
 _LEAD = re.compile(
     r"^(?:(?:and|so|ok|okay|now|then|well|also|hey|please|tell me|can you tell me|could you "
@@ -156,7 +158,9 @@ _LEAD = re.compile(
     r"(?:can|could|would|will) you(?: please)? (?:tell me|estimate|guess|say|give me|work out)|"
     r"from (?:my|our|the camera's) (?:viewpoint|point of view|perspective|view)|"
     r"from (?:here|where i am|where we are)|seen from (?:here|the camera)|in (?:the|this) "
-    r"(?:image|picture|photo|scene|frame))[, ]+)+"
+    r"(?:image|picture|photo|scene|frame)|measure|calculate|compute|determine|"
+    r"(?:if|when|as) (?:i am|i'm|we are|we're|you are|you're|i|we|you) (?:look|looking) at "
+    r"(?:the|this) (?:scene|image|picture|photo|frame|view))[, ]+)+"
 )
 
 _END = re.compile(
@@ -186,6 +190,11 @@ def normalise(text: str, lead: bool = True) -> str:
     text = _END.sub("", text).strip()
     text = re.sub(r",\s*(?:roughly|approximately|about|more or less|exactly)\s*,\s*", " ", text)
     text = text.replace("left-hand", "left hand").replace("right-hand", "right hand")
+    text = re.sub(
+        r"\b(?:approximate|estimated|rough|exact|precise) (distance|height|depth|size|width|length)",
+        r"\1",
+        text,
+    )
     if not lead:
         return text
     text = _LEAD.sub("", text).strip()
@@ -273,10 +282,21 @@ _MORE_LEFT = (
 _MORE_RIGHT = (
     r"(?:(?:more|further|farther) (?:to the )?right|on the right|(?:the )?right ?most|to the right)"
 )
+_COMPARED = r"(?:compared (?:to|with)|relative to|in comparison (?:to|with)|versus|vs)"
 _POSE = r"(?:stand|sit|appear|lie|seem|look|seem to be|appear to be)"
 _METRES = r"(?:meters|m|feet|yards)"
 _WHICH = r"which(?: one| object| of (?:them|the two|these|those))?"
 _THAT_VERB = r"(?:is|are|does|do|can|could|would|will)"
+
+# A comparison's kind and its word, for the forms that ask it as a choice or "compared to".
+_CHOICE_WORDS: tuple[tuple[str, str], ...] = (
+    ("left_of", f"(?:placed |positioned |located )?{_MORE_LEFT}"),
+    ("right_of", f"(?:placed |positioned |located )?{_MORE_RIGHT}"),
+    ("closer", f"{_CLOSER}{_TO_CAMERA}"),
+    ("farther", f"{_FARTHER}{_TO_CAMERA}"),
+    ("bigger", _BIGGER),
+    ("taller", _TALLER),
+)
 
 _FORMS: list[tuple[str, str]] = [
     # -- one object's distance said as between the camera and it ("between me and the cyclist")
@@ -320,7 +340,22 @@ _FORMS: list[tuple[str, str]] = [
     ("farther", rf"{_WHICH} {_BE} {_FARTHER}{_TO_CAMERA}[,:]? {_O},? or {_P}"),
     ("bigger", rf"{_WHICH} {_BE} {_BIGGER}[,:]? {_O},? or {_P}"),
     ("taller", rf"{_WHICH} {_BE} {_TALLER}[,:]? {_O},? or {_P}"),
+    # the objects first ("between the car and the van, which is closer?"), "is A or B closer?"
+    *(
+        (kind, rf"(?:between|of) {_O} and {_P},? {_WHICH}(?P<which>) {_BE} {word}")
+        for kind, word in _CHOICE_WORDS
+    ),
+    *((kind, rf"(?:is|are) {_O} or {_P}(?P<which>) {word}") for kind, word in _CHOICE_WORDS),
+    # "is the car on the left or the right of the van?", "which side of the van is the car on?"
+    (
+        "left_of",
+        rf"(?:is|are) {_O} (?:on |to )?(?:the )?left or (?:on |to )?(?:the )?right(?: side| hand side)?"
+        rf" of {_P}(?P<sides>)",
+    ),
+    ("left_of", rf"(?:on )?which side of {_P} {_BE} {_O}(?: on)?(?P<sides>)"),
     # -- yes / no comparisons
+    *((kind, rf"(?:is|are) {_O} {word},? {_COMPARED} {_P}") for kind, word in _CHOICE_WORDS),
+    *((kind, rf"{_COMPARED} {_P},? (?:is|are) {_O} {word}") for kind, word in _CHOICE_WORDS),
     ("closer", rf"(?:is|are) {_O} {_CLOSER}{_TO_CAMERA} than {_P}"),
     ("closer", rf"(?:is|are) {_O} {_CLOSER} to {_CAMERA} than {_P}(?: is| are)?"),
     ("farther", rf"(?:is|are) {_O} {_FARTHER}{_TO_CAMERA} than {_P}"),
@@ -505,7 +540,7 @@ def parse_question(text: str, previous: Question | None = None) -> Question:
 def _question(kind: str, found: re.Match[str], text: str) -> Question:
     groups = found.groupdict()
     a, b = groups.get("a"), groups.get("b")
-    which = found.re.pattern.startswith("which")
+    which = found.re.pattern.startswith("which") or groups.get("which") is not None
     if kind in _SWAPPED:
         assert a is not None and b is not None
         kind, (a, b) = _SWAPPED[kind], (b, a)
@@ -514,7 +549,8 @@ def _question(kind: str, found: re.Match[str], text: str) -> Question:
         return Question(kind="open", objects=(ObjectRef(caption=caption),), text=text)
     if b is not None:
         assert a is not None
-        return Question(kind, _two(a, b), text, which=which)  # type: ignore[arg-type]
+        sides = groups.get("sides") is not None
+        return Question(kind, _two(a, b), text, which=which, sides=sides)  # type: ignore[arg-type]
     assert a is not None
     ref = object_ref(a)
     plural = kind in ("count", "exists") and _looks_plural(a)

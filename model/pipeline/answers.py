@@ -211,6 +211,11 @@ def _pair(question: Question, a: Found, b: Found) -> Answer:
         dx = b.box.center[0] - a.box.center[0]  # > 0: a is left of b
         side = "left" if dx > 0 else "right"
         yes = (side == "left") == (kind == "left_of")
+        if question.sides:  # "is A on the left or the right of B?"
+            return Answer(
+                f"{_cap(a.name)} is to the {side} of {b.name} (about {metres(abs(dx))} across).",
+                used,
+            )
         if which:
             word = f"further to the {'left' if kind == 'left_of' else 'right'}"
             return _comparison(a, b, yes, which, word, f"about {metres(abs(dx))} apart across")

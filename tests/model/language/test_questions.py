@@ -208,6 +208,21 @@ def test_object_refs_need_words_or_a_pronoun() -> None:
         ("What height is the van?", "height", ["the van"]),
         ("How tall, roughly, is the truck?", "height", ["the truck"]),
         ("Could you estimate the height of the lamp?", "height", ["the lamp"]),
+        # the objects first, "A or B", "compared to", a viewpoint after, a measuring verb
+        ("Between the car and the van, which is closer?", "closer", ["the car", "the van"]),
+        ("Of the bus and the van, which is further away?", "farther", ["the bus", "the van"]),
+        ("Is the car or the van closer?", "closer", ["the car", "the van"]),
+        ("Is the car closer to the camera compared to the van?", "closer", ["the car", "the van"]),
+        ("Compared to the van, is the bus bigger?", "bigger", ["the bus", "the van"]),
+        (
+            "Is the car to the left of the van from the viewer's perspective?",
+            "left_of",
+            ["the car", "the van"],
+        ),
+        ("Measure the distance to the car.", "distance", ["the car"]),
+        ("What is the approximate distance to the bus?", "distance", ["the bus"]),
+        ("Is the car on the left or the right of the van?", "left_of", ["the car", "the van"]),
+        ("Which side of the van is the car on?", "left_of", ["the car", "the van"]),
     ],
 )
 def test_other_wordings_of_distances_and_comparisons(
@@ -226,3 +241,11 @@ def test_the_one_to_its_side_is_a_relation_to_the_earlier_object() -> None:
     assert q.objects == (ObjectRef(caption="the car", pronoun="it", relation="left_of"),)
     q = parse_question("how tall is the one on its right")
     assert q.objects == (ObjectRef(pronoun="it", relation="right_of"),)
+
+
+def test_a_choice_names_an_object_and_an_alternative_of_sides_names_the_side() -> None:
+    assert parse_question("Between the car and the van, which is closer?").which
+    assert parse_question("Is the car or the van closer?").which
+    assert not parse_question("Is the car closer to the camera compared to the van?").which
+    sides = parse_question("Is the car on the left or the right of the van?")
+    assert sides.sides and not parse_question("Is the car left of the van?").sides

@@ -103,6 +103,17 @@ def test_a_which_question_about_sides_names_the_object(text: str, first: str) ->
     assert a.text.startswith(first), a.text
 
 
+def test_an_alternative_of_sides_is_answered_with_the_side() -> None:
+    names = {"car": Found("the car", NEAR), "van": Found("the van", FAR)}
+    for text, first in (
+        ("Is the van on the left or the right of the car?", "The van is to the right of the car"),
+        ("Which side of the van is the car on?", "The car is to the left of the van"),
+    ):
+        q = parse_question(text)
+        a = compose(q, [names[o.caption.split()[-1]] for o in q.objects])
+        assert a.text.startswith(first), a.text
+
+
 def test_count_is_digits_and_uses_every_box() -> None:
     q = parse_question("How many cars are there?")
     a = compose(q, [], group=[FAR, NEAR, NEAR], noun="cars")
