@@ -474,7 +474,11 @@ _FORMS: list[tuple[str, str]] = [
     ("count", rf"count (?:the|all the|all) {_O}"),
     ("count", rf"how many {_O}"),
     ("exists", rf"(?:is|are) there (?:any |an? |some )?{_O}"),
-    ("exists", rf"(?:do|can) (?:you|i|we) see (?:any |an? |some )?{_O}"),
+    (
+        "exists",
+        rf"(?:do|can|could) (?:you|i|we) (?:see|spot|find|notice|detect|make out) "
+        rf"(?:any |an? |some )?{_O}",
+    ),
     (
         "exists",
         rf"(?:does|do) (?:the|this) \w+ (?:show|contain|have|include) (?:any |an? |some )?{_O}",
@@ -484,7 +488,8 @@ _FORMS: list[tuple[str, str]] = [
     # -- open questions (before locate: "what is on the left")
     (
         "open",
-        r"(?:what|which) (?:is|are) (?P<a>(?:the )?(?:nearest|closest|farthest|furthest|biggest|largest|smallest|tallest|leftmost|rightmost|highest|lowest)(?: \w+)?)",
+        r"(?:what|which) (?:is|are) (?P<a>(?:the )?(?:nearest|closest|farthest|furthest|biggest|largest|smallest|tallest|leftmost|rightmost|highest|lowest)(?: \w+)?)"
+        rf"(?: to {_CAMERA})?(?: (?:in|of) (?:the|this) (?:scene|image|picture|photo|frame|view))?",
     ),
     (
         "open",

@@ -223,6 +223,9 @@ def test_object_refs_need_words_or_a_pronoun() -> None:
         ("What is the approximate distance to the bus?", "distance", ["the bus"]),
         ("Is the car on the left or the right of the van?", "left_of", ["the car", "the van"]),
         ("Which side of the van is the car on?", "left_of", ["the car", "the van"]),
+        ("Can you spot a van?", "exists", ["van"]),
+        ("What is the nearest thing to the camera?", "open", ["the nearest object"]),
+        ("What is the biggest object in the scene?", "open", ["the biggest object"]),
     ],
 )
 def test_other_wordings_of_distances_and_comparisons(
