@@ -148,7 +148,7 @@ _TAIL = re.compile(
     r"in the (?:image|picture|photo|scene|frame|view)|here|there|from (?:here|there)|"
     r"do you think|would you say|would you guess|from " + _CAMERA + r"|to " + _CAMERA + r"|"
     r"away|off|approx|located|situated|positioned|placed|standing|parked|sitting|"
-    r"off the ground|is|are|does|do|from (?:the )?(?:viewer's|camera's|my|our|your) "
+    r"off the ground|from (?:the )?ground(?: to (?:its|the) top| up)?|is|are|does|do|from (?:the )?(?:viewer's|camera's|my|our|your) "
     r"(?:perspective|point of view|viewpoint|view|side)))+$"
 )
 _LEAD = re.compile(
@@ -156,6 +156,7 @@ _LEAD = re.compile(
     r"tell me|do you know|i wonder|i'd like to know|i would like to know|roughly|approximately|"
     r"about|exactly|quickly|guess|estimate|give me|let me know|"
     r"(?:can|could|would|will) you(?: please)? (?:tell me|estimate|guess|say|give me|work out)|"
+    r"in (?:meters|m|feet)|give|state|provide|report|"
     r"from (?:my|our|the camera's) (?:viewpoint|point of view|perspective|view)|"
     r"from (?:here|where i am|where we are)|seen from (?:here|the camera)|in (?:the|this) "
     r"(?:image|picture|photo|scene|frame)|measure|calculate|compute|determine|"
@@ -190,6 +191,9 @@ def normalise(text: str, lead: bool = True) -> str:
     text = _END.sub("", text).strip()
     text = re.sub(r",\s*(?:roughly|approximately|about|more or less|exactly)\s*,\s*", " ", text)
     text = text.replace("left-hand", "left hand").replace("right-hand", "right hand")
+    text = re.sub(
+        r"\b(?:any|much|a bit|a little|slightly) (closer|nearer|farther|further)\b", r"\1", text
+    )
     text = re.sub(
         r"\b(?:approximate|estimated|rough|exact|precise) (distance|height|depth|size|width|length)",
         r"\1",
@@ -340,12 +344,6 @@ _FORMS: list[tuple[str, str]] = [
     ("farther", rf"{_WHICH} {_BE} {_FARTHER}{_TO_CAMERA}[,:]? {_O},? or {_P}"),
     ("bigger", rf"{_WHICH} {_BE} {_BIGGER}[,:]? {_O},? or {_P}"),
     ("taller", rf"{_WHICH} {_BE} {_TALLER}[,:]? {_O},? or {_P}"),
-    # the objects first ("between the car and the van, which is closer?"), "is A or B closer?"
-    *(
-        (kind, rf"(?:between|of) {_O} and {_P},? {_WHICH}(?P<which>) {_BE} {word}")
-        for kind, word in _CHOICE_WORDS
-    ),
-    *((kind, rf"(?:is|are) {_O} or {_P}(?P<which>) {word}") for kind, word in _CHOICE_WORDS),
     # "is the car on the left or the right of the van?", "which side of the van is the car on?"
     (
         "left_of",
@@ -353,6 +351,13 @@ _FORMS: list[tuple[str, str]] = [
         rf" of {_P}(?P<sides>)",
     ),
     ("left_of", rf"(?:on )?which side of {_P} {_BE} {_O}(?: on)?(?P<sides>)"),
+    # the objects first ("between the car and the van, which is closer?"), "is A or B closer?"
+    *(
+        (kind, rf"(?:between|of) {_O} and {_P},? {_WHICH}(?P<which>) {_BE} {word}")
+        for kind, word in _CHOICE_WORDS
+    ),
+    *((kind, rf"(?:is|are) {_O} or {_P}(?P<which>) {word}") for kind, word in _CHOICE_WORDS),
+    *((kind, rf"(?:is|are) {_O} {word},? or {_P}(?P<which>)") for kind, word in _CHOICE_WORDS),
     # -- yes / no comparisons
     *((kind, rf"(?:is|are) {_O} {word},? {_COMPARED} {_P}") for kind, word in _CHOICE_WORDS),
     *((kind, rf"{_COMPARED} {_P},? (?:is|are) {_O} {word}") for kind, word in _CHOICE_WORDS),
@@ -360,6 +365,8 @@ _FORMS: list[tuple[str, str]] = [
     ("closer", rf"(?:is|are) {_O} {_CLOSER} to {_CAMERA} than {_P}(?: is| are)?"),
     ("farther", rf"(?:is|are) {_O} {_FARTHER}{_TO_CAMERA} than {_P}"),
     ("closer", rf"(?:does|do) {_O} (?:{_POSE} )?{_CLOSER}{_TO_CAMERA} than {_P}"),
+    ("closer", rf"(?:would|will|could|might) {_O} be {_CLOSER}{_TO_CAMERA} than {_P}"),
+    ("farther", rf"(?:would|will|could|might) {_O} be {_FARTHER}{_TO_CAMERA} than {_P}"),
     ("farther", rf"(?:does|do) {_O} (?:{_POSE} )?{_FARTHER}{_TO_CAMERA} than {_P}"),
     ("closer", rf"(?:is|are) {_O} at a (?:smaller|shorter|lesser) distance{_TO_CAMERA} than {_P}"),
     ("farther", rf"(?:is|are) {_O} at a (?:greater|larger|bigger) distance{_TO_CAMERA} than {_P}"),
@@ -420,7 +427,7 @@ _FORMS: list[tuple[str, str]] = [
     ("distance", rf"how {_FAR} (?:from {_CAMERA} )?{_BE} {_O}"),
     (
         "distance",
-        rf"how {_FAR} {_THAT_VERB} (?:i|we) (?:have to|need to )?(?:go|walk|drive|travel) to (?:reach |get to )?{_O}",
+        rf"how {_FAR} {_THAT_VERB} (?:i|we) (?:have to |need to )?(?:go|walk|drive|travel|cycle|ride) (?:to )?(?:reach |get to )?{_O}",
     ),
     ("distance", rf"how many {_METRES} (?:away |off |from {_CAMERA} )?{_BE} {_O}"),
     ("distance", rf"how many {_METRES} (?:is it |are there )?(?:to|until) {_O}"),
@@ -428,7 +435,9 @@ _FORMS: list[tuple[str, str]] = [
         "distance",
         rf"(?:what|how much) {_BE} the (?:distance|range) (?:to|of|from {_CAMERA} to|for) {_O}",
     ),
-    ("distance", rf"what {_BE} {_O}'s? (?:distance|range)"),
+    ("distance", rf"what {_BE} {_O}'s? (?:distance|range)(?: (?:from|to) {_CAMERA})?"),
+    ("distance", rf"how many {_METRES} separate {_CAMERA} (?:from|and) {_O}"),
+    ("distance", rf"how many {_METRES} separate {_O} (?:from|and) {_CAMERA}"),
     ("distance", rf"(?:at )?what (?:distance|range) {_BE} {_O}(?: at)?"),
     ("distance", rf"(?:the )?(?:distance|range) (?:to|of) {_O}"),
     ("distance", rf"{_O} {_BE} how {_FAR}"),
@@ -442,6 +451,7 @@ _FORMS: list[tuple[str, str]] = [
     # -- sizes
     ("height", rf"how (?:tall|high) {_BE} {_O}"),
     ("height", rf"what height {_BE} {_O}"),
+    ("height", rf"what height (?:does|do) {_O} have"),
     ("height", rf"what {_BE} the height of {_O}"),
     ("height", rf"what {_BE} {_O}'s? height"),
     ("height", rf"(?:the )?height of {_O}"),
