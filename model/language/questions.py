@@ -525,6 +525,10 @@ _ELLIPSIS = re.compile(
     r"now|then)\s+(?P<a>.+)"
 )
 _COMPILED = [(kind, re.compile(pattern)) for kind, pattern in _FORMS]
+# "Is there a car in front of the van?" asks whether one exists, not where "there a car" is:
+# such questions try the existence forms first.
+_THERE = re.compile(r"(?:is|are) there ")
+_THERE_FIRST = sorted(_COMPILED, key=lambda form: form[0] != "exists")
 _OPEN_WORDS = {
     "closest": "nearest",
     "furthest": "farthest",
@@ -541,7 +545,7 @@ def parse_question(text: str, previous: Question | None = None) -> Question:
     said = normalise(text)
     if not said:
         raise ValueError("the question is empty")
-    for kind, pattern in _COMPILED:
+    for kind, pattern in _THERE_FIRST if _THERE.match(said) else _COMPILED:
         found = pattern.fullmatch(said)
         if found is None:
             continue

@@ -118,15 +118,17 @@ def compose(
     group: Sequence[Box3DPrediction] = (),
     noun: str | None = None,
     use: str | None = None,
+    where: str | None = None,
 ) -> Answer:
     """The answer to `question` about its `referents` (one per object it names, in its order).
 
     `group`: for count / exists, every object of the category named (`noun` as the user said
-    it, plural for a count); `use`: for a need, what the object is for (model/language/needs.py).
+    it, plural for a count) and `where` they were counted ("left of the van"; None: the whole
+    image); `use`: for a need, what the object is for (model/language/needs.py).
     """
     kind = question.kind
     if kind in ("count", "exists"):
-        return _group(question, group, noun or "object")
+        return _group(question, group, noun or "object", where)
     missing = [r for r in referents if isinstance(r, NotFound)]
     if missing:
         text = " ".join(dict.fromkeys(r.reason for r in missing))
@@ -249,19 +251,24 @@ def _comparison(a: Found, b: Found, yes: bool, which: bool, word: str, detail: s
     )
 
 
-def _group(question: Question, group: Sequence[Box3DPrediction], noun: str) -> Answer:
+def _group(
+    question: Question, group: Sequence[Box3DPrediction], noun: str, where: str | None = None
+) -> Answer:
     n = len(group)
     boxes = tuple(sorted(group, key=distance))
+    at = f" {where}" if where else ""
     if question.kind == "count":
         verb = "is" if n == 1 else "are"
-        return Answer(f"There {verb} {n} {_number(noun, n)} in the image.", boxes)
+        return Answer(f"There {verb} {n} {_number(noun, n)}{at or ' in the image'}.", boxes)
     if n == 0:
+        if where:
+            return Answer(f"No, I could not find a {_number(noun, 1)}{at}.", ())
         return Answer("No, " + not_found(_number(noun, 1)), ())
     nearest = metres(distance(boxes[0]))
     if n == 1:
-        return Answer(f"Yes, there is one {_number(noun, 1)}, about {nearest} away.", boxes)
+        return Answer(f"Yes, there is one {_number(noun, 1)}{at}, about {nearest} away.", boxes)
     return Answer(
-        f"Yes, there are {n} {_number(noun, n)}; the nearest is about {nearest} away.", boxes
+        f"Yes, there are {n} {_number(noun, n)}{at}; the nearest is about {nearest} away.", boxes
     )
 
 

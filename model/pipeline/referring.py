@@ -299,6 +299,35 @@ def resolve(
     return Resolution(pick, category, relation, n, note=note, anchor_index=anchor_index)
 
 
+def placed(
+    expression: ReferringExpression,
+    candidates: Sequence[Candidate],
+    group: list[int],
+    image_width: float | None = None,
+) -> tuple[list[int], str | None]:
+    """Of `group` (indices of `candidates`), every one where the caption places its object, for
+    a count ("how many cars are left of the van", "how many people are on the left"): on its
+    `side` of the image's middle column (a side said as the relation, "on the left", counts as
+    that half here), and in its relation to another object (resolved among all candidates).
+    (kept, None), or ([], the reason) when the other object is not found."""
+    side = expression.side
+    if side is None and expression.relation in ("left", "right") and expression.ordinal == 1:
+        side = expression.relation
+    kept = list(group)
+    if side is not None:
+        c = candidates
+        middle = image_width / 2 if image_width else float(np.median([c[i].u for i in group]))
+        kept = [i for i in kept if (c[i].u < middle if side == "left" else c[i].u > middle)]
+    other, relation = expression.anchor, expression.anchor_relation
+    if other is not None and relation is not None and relation != "between":
+        anchored = resolve(other, candidates, image_width)
+        if anchored.index is None:
+            return [], f"the {other.category or 'object'} it is relative to: {anchored.reason}"
+        anchor = candidates[anchored.index]
+        kept = [i for i in kept if i != anchored.index and _beside(relation, anchor, candidates[i])]
+    return kept, None
+
+
 def _between(
     expression: ReferringExpression,
     candidates: Sequence[Candidate],

@@ -60,7 +60,13 @@ from model.pipeline.detector import (
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
-from model.pipeline.referring import SAME_OBJECT_IOU, box_overlap, kind_categories, resolve
+from model.pipeline.referring import (
+    SAME_OBJECT_IOU,
+    box_overlap,
+    kind_categories,
+    placed,
+    resolve,
+)
 from model.pipeline.referring import Candidate as ReferringCandidate
 
 if TYPE_CHECKING:
@@ -188,30 +194,62 @@ def resolve_expression(
     categories are its detection's with its vehicle kind read (`kind_categories`), and where
     this module gave it another category than its detector's (a person riding a bicycle is a
     cyclist; the indoor finder's lamp), that one in place of the detector's."""
-    grounded = [c for c in candidates if c.box is not None]
+    grounded, read = as_referring(expression, candidates)
     if not grounded:
         return None
+    resolved = resolve(expression, read, image_width)
+    return None if resolved.index is None else grounded[resolved.index]
+
+
+def as_referring(
+    expression: ReferringExpression, candidates: Sequence[Candidate]
+) -> tuple[list[Candidate], list[ReferringCandidate]]:
+    """The grounded ones of `candidates` and each as the caption resolver reads it (its
+    categories with its vehicle kind read for `expression`, `kind_categories`)."""
+    grounded = [c for c in candidates if c.box is not None]
     kinds = tuple(c.kinds for c in grounded)
     read = kind_categories(
         expression,
         [c.detection for c in grounded],
         kinds if any(k is not None for k in kinds) else (),
     )
-    resolved = resolve(
-        expression,
-        [
-            ReferringCandidate(
-                box_2d=c.detection.box,
-                center=c.box.center,  # type: ignore[union-attr]
-                size=c.box.size,  # type: ignore[union-attr]
-                score=c.detection.score,
-                categories=_own_category(c, categories),
-            )
-            for c, categories in zip(grounded, read, strict=True)
-        ],
-        image_width,
-    )
-    return None if resolved.index is None else grounded[resolved.index]
+    return grounded, [
+        ReferringCandidate(
+            box_2d=c.detection.box,
+            center=c.box.center,  # type: ignore[union-attr]
+            size=c.box.size,  # type: ignore[union-attr]
+            score=c.detection.score,
+            categories=_own_category(c, categories),
+        )
+        for c, categories in zip(grounded, read, strict=True)
+    ]
+
+
+def counted(
+    caption: str | None, members: Sequence[Candidate], grounded: Sequence[Candidate], width: float
+) -> tuple[list[Candidate], str | None, str | None]:
+    """Of a count's `members` (its category's candidates), those where its caption places them
+    ("cars left of the van", "people on the left": `referring.placed`), the place in words for
+    the answer, and the reason when the object they are placed by is not found."""
+    if caption is None:
+        return list(members), None, None
+    expression = parse_caption(caption)
+    sided = expression.relation in ("left", "right") and expression.ordinal == 1
+    if expression.anchor_relation in (None, "between") and expression.side is None and not sided:
+        return list(members), None, None
+    everyone, read = as_referring(expression, grounded)
+    index = {id(c): i for i, c in enumerate(everyone)}
+    group = [index[id(c)] for c in members if id(c) in index]
+    kept, reason = placed(expression, read, group, width)
+    if reason is not None:
+        return [], None, reason
+    side = expression.side or (expression.relation if sided else None)
+    where = [f"on the {side}"] if side else []
+    if expression.anchor is not None and expression.anchor_relation not in (None, "between"):
+        where.append(
+            f"{expression.anchor_relation.replace('_', ' ')} the {expression.anchor.category}"
+        )
+    return [everyone[i] for i in kept], " and ".join(where), None
 
 
 def _own_category(candidate: Candidate, categories: frozenset[str]) -> frozenset[str]:
@@ -430,8 +468,13 @@ class SceneQA:
             category = caption_category(ref.caption)
             if ref.caption is None and focus:
                 category = focus[0].category
-            group = [c.box for c in of_category(grounded, category) if c.box is not None]
-            return compose(question, [], group=group, noun=noun_as_said(ref.caption))
+            members, where, reason = counted(
+                ref.caption, of_category(grounded, category), grounded, plan.image_size[0]
+            )
+            if reason is not None:
+                return Answer(reason + " So I cannot count them.")
+            group = [c.box for c in members if c.box is not None]
+            return compose(question, [], group=group, noun=noun_as_said(ref.caption), where=where)
         referents: list[Referent] = []
         for ref in question.objects:
             chosen = self._resolve(ref, grounded, focus, plan.image_size[0])

@@ -175,3 +175,21 @@ def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
     assert [c.detection.label for c in plan.candidates] == ["car", "truck"]
     answer = qa.finish(plan, grounder.ground(list(plan.inputs)))
     assert answer.text.startswith("The van is about") and answer.used
+
+
+@pytest.mark.parametrize(
+    ("question", "answer"),
+    [
+        # the cars at columns 300, 500, 700 of a 1242-wide frame; the van at 900, 30 m
+        ("How many cars are there?", "There are 3 cars in the image."),
+        ("How many cars are on the left?", "There are 2 cars on the left."),
+        ("How many cars are to the left of the van?", "There are 3 cars left of the van."),
+        ("How many cars are behind the van?", "There is 1 car behind the van."),
+        ("Is there a car in front of the van?", "Yes, there are 2 cars in front of the van;"),
+        ("Are there any cars right of the van?", "No, I could not find a car right of the van."),
+        ("How many cars are left of the bus?", "the bus it is relative to: no bus was found"),
+    ],
+)
+def test_a_count_counts_where_its_caption_places_the_objects(question: str, answer: str) -> None:
+    got = finish([question])
+    assert got.text.startswith(answer) or answer in got.text, got.text
