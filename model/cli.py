@@ -184,6 +184,18 @@ def _relaunch_under_torchrun(args: argparse.Namespace) -> int:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    from model.training.distributed import shutdown
+
+    try:
+        code = _train(args)
+    except BaseException:
+        shutdown(wait=False)
+        raise
+    shutdown(wait=code == 0)  # under torchrun: every rank leaves the process group
+    return code
+
+
+def _train(args: argparse.Namespace) -> int:
     from model.training.train import train
 
     if args.nproc < 1:

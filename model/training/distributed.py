@@ -151,6 +151,20 @@ def barrier(ctx: DistContext) -> None:
         dist.barrier()
 
 
+def shutdown(wait: bool = True) -> None:
+    """End this process's part in a torchrun job: wait for the other ranks (`wait`, after a
+    run that succeeded: a failed rank must not wait for ranks still in a collective), then
+    destroy the process group. Left to the interpreter's exit, the gloo group's threads can
+    abort a rank ("terminate called without an active exception", SIGABRT) after its work is
+    done, and torchrun then fails the whole job."""
+    if dist.is_available() and dist.is_initialized():
+        try:
+            if wait:
+                dist.barrier()
+        finally:
+            dist.destroy_process_group()
+
+
 def enable_gradient_checkpointing(model: nn.Module) -> int:
     """Recompute every LLM block (and CLIP block) in backward; returns how many are wrapped."""
     blocks = list(model.decoder.blocks)

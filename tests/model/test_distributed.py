@@ -259,3 +259,24 @@ def test_fsdp_needs_several_processes(tmp_path: Path) -> None:
     assert (
         main(["train", "--config", "tiny", "--steps", "1", "--fsdp", "--out", str(tmp_path)]) == 2
     )
+
+
+def test_shutdown_leaves_the_process_group(tmp_path: Path) -> None:
+    """`llmi3d train` under torchrun ends each rank with `shutdown`: the group destroyed, not
+    left to the interpreter's exit (where gloo's threads could abort a finished rank)."""
+    import torch.distributed as dist
+
+    from model.training.distributed import shutdown
+
+    shutdown()  # no group: nothing to do
+    dist.init_process_group(
+        "gloo", init_method=f"file://{tmp_path / 'store'}", rank=0, world_size=1
+    )
+    assert dist.is_initialized()
+    shutdown()
+    assert not dist.is_initialized()
+    dist.init_process_group(
+        "gloo", init_method=f"file://{tmp_path / 'store2'}", rank=0, world_size=1
+    )
+    shutdown(wait=False)  # after a failed run: no barrier, the group still destroyed
+    assert not dist.is_initialized()
