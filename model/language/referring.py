@@ -76,6 +76,14 @@ class ReferringExpression:
     side: str | None = None  # "left" / "right": a depth or size relation within that half
     anchor2: ReferringExpression | None = None  # "between" the anchor and this one
 
+    def said(self) -> str:
+        """The object in the caption's words ("the nearest car", "the 2nd van"); "the
+        <category>" where they name no more than it."""
+        words = re.sub(r"#(\d+)", lambda m: ordinal_word(int(m.group(1))), self.text).strip()
+        if self.relation is None and self.colour is None and self.anchor is None:
+            return f"the {self.category or 'object'}"
+        return words if words.startswith(("the ", "a ", "an ")) else f"the {words}"
+
     def expressions(self) -> list[ReferringExpression]:
         """This expression and every object it is relative to, its anchors' anchors too."""
         out: list[ReferringExpression] = [self]
@@ -99,9 +107,9 @@ class ReferringExpression:
         if self.colour is not None:
             parts.append(self.colour)
         if self.anchor_relation == "between" and self.anchor is not None and self.anchor2:
-            parts.append(f"between the {self.anchor.category} and the {self.anchor2.category}")
+            parts.append(f"between {self.anchor.said()} and {self.anchor2.said()}")
         elif self.anchor_relation is not None and self.anchor is not None:
-            parts.append(f"{self.anchor_relation.replace('_', ' ')} the {self.anchor.category}")
+            parts.append(f"{self.anchor_relation.replace('_', ' ')} {self.anchor.said()}")
         return ", ".join(parts) if parts else "the only one named"
 
 

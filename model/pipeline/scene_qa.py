@@ -246,9 +246,7 @@ def counted(
     side = expression.side or (expression.relation if sided else None)
     where = [f"on the {side}"] if side else []
     if expression.anchor is not None and expression.anchor_relation not in (None, "between"):
-        where.append(
-            f"{expression.anchor_relation.replace('_', ' ')} the {expression.anchor.category}"
-        )
+        where.append(f"{expression.anchor_relation.replace('_', ' ')} {expression.anchor.said()}")
     return [everyone[i] for i in kept], " and ".join(where), None
 
 

@@ -280,6 +280,8 @@ def test_between_two_objects_names_both() -> None:
     assert e.anchor is not None and e.anchor2 is not None
     assert (e.anchor.category, e.anchor.colour, e.anchor2.category) == ("van", "white", "bus")
     assert [x.category for x in e.expressions()] == ["car", "van", "bus"]
-    assert e.describe() == "between the van and the bus"
+    assert e.describe() == "between the white van and the bus"  # the objects as said
+    assert parse_caption("the car left of the nearest van").describe() == "left of the nearest van"
+    assert parse_caption("the car left of the van").describe() == "left of the van"
     # "between the others" names no two objects: the middle, as before
     assert parse_caption("the car between the other two").relation == "middle"

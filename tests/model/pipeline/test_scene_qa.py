@@ -185,6 +185,10 @@ def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
         ("How many cars are on the left?", "There are 2 cars on the left."),
         ("How many cars are to the left of the van?", "There are 3 cars left of the van."),
         ("How many cars are behind the van?", "There is 1 car behind the van."),
+        (
+            "How many cars are right of the nearest car?",
+            "There are 2 cars right of the nearest car.",
+        ),
         ("Is there a car in front of the van?", "Yes, there are 2 cars in front of the van;"),
         ("Are there any cars right of the van?", "No, I could not find a car right of the van."),
         ("How many cars are left of the bus?", "the bus it is relative to: no bus was found"),
