@@ -211,14 +211,23 @@ def _by_colour(
     return [nearest], f"no {colour} {name}: the one nearest {colour} ({readings[nearest].name})"
 
 
+def _halfway(
+    side: str, group: list[int], candidates: Sequence[Candidate], image_width: float | None
+) -> list[int]:
+    """The candidates of `group` on `side` of the image's middle column (of the group's middle
+    column when the width is not known)."""
+    if not group:
+        return []
+    c = candidates
+    middle = image_width / 2 if image_width else float(np.median([c[i].u for i in group]))
+    return [i for i in group if (c[i].u < middle if side == "left" else c[i].u > middle)]
+
+
 def _on_side(
     side: str, group: list[int], candidates: Sequence[Candidate], image_width: float | None
 ) -> tuple[list[int], str | None]:
-    """The candidates of `group` on `side` of the image's middle column (of the group's middle
-    column when the width is not known); all of them, with a note, when none is."""
-    c = candidates
-    middle = image_width / 2 if image_width else float(np.median([c[i].u for i in group]))
-    kept = [i for i in group if (c[i].u < middle if side == "left" else c[i].u > middle)]
+    """`_halfway`; all of `group`, with a note, when none is on that side."""
+    kept = _halfway(side, group, candidates, image_width)
     if kept:
         return kept, None
     return group, f"none on the {side}: all of them counted"
@@ -299,6 +308,14 @@ def resolve(
     return Resolution(pick, category, relation, n, note=note, anchor_index=anchor_index)
 
 
+def counted_side(expression: ReferringExpression) -> str | None:
+    """The half of the image a count is said over: its side, or a side said as its relation
+    ("how many people are on the left": that half, not the leftmost one)."""
+    if expression.side is None and expression.relation in ("left", "right"):
+        return expression.relation if expression.ordinal == 1 else None
+    return expression.side
+
+
 def placed(
     expression: ReferringExpression,
     candidates: Sequence[Candidate],
@@ -309,20 +326,14 @@ def placed(
     a count ("how many cars are left of the van", "how many people are on the left"): on its
     `side` of the image's middle column (a side said as the relation, "on the left", counts as
     that half here), and in its relation to another object (resolved among all candidates).
-    (kept, None), or ([], the reason) when the other object is not found."""
-    side = expression.side
-    if side is None and expression.relation in ("left", "right") and expression.ordinal == 1:
-        side = expression.relation
-    kept = list(group)
-    if side is not None:
-        c = candidates
-        middle = image_width / 2 if image_width else float(np.median([c[i].u for i in group]))
-        kept = [i for i in kept if (c[i].u < middle if side == "left" else c[i].u > middle)]
+    (kept, None), or ([], why) when the other object is not found."""
+    side = counted_side(expression)
+    kept = list(group) if side is None else _halfway(side, group, candidates, image_width)
     other, relation = expression.anchor, expression.anchor_relation
     if other is not None and relation is not None and relation != "between":
         anchored = resolve(other, candidates, image_width)
         if anchored.index is None:
-            return [], f"the {other.category or 'object'} it is relative to: {anchored.reason}"
+            return [], anchored.reason
         anchor = candidates[anchored.index]
         kept = [i for i in kept if i != anchored.index and _beside(relation, anchor, candidates[i])]
     return kept, None

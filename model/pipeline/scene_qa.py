@@ -63,6 +63,7 @@ from model.pipeline.processor import GroundingInput
 from model.pipeline.referring import (
     SAME_OBJECT_IOU,
     box_overlap,
+    counted_side,
     kind_categories,
     placed,
     resolve,
@@ -234,8 +235,8 @@ def counted(
     if caption is None:
         return list(members), None, None
     expression = parse_caption(caption)
-    sided = expression.relation in ("left", "right") and expression.ordinal == 1
-    if expression.anchor_relation in (None, "between") and expression.side is None and not sided:
+    side = counted_side(expression)
+    if expression.anchor_relation in (None, "between") and side is None:
         return list(members), None, None
     everyone, read = as_referring(expression, grounded)
     index = {id(c): i for i, c in enumerate(everyone)}
@@ -243,7 +244,6 @@ def counted(
     kept, reason = placed(expression, read, group, width)
     if reason is not None:
         return [], None, reason
-    side = expression.side or (expression.relation if sided else None)
     where = [f"on the {side}"] if side else []
     if expression.anchor is not None and expression.anchor_relation not in (None, "between"):
         where.append(f"{expression.anchor_relation.replace('_', ' ')} {expression.anchor.said()}")
@@ -470,7 +470,7 @@ class SceneQA:
                 ref.caption, of_category(grounded, category), grounded, plan.image_size[0]
             )
             if reason is not None:
-                return Answer(reason + " So I cannot count them.")
+                return Answer(f"I cannot count them: {reason}.")
             group = [c.box for c in members if c.box is not None]
             return compose(question, [], group=group, noun=noun_as_said(ref.caption), where=where)
         referents: list[Referent] = []

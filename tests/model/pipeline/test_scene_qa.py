@@ -191,7 +191,7 @@ def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
         ),
         ("Is there a car in front of the van?", "Yes, there are 2 cars in front of the van;"),
         ("Are there any cars right of the van?", "No, I could not find a car right of the van."),
-        ("How many cars are left of the bus?", "the bus it is relative to: no bus was found"),
+        ("How many cars are left of the bus?", "I cannot count them: no bus was found."),
     ],
 )
 def test_a_count_counts_where_its_caption_places_the_objects(question: str, answer: str) -> None:
