@@ -88,6 +88,19 @@ def default_model() -> str:
 # ---- statistics ------------------------------------------------------------------------------
 
 
+def served_run(model: str, args: argparse.Namespace, **measured: Any) -> dict[str, Any]:
+    """A served benchmark's results file: the model, the run's threads, rounds and seconds, the
+    machine's load average at the end, and what was `measured`."""
+    return {
+        "model": model,
+        "threads": args.threads,
+        "rounds": args.rounds,
+        "seconds": args.seconds,
+        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
+        **measured,
+    }
+
+
 def percentile(values: Sequence[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 

@@ -39,6 +39,7 @@ from bench.batching import (
     ground_body,
     ground_point,
     kitti_jpeg,
+    served_run,
     start_ours,
 )
 
@@ -169,15 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             "p50_ms_c1_batched": table[f"{setup} b{args.batch} c=1"]["p50_ms"],
             "goal_p50_ms": 350,
         }
-    result = {
-        "model": model,
-        "threads": args.threads,
-        "rounds": args.rounds,
-        "seconds": args.seconds,
-        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
-        "points": table,
-        "targets": targets,
-    }
+    result = served_run(model, args, points=table, targets=targets)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(targets, indent=1))
     return 0

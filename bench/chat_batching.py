@@ -20,13 +20,20 @@ import argparse
 import asyncio
 import base64
 import json
-import os
 import statistics
 import sys
 import tempfile
 from pathlib import Path
 
-from bench.batching import RESULTS, Process, chat_point, default_model, kitti_jpeg, start_ours
+from bench.batching import (
+    RESULTS,
+    Process,
+    chat_point,
+    default_model,
+    kitti_jpeg,
+    served_run,
+    start_ours,
+)
 
 QUESTION = "How far away is the nearest car?"
 
@@ -92,16 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     ratios[f"sessions {high}: b{args.batch} / b1"] = round(
         rate(f"b{args.batch}", high) / max(rate("b1", high), 1e-9), 2
     )
-    result = {
-        "model": model,
-        "question": args.question,
-        "threads": args.threads,
-        "rounds": args.rounds,
-        "seconds": args.seconds,
-        "load_average_at_end": [round(x, 2) for x in os.getloadavg()],
-        "points": table,
-        "ratios": ratios,
-    }
+    result = served_run(model, args, question=args.question, points=table, ratios=ratios)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(ratios, indent=1))
     return 0

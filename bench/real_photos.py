@@ -637,6 +637,11 @@ def intents(grounder: Any, samples: Sequence[GroundingSample], questions: Sequen
                 "box_prompt_iou3d": box_iou,
             }
         )
+    return intents_summary(rows)
+
+
+def intents_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The intents rows' totals: right objects, Acc@0.25, and the box prompt's beside it."""
     n = len(rows)
     return {
         "right_object": sum(r["right_object"] for r in rows),

@@ -51,6 +51,11 @@ from typing import Any
 
 import torch
 
+try:
+    from bench.real_photos import intents_summary, own_caption
+except ImportError:  # run as a script: bench/ is on sys.path
+    from real_photos import intents_summary, own_caption  # type: ignore[no-redef]
+
 RESULTS = Path(__file__).resolve().parent / "results"
 SHARED = Path(
     os.environ.get("LLMI3D_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")
@@ -109,11 +114,6 @@ def own_wording(question: dict[str, Any]) -> str:
     """The question in words of ours: its objects said otherwise (bench/real_photos.py
     `own_caption`) in one of the kind's `OWN_TEMPLATES`."""
     from model.language.questions import parse_question
-
-    try:
-        from bench.real_photos import own_caption
-    except ImportError:  # run as a script: bench/ is on sys.path
-        from real_photos import own_caption  # type: ignore[no-redef]
 
     image = question["image"]
     refs = [own_caption(o.caption, image) for o in parse_question(question["canonical"]).objects]
@@ -326,14 +326,7 @@ async def score_intents(
                 "box_prompt_iou3d": box_iou,
             }
         )
-    n = len(rows)
-    return {
-        "right_object": sum(r["right_object"] for r in rows),
-        "n": n,
-        "acc25": sum(r["iou3d"] >= 0.25 for r in rows) / n,
-        "box_prompt_acc25": sum(r["box_prompt_iou3d"] >= 0.25 for r in rows) / n,
-        "rows": rows,
-    }
+    return intents_summary(rows)
 
 
 def main(argv: list[str] | None = None) -> int:
