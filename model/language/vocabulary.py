@@ -357,9 +357,17 @@ _INDEX = _NounIndex()
 
 def nearest_noun(phrase: str) -> tuple[str, float]:
     """The known noun whose MiniLM embedding is nearest `phrase`'s, and the cosine similarity."""
-    if not words_of(phrase):
+    words = words_of(phrase)
+    if not words:
         raise ValueError(f"no word in {phrase!r}")
-    return _INDEX.nearest(" ".join(words_of(phrase)))
+    return _nearest(" ".join(words))
+
+
+@functools.lru_cache(maxsize=4096)
+def _nearest(words: str) -> tuple[str, float]:
+    """`_INDEX.nearest`, remembered: one caption is parsed several times in a request and in
+    each later turn of a conversation, and this is the parse's one costly step."""
+    return _INDEX.nearest(words)
 
 
 def category_of(noun: str, use_encoder: bool = True) -> str | None:
