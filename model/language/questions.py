@@ -158,7 +158,8 @@ _LEAD = re.compile(
     r"(?:can|could|would|will) you(?: please)? (?:tell me|estimate|guess|say|give me|work out)|"
     r"in (?:meters|m|feet)|give|state|provide|report|"
     r"from (?:my|our|the camera's) (?:viewpoint|point of view|perspective|view)|"
-    r"from (?:here|where i am|where we are)|seen from (?:here|the camera)|in (?:the|this) "
+    r"from (?:here|where i am|where we are)|seen from (?:here|the camera)|"
+    r"(?:looking at|judging (?:by|from)|based on|according to|in) (?:the|this) "
     r"(?:image|picture|photo|scene|frame)|measure|calculate|compute|determine|"
     r"(?:if|when|as) (?:i am|i'm|we are|we're|you are|you're|i|we|you) (?:look|looking) at "
     r"(?:the|this) (?:scene|image|picture|photo|frame|view))[, ]+)+"
@@ -172,9 +173,12 @@ _HEDGE = re.compile(
     r"^(?P<wh>how (?:far(?: away| off)?|tall|high|wide|long|big|large|close|deep)|where|what size)"
     r" (?:would you say|do you think|would you guess|do you reckon|would you estimate) "
 )
+_TOPIC = re.compile(r"(?P<o>(?:the|that|this) [^,]+), (?P<q>(?:how|what|where|is|are|does|do) .+)")
+_MODAL = re.compile(r"^(?:would|will|might|could) (?P<o>(?:the|that|this|it|a|an)\b.*?) be ")
 _INDIRECT = re.compile(
     r"(?P<wh>how (?:far(?: away| off)?|tall|high|wide|long|big|large|close|deep)|where|"
     r"which way|what direction|what size)\s+(?P<rest>(?:the|that|this|it|a|an)\b.*?)\s+(?P<be>is|are)"
+    r"(?P<tail> .+)?"
 )
 
 
@@ -194,6 +198,13 @@ def normalise(text: str, lead: bool = True) -> str:
     text = re.sub(
         r"\b(?:any|much|a bit|a little|slightly) (closer|nearer|farther|further)\b", r"\1", text
     )
+    # "less far away than" is closer, "less close than" farther
+    text = re.sub(r"\bless (?:far(?: away| off)?|distant)\b", "closer", text)
+    text = re.sub(r"\bless (?:close|near)\b", "farther", text)
+    # "left of the truck or right of it": the alternative adds nothing to the yes / no
+    text = re.sub(
+        r",? or (?:to the |on the )?(?:right|left)(?: hand side)? of (?:it|them)$", "", text
+    )
     text = re.sub(
         r"\b(?:approximate|estimated|rough|exact|precise) (distance|height|depth|size|width|length)",
         r"\1",
@@ -202,12 +213,19 @@ def normalise(text: str, lead: bool = True) -> str:
     if not lead:
         return text
     text = _LEAD.sub("", text).strip()
+    # "the van, how far away is it": the object named first, then asked about as "it"
+    topic = _TOPIC.fullmatch(text)
+    if topic is not None and re.search(r"\b(?:it|they)\b", topic.group("q")):
+        text = re.sub(r"\b(?:it|they)\b", topic.group("o"), topic.group("q"), count=1)
+    # "would the van be left of the truck": the modal out, the question in the present
+    text = _MODAL.sub(r"is \g<o> ", text)
     # "how tall would you say the truck is": the hedge out, an indirect question left
     text = _HEDGE.sub(r"\g<wh> ", text)
     # An indirect question ("(tell me) how tall the lamp is") in the direct order.
     indirect = _INDIRECT.fullmatch(text)
     if indirect is not None:
         text = f"{indirect.group('wh')} {indirect.group('be')} {indirect.group('rest')}"
+        text += indirect.group("tail") or ""
     return text
 
 
@@ -259,8 +277,8 @@ _O = r"(?P<a>.+?)"
 _P = r"(?P<b>.+?)"
 _BE = r"(?:is|are|was|'s|s)"
 _FAR = r"(?:far(?: away| off| out| ahead| in front)?|distant)"
-_CLOSER = r"(?:closer|nearer|more near|less far)"
-_FARTHER = r"(?:farther|further|more distant|less close)(?: away| off| back)?"
+_CLOSER = r"(?:closer|nearer|more near)"
+_FARTHER = r"(?:farther|further|more distant)(?: away| off| back)?"
 # "from the left" ends an ordinal ("the second car from the left"), it names no second object.
 _NOT_OBJECT = rf"(?:{_CAMERA}|the (?:left|right|front|back|far left|far right)(?: side| end)?)"
 # "to the left of it" places the object ("the car to the left of it"), it is not a second one.
@@ -365,8 +383,6 @@ _FORMS: list[tuple[str, str]] = [
     ("closer", rf"(?:is|are) {_O} {_CLOSER} to {_CAMERA} than {_P}(?: is| are)?"),
     ("farther", rf"(?:is|are) {_O} {_FARTHER}{_TO_CAMERA} than {_P}"),
     ("closer", rf"(?:does|do) {_O} (?:{_POSE} )?{_CLOSER}{_TO_CAMERA} than {_P}"),
-    ("closer", rf"(?:would|will|could|might) {_O} be {_CLOSER}{_TO_CAMERA} than {_P}"),
-    ("farther", rf"(?:would|will|could|might) {_O} be {_FARTHER}{_TO_CAMERA} than {_P}"),
     ("farther", rf"(?:does|do) {_O} (?:{_POSE} )?{_FARTHER}{_TO_CAMERA} than {_P}"),
     ("closer", rf"(?:is|are) {_O} at a (?:smaller|shorter|lesser) distance{_TO_CAMERA} than {_P}"),
     ("farther", rf"(?:is|are) {_O} at a (?:greater|larger|bigger) distance{_TO_CAMERA} than {_P}"),
@@ -374,6 +390,8 @@ _FORMS: list[tuple[str, str]] = [
     ("bigger", rf"(?:is|are) {_O} {_BIGGER} than {_P}"),
     ("smaller", rf"(?:is|are) {_O} {_SMALLER} than {_P}"),
     ("taller", rf"(?:is|are) {_O} {_TALLER} than {_P}"),
+    ("taller", rf"(?:does|do) {_O} (?:{_POSE} )?{_TALLER} than {_P}"),
+    ("bigger", rf"(?:does|do) {_O} (?:{_POSE} )?{_BIGGER} than {_P}"),
     ("shorter", rf"(?:is|are) {_O} {_SHORTER} than {_P}"),
     ("in_front", rf"(?:is|are) {_O} {_FRONT} {_P}"),
     ("behind", rf"(?:is|are) {_O} {_BEHIND} {_P}"),
@@ -429,8 +447,11 @@ _FORMS: list[tuple[str, str]] = [
         "distance",
         rf"how {_FAR} {_THAT_VERB} (?:i|we) (?:have to |need to )?(?:go|walk|drive|travel|cycle|ride) (?:to )?(?:reach |get to )?{_O}",
     ),
-    ("distance", rf"how many {_METRES} (?:away |off |from {_CAMERA} )?{_BE} {_O}"),
     ("distance", rf"how many {_METRES} (?:is it |are there )?(?:to|until) {_O}"),
+    ("distance", rf"how many {_METRES} (?:away |off |from {_CAMERA} )?{_BE} {_O}"),
+    ("distance", rf"how close (?:to|from) {_CAMERA} {_BE} {_O}"),
+    ("distance", rf"what (?:distance|range) separates {_CAMERA} (?:from|and) {_O}"),
+    ("distance", rf"what (?:distance|range) separates {_O} (?:from|and) {_CAMERA}"),
     (
         "distance",
         rf"(?:what|how much) {_BE} the (?:distance|range) (?:to|of|from {_CAMERA} to|for) {_O}",
@@ -450,6 +471,9 @@ _FORMS: list[tuple[str, str]] = [
     ("depth", rf"(?:the )?depth of {_O}"),
     # -- sizes
     ("height", rf"how (?:tall|high) {_BE} {_O}"),
+    ("height", rf"how many {_METRES} (?:tall|high) {_BE} {_O}"),
+    ("width", rf"how many {_METRES} (?:wide|broad|across) {_BE} {_O}"),
+    ("length", rf"how many {_METRES} long {_BE} {_O}"),
     ("height", rf"what height {_BE} {_O}"),
     ("height", rf"what height (?:does|do) {_O} have"),
     ("height", rf"what {_BE} the height of {_O}"),

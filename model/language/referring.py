@@ -134,7 +134,7 @@ _ORDINAL_DIGITS = re.compile(r"^(\d{1,2})(?:st|nd|rd|th)?$")
 # Camera words: "nearest to the camera" is a relation to the viewer, not to an object.
 _VIEWER = (
     r"(?:the )?(?:camera|cameras|us|me|you|viewer|observer|photographer|lens|ego car|our car"
-    r"|car we are in)"
+    r"|car we are in|ego vehicle|ego|our vehicle|my car|my vehicle)"
 )
 
 _NEAR = r"(?:nearest|closest|nearer|closer|most near|least far|least distant)"
@@ -143,6 +143,17 @@ _FAR = r"(?:farthest|furthest|farther|further|most distant|most far|remotest|lea
 # (relation, pattern) in priority order; patterns run over the words joined by single spaces,
 # ordinals already written "#k".
 _RELATION_PATTERNS: tuple[tuple[str, str], ...] = (
+    # "at the greatest distance", "the shortest distance away": depth, not size
+    (
+        "farthest",
+        r"(?:at )?(?:the )?(?:greatest|largest|biggest|longest|maximum|max|furthest|farthest)"
+        r" (?:distance|range)",
+    ),
+    (
+        "nearest",
+        r"(?:at )?(?:the )?(?:shortest|smallest|least|minimum|min|closest|nearest)"
+        r" (?:distance|range)",
+    ),
     # "furthest to the left", "closest to the left edge": a side, not a depth: before the depth
     (
         "left",
@@ -278,6 +289,12 @@ def _ordinals(words: list[str]) -> list[str]:
             out[-1] = f"#{_CARDINAL_WORDS.get(word) or int(word)}"
         elif word in _ORDINAL_WORDS:
             out.append(f"#{_ORDINAL_WORDS[word]}")
+        elif (
+            word in _CARDINAL_WORDS
+            and _CARDINAL_WORDS[word] > 1
+            and words[i + 1 : i + 2] == ["from"]
+        ):
+            out.append(f"#{_CARDINAL_WORDS[word]}")  # "the car two from the left"
         elif (m := _ORDINAL_DIGITS.match(word)) and (
             word[-1].isalpha() or (i + 1 < len(words) and words[i + 1] in ("from", "one"))
         ):
@@ -415,6 +432,10 @@ _IN_IMAGE = re.compile(
 )
 
 
+# "from left to right, the second car", "reading right to left": counted from the first side.
+_READING_ORDER = re.compile(r"\b(?:from )?(?:the )?(left|right) to (?:the )?(?:right|left)\b")
+
+
 def parse_caption(text: str) -> ReferringExpression:
     """The referring expression of a caption (see the module docstring). Never raises on text:
     a caption with no category in it gets `category=None`."""
@@ -422,12 +443,13 @@ def parse_caption(text: str) -> ReferringExpression:
         raise TypeError(f"caption must be a str, got {type(text).__name__}")
     words = _ordinals(words_of(text))
     joined = " ".join(_IN_IMAGE.sub(" ", " ".join(words)).split())
+    joined = _READING_ORDER.sub(r"from the \1", joined)
     return _parse(text, _counted_from_the_end(joined), depth=0)
 
 
 # "second to last", "next to last", "penultimate", "last but one": the 2nd counted from the end.
 _FROM_THE_END = re.compile(
-    r"\b(?:#2 to last|next to last|penultimate|last but one|one before (?:the )?last)\b"
+    r"(?<!\S)(?:#2 to last|next to last|penultimate|last but one|one before (?:the )?last)\b"
 )
 # "the #k last car from the left": the k-th from the other side; "on the left": that side.
 _LAST_SIDE = re.compile(
@@ -457,6 +479,11 @@ def _parse(text: str, joined: str, depth: int) -> ReferringExpression:
     if anchor_relation is not None:  # "right next to", "just behind": intensifiers, not sides
         head = re.sub(r"(?: (?:right|just|directly|immediately|straight))+$", "", head)
     relation, ordinal, head = _relation(head)
+    # "the first car", "the second pedestrian", "the last car": counted from us, as a queue is
+    if relation is None and (m := _search(r"(?:#(?P<k>\d+) )?last", head)) is not None:
+        relation, ordinal, head = "farthest", int(m.group("k") or 1), _cut(head, m)
+    elif relation is None and (m := _search(r"#(?P<k>\d+)", head)) is not None:
+        relation, ordinal, head = "nearest", int(m.group("k")), _cut(head, m)
     side = None
     if relation in _WITH_A_SIDE and (m := _search(_SIDE_PHRASE, head)) is not None:
         side, head = m.group("side"), _cut(head, m)  # "the nearest car on the left"

@@ -15,6 +15,18 @@ def captions(q: Question) -> list[str | None]:
     ("text", "kind", "objects"),
     [
         ("What's the distance to the white van?", "distance", ["the white van"]),
+        ("How many metres is it to the van?", "distance", ["the van"]),
+        ("how many meters tall is the van", "height", ["the van"]),
+        ("The van, how far away is it?", "distance", ["the van"]),
+        ("Estimate how far the van is from the camera.", "distance", ["the van"]),
+        ("What distance separates us from the van?", "distance", ["the van"]),
+        ("How close to the camera is the van?", "distance", ["the van"]),
+        ("Is the van less far away than the truck?", "closer", ["the van", "the truck"]),
+        ("Is the van less close than the truck?", "farther", ["the van", "the truck"]),
+        ("Does the truck stand taller than the van?", "taller", ["the truck", "the van"]),
+        ("Is the van left of the truck or right of it?", "left_of", ["the van", "the truck"]),
+        ("Looking at the picture, is the van left of the bus?", "left_of", ["the van", "the bus"]),
+        ("Would the van be left of the bus from where I stand?", "left_of", ["the van", "the bus"]),
         ("how many meters away is the closest pedestrian", "distance", ["the closest pedestrian"]),
         ("How far from the camera is the bus?", "distance", ["the bus"]),
         (

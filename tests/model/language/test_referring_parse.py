@@ -88,6 +88,17 @@ PARAPHRASES: dict[str, tuple[str | None, str | None, int]] = {
     "the rear car": ("car", "farthest", 1),
     "the pedestrian in the back": ("pedestrian", "farthest", 1),
     "the car between the other two": ("car", "middle", 1),
+    # depth said as a distance, counts in words and reading orders, a queue's first and last
+    "the car at the greatest distance": ("car", "farthest", 1),
+    "the car at the shortest distance": ("car", "nearest", 1),
+    "the vehicle closest to the ego vehicle": ("car", "nearest", 1),
+    "the car two from the left": ("car", "left", 2),
+    "reading left to right, the third person": ("pedestrian", "left", 3),
+    "from right to left, the second car": ("car", "right", 2),
+    "the first car": ("car", "nearest", 1),
+    "the second pedestrian": ("pedestrian", "nearest", 2),
+    "the last car": ("car", "farthest", 1),
+    "the second to last car": ("car", "farthest", 2),
 }
 
 
