@@ -103,6 +103,14 @@ EVERYDAY: dict[str, str] = {
     **dict.fromkeys(("coach", "minibus", "school bus", "double decker"), "bus"),
     **dict.fromkeys(("streetcar", "trolley", "tramway", "light rail"), "tram"),
     **dict.fromkeys(("motorbike", "scooter", "moped", "motorcycle"), "motorcycle"),
+    **dict.fromkeys(
+        (
+            "excavator", "digger", "bulldozer", "backhoe", "crane", "mobile crane",
+            "cement mixer", "concrete mixer", "forklift", "road roller", "steamroller",
+            "wheel loader", "front loader", "construction machine",
+        ),
+        "construction vehicle",
+    ),
     "bike": "bicycle",
     **dict.fromkeys(("cone", "pylon", "traffic pylon"), "traffic cone"),
     **dict.fromkeys(("roadblock", "road barrier", "crash barrier"), "barrier"),
@@ -183,6 +191,18 @@ EVERYDAY |= {
     for on in ("on a", "on the", "on", "riding a", "riding the", "riding", "with a")
     for bike in ("bike", "bicycle")
 }
+
+# "the man on the motorbike", "a motorcycle rider": the motorcycle, whose box holds its rider (as
+# nuScenes draws it).
+EVERYDAY |= {
+    f"{rider} {on} {bike}": "motorcycle"
+    for rider in ("person", "man", "woman", "guy", "rider", "driver")
+    for on in ("on a", "on the", "on", "riding a", "riding the", "riding")
+    for bike in ("motorcycle", "motorbike", "scooter", "moped")
+}
+EVERYDAY |= dict.fromkeys(
+    ("motorcyclist", "motorbike rider", "motorcycle rider", "scooter rider"), "motorcycle"
+)
 
 # COCO labels whose category is a size-prior name.
 COCO_TO_CATEGORY: dict[str, str] = {

@@ -61,9 +61,12 @@ from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
 from model.pipeline.processor import GroundingInput
 from model.pipeline.referring import (
+    MAX_CANDIDATES,
+    READ_KINDS_FOR,
     SAME_OBJECT_IOU,
     box_overlap,
     counted_side,
+    detection_categories,
     kind_categories,
     placed,
     resolve,
@@ -279,6 +282,22 @@ def of_category(candidates: Sequence[Candidate], category: str | None) -> list[C
     ]
 
 
+def may_be(candidates: Sequence[Candidate], category: str | None) -> list[Candidate]:
+    """The candidates to ground for `category`: for a vehicle kind whose candidates' kinds were
+    read, the MAX_CANDIDATES highest-scoring vehicles whose detection may be one
+    (`detection_categories`: a van is detected as a car or a truck), as a caption's are
+    (`keep_candidates`); else those `of_category` gives. In order."""
+    vehicles = [
+        c
+        for c in candidates
+        if c.kinds is not None and category in detection_categories(c.detection)
+    ]
+    if category not in READ_KINDS_FOR or not vehicles:
+        return of_category(candidates, category)
+    likeliest = {id(c) for c in sorted(vehicles, key=lambda c: -c.detection.score)[:MAX_CANDIDATES]}
+    return [c for c in candidates if id(c) in likeliest]
+
+
 def one_vehicle_per_object(candidates: Sequence[Candidate]) -> list[Candidate]:
     """`candidates` less each road vehicle overlapping a higher-scoring one at SAME_OBJECT_IOU:
     one vehicle the detector called both "car" and "truck" (as a caption's candidates are kept,
@@ -388,14 +407,28 @@ class SceneQA:
         # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
         # Each candidate read as the category the conversation names it by ("the van" detected
         # as a car is read with the van's size), as a caption's candidates are (`plan_caption`).
+        # A vehicle kind's candidates are every vehicle that may be one (`may_be`), as a
+        # caption's are (`keep_candidates`), their kinds read again on the refined boxes, as a
+        # caption's are: which of them is "the van" is decided on those (`finish`).
         named: dict[int, str | None] = {}
         for w in sorted(wanted, key=lambda w: (w is None, w or "")):
-            for c in of_category(candidates, w):
+            for c in may_be(candidates, w):
                 named.setdefault(id(c), w)
         kept = one_vehicle_per_object([c for c in candidates if id(c) in named])
         texts = [named[id(c)] or c.category or c.detection.label.lower() for c in kept]
         refined = refine_all(detector, item.image, [c.detection for c in kept])
         keep = [dataclasses.replace(c, detection=d) for c, d in zip(kept, refined, strict=True)]
+        if kinds_read is not None and self.grounder.region is not None:
+            again = iter(
+                kinds(
+                    self.grounder.region.backbone,
+                    item.image,
+                    [c.detection.box for c in keep if c.kinds is not None],
+                )
+            )
+            keep = [
+                c if c.kinds is None else dataclasses.replace(c, kinds=next(again)) for c in keep
+            ]
         inputs = tuple(
             self.grounder.prepare(
                 GroundingInput(
@@ -459,7 +492,9 @@ class SceneQA:
             chosen = resolve_caption(f"the {plan.need_category}", grounded, plan.image_size[0])
             if chosen is None:
                 return Answer(not_found(plan.need_category or "object"))
-            found = Found(_name(chosen), chosen.box, chosen.category)  # type: ignore[arg-type]
+            # named as the need's category: "the van" it was resolved as, though detected as a truck
+            said = f"the {plan.need_category}"
+            found = Found(said, chosen.box, chosen.category)  # type: ignore[arg-type]
             return compose(question, [found], use=plan.need_use)
         if question.kind in ("count", "exists"):
             (ref,) = question.objects

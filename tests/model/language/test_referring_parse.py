@@ -99,6 +99,11 @@ PARAPHRASES: dict[str, tuple[str | None, str | None, int]] = {
     "the second pedestrian": ("pedestrian", "nearest", 2),
     "the last car": ("car", "farthest", 1),
     "the second to last car": ("car", "farthest", 2),
+    # nuScenes' road users in everyday words
+    "the excavator": ("construction vehicle", None, 1),
+    "the nearest digger": ("construction vehicle", "nearest", 1),
+    "the man riding a scooter": ("motorcycle", None, 1),
+    "the motorcyclist on the left": ("motorcycle", "left", 1),
 }
 
 

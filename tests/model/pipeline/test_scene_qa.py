@@ -16,6 +16,7 @@ from model.pipeline.scene_qa import (
     SceneQA,
     candidates_of,
     caption_category,
+    may_be,
     of_category,
     one_vehicle_per_object,
     resolve_caption,
@@ -152,6 +153,31 @@ def test_a_named_category_is_found_as_the_caption_resolver_reads_it() -> None:
     assert VAN not in of_category(STREET, "car") and CAR_MID in of_category(STREET, "car")
     assert of_category(STREET, "pedestrian") == [PERSON]
     assert of_category(STREET, None) == STREET
+
+
+def test_a_kinds_candidates_are_the_likeliest_vehicles_as_a_captions_are() -> None:
+    """ "The van" on a street of many cars: its candidates are the MAX_CANDIDATES highest-scoring
+    vehicles that may be one (a caption's `keep_candidates`), not a faint far car whose small
+    crop the classifier happened to call a van; among them the van is the one read likeliest."""
+    from model.pipeline.referring import MAX_CANDIDATES
+
+    def scored(c: Candidate, score: float, kinds: dict[str, float], label: str = "car"):
+        detection = dataclasses.replace(c.detection, score=score, label=label, category=label)
+        return dataclasses.replace(c, detection=detection, category=label, kinds=kinds)
+
+    cars = [
+        scored(
+            candidate("car", "car", 60 * i, 0.0, 20.0), 0.9 - 0.02 * i, {"car": 0.05, "van": 0.02}
+        )
+        for i in range(MAX_CANDIDATES - 1)
+    ]
+    truck = scored(candidate("truck", "truck", 800, 3.0, 30.0), 0.6, {"van": 0.12}, "truck")
+    faint = scored(candidate("car", "car", 1000, 5.0, 80.0), 0.36, {"van": 0.22})
+    street = [*cars, truck, faint]
+    pool = may_be(street, "van")
+    assert truck in pool and faint not in pool and len(pool) == MAX_CANDIDATES
+    assert of_category(pool, "van") == [truck]
+    assert may_be(street, "pedestrian") == of_category(street, "pedestrian")
 
 
 def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
