@@ -30,7 +30,9 @@ MIN_SIMILARITY = 0.40
 # The categories that are people, and a question that asks for one ("who ...", "which person").
 PEOPLE = frozenset({"pedestrian", "cyclist"})
 WHO = re.compile(
-    r"\s*(?:\W*\w+\W+){0,3}?(?:who|whom|whose|which (?:person|people|one of the people))\b", re.I
+    r"\s*(?:\W*\w+\W+){0,3}?(?:who|whom|whose|which (?:person|people|one of the people)"
+    r"|anyone|anybody|someone|somebody)\b",
+    re.I,
 )
 
 USES: dict[str, tuple[str, ...]] = {
@@ -81,6 +83,7 @@ USES: dict[str, tuple[str, ...]] = {
     "switch": (
         "a light switch on the wall to turn the room lights on or off",
         "a button to switch the ceiling light on",
+        "a switch to flip or press when the room is dark",
     ),
     "mirror": (
         "a mirror to look at yourself, check your hair or your clothes",
@@ -130,6 +133,7 @@ USES: dict[str, tuple[str, ...]] = {
         "a truck that carries a heavy load of cargo",
         "a lorry for hauling freight and goods",
         "a truck to deliver heavy building materials like bricks or sand",
+        "a truck to transport a lot of goods over a long way",
     ),
     "bus": (
         "a bus that carries many passengers, forty or fifty people",

@@ -553,6 +553,11 @@ _COMPILED = [(kind, re.compile(pattern)) for kind, pattern in _FORMS]
 # such questions try the existence forms first.
 _THERE = re.compile(r"(?:is|are) there ")
 _THERE_FIRST = sorted(_COMPILED, key=lambda form: form[0] != "exists")
+# "something to read", "a place to sit": an indefinite thing for a purpose names a need.
+_SOMETHING_TO = re.compile(
+    r"(?:something|anything|somewhere|someplace|anywhere|a place|some place|an? (?:object|thing)"
+    r"|things?)\b(?: \w+)? (?:to|for|that|which|i can|we can)\b"
+)
 _OPEN_WORDS = {
     "closest": "nearest",
     "furthest": "farthest",
@@ -573,6 +578,8 @@ def parse_question(text: str, previous: Question | None = None) -> Question:
         found = pattern.fullmatch(said)
         if found is None:
             continue
+        if kind == "locate" and _SOMETHING_TO.match(found.group("a") or ""):
+            break  # "where can I find something to read?": a need, no object named
         return _question(kind, found, text)
     ellipsis = _ELLIPSIS.fullmatch(normalise(text, lead=False))
     if ellipsis is not None and previous is not None and previous.kind != "need":

@@ -41,6 +41,9 @@ def matcher() -> NeedMatcher:
         ("I want to heat up my leftovers quickly.", KITCHEN, "microwave"),
         ("I'd like to put my feet up.", (*BEDROOM, "shoe"), "ottoman"),
         ("What could deliver a pallet of bricks?", (*STREET, "box"), "truck"),
+        ("The room is dark; what should I flip?", (*OFFICE, "lamp"), "switch"),
+        ("What could transport a lot of goods?", (*STREET, "box"), "truck"),
+        ("Is anyone cycling?", (*STREET, "bicycle"), "cyclist"),
     ],
 )
 def test_a_need_finds_the_object_that_meets_it(
