@@ -97,7 +97,7 @@ class Candidate:
 
     @property
     def vehicle(self) -> bool:
-        return self.detection.label in _ANY_VEHICLE or self.detection.category in VEHICLES
+        return is_vehicle(self.detection)
 
     @property
     def u(self) -> float:
@@ -160,24 +160,26 @@ def is_category(candidate: Candidate, category: str | None) -> bool:
     return same_category(candidate.category, category)
 
 
-def candidates_of(
-    detections: Sequence[Detection], vehicle_kinds: Sequence[dict[str, float]] | None = None
-) -> list[Candidate]:
+def candidates_of(detections: Sequence[Detection]) -> list[Candidate]:
     """The detections as candidates; a person riding a detected bicycle (`rides`, the rule the
-    COCO detector composes its cyclists by) is a cyclist; a road vehicle is of its most likely
-    ImageNet kind when `vehicle_kinds` (one per vehicle detection, in order) are given."""
+    COCO detector composes its cyclists by) is a cyclist."""
     riding = {id(person) for _, person in rides(detections)}
-    read = iter(vehicle_kinds) if vehicle_kinds is not None else None
+    return [Candidate(d, "cyclist" if id(d) in riding else d.category) for d in detections]
+
+
+def with_kinds(
+    candidates: Sequence[Candidate], vehicle_kinds: Sequence[dict[str, float]]
+) -> list[Candidate]:
+    """`candidates` with each road vehicle's ImageNet kinds (`vehicle_kinds`, one per vehicle,
+    in order); a vehicle whose detector names no kind is of its most likely one."""
+    read = iter(vehicle_kinds)
     out = []
-    for d in detections:
-        category, scores = d.category, None
-        if read is not None and is_vehicle(d):
+    for c in candidates:
+        if c.vehicle:
             scores = next(read)
-            if d.label in _ANY_VEHICLE:  # a detector that names no kind: the classifier's
-                category = kind_of(scores)
-        if id(d) in riding:
-            category = "cyclist"
-        out.append(Candidate(d, category, kinds=scores))
+            category = kind_of(scores) if c.detection.label in _ANY_VEHICLE else c.category
+            c = dataclasses.replace(c, category=category, kinds=scores)
+        out.append(c)
     return out
 
 
@@ -282,19 +284,20 @@ def of_category(candidates: Sequence[Candidate], category: str | None) -> list[C
     ]
 
 
-def may_be(candidates: Sequence[Candidate], category: str | None) -> list[Candidate]:
-    """The candidates to ground for `category`: for a vehicle kind whose candidates' kinds were
-    read, the MAX_CANDIDATES highest-scoring vehicles whose detection may be one
-    (`detection_categories`: a van is detected as a car or a truck), as a caption's are
+def may_be(
+    candidates: Sequence[Candidate], category: str | None, read_kinds: bool
+) -> list[Candidate]:
+    """The candidates to ground for `category`: for a vehicle kind whose candidates' kinds are
+    to be read (`read_kinds`), the MAX_CANDIDATES highest-scoring vehicles whose detection may
+    be one (`detection_categories`: a van is detected as a car or a truck), as a caption's are
     (`keep_candidates`); else those `of_category` gives. In order."""
     vehicles = [
-        c
-        for c in candidates
-        if c.kinds is not None and category in detection_categories(c.detection)
+        c for c in candidates if c.vehicle and category in detection_categories(c.detection)
     ]
-    if category not in READ_KINDS_FOR or not vehicles:
+    if not read_kinds or category not in READ_KINDS_FOR or not vehicles:
         return of_category(candidates, category)
-    likeliest = {id(c) for c in sorted(vehicles, key=lambda c: -c.detection.score)[:MAX_CANDIDATES]}
+    vehicles.sort(key=lambda c: -c.detection.score)
+    likeliest = {id(c) for c in vehicles[:MAX_CANDIDATES]}
     return [c for c in candidates if id(c) in likeliest]
 
 
@@ -382,11 +385,9 @@ class SceneQA:
         found = [d for d in detector.detect(item.image) if d.score >= least]
         wanted: set[str | None] = {c for t in turns for c in t.categories}
         is_need = turns[-1].question.kind == "need"
-        kinds_read = None
-        if self.grounder.region is not None and (wanted & {None, *VEHICLES} or is_need):
-            vehicles = [d.box for d in found if is_vehicle(d)]
-            kinds_read = kinds(self.grounder.region.backbone, item.image, vehicles)
-        candidates = candidates_of(found, kinds_read)
+        region = self.grounder.region
+        read_kinds = region is not None and bool(wanted & {None, *VEHICLES} or is_need)
+        candidates = candidates_of(found)
         height, width = item.image.shape[:2]
         need_use = need_category = reason = None
         indoor = _Proposals(self.grounder, detector, item.image, found)
@@ -407,28 +408,23 @@ class SceneQA:
         # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
         # Each candidate read as the category the conversation names it by ("the van" detected
         # as a car is read with the van's size), as a caption's candidates are (`plan_caption`).
-        # A vehicle kind's candidates are every vehicle that may be one (`may_be`), as a
-        # caption's are (`keep_candidates`), their kinds read again on the refined boxes, as a
+        # A vehicle kind's candidates are the vehicles that may be one (`may_be`), as a
+        # caption's are (`keep_candidates`), their kinds read on the refined boxes, as a
         # caption's are: which of them is "the van" is decided on those (`finish`).
         named: dict[int, str | None] = {}
         for w in sorted(wanted, key=lambda w: (w is None, w or "")):
-            for c in may_be(candidates, w):
+            for c in may_be(candidates, w, read_kinds):
                 named.setdefault(id(c), w)
         kept = one_vehicle_per_object([c for c in candidates if id(c) in named])
-        texts = [named[id(c)] or c.category or c.detection.label.lower() for c in kept]
         refined = refine_all(detector, item.image, [c.detection for c in kept])
         keep = [dataclasses.replace(c, detection=d) for c, d in zip(kept, refined, strict=True)]
-        if kinds_read is not None and self.grounder.region is not None:
-            again = iter(
-                kinds(
-                    self.grounder.region.backbone,
-                    item.image,
-                    [c.detection.box for c in keep if c.kinds is not None],
-                )
-            )
-            keep = [
-                c if c.kinds is None else dataclasses.replace(c, kinds=next(again)) for c in keep
-            ]
+        if read_kinds and region is not None:
+            vehicles = [c.detection.box for c in keep if c.vehicle]
+            keep = with_kinds(keep, kinds(region.backbone, item.image, vehicles))
+        texts = [
+            named[id(k)] or c.category or c.detection.label.lower()
+            for k, c in zip(kept, keep, strict=True)
+        ]
         inputs = tuple(
             self.grounder.prepare(
                 GroundingInput(
@@ -492,9 +488,8 @@ class SceneQA:
             chosen = resolve_caption(f"the {plan.need_category}", grounded, plan.image_size[0])
             if chosen is None:
                 return Answer(not_found(plan.need_category or "object"))
-            # named as the need's category: "the van" it was resolved as, though detected as a truck
-            said = f"the {plan.need_category}"
-            found = Found(said, chosen.box, chosen.category)  # type: ignore[arg-type]
+            # named as the need's category: the van it was resolved as, though detected as a truck
+            found = Found(_name(chosen), chosen.box, plan.need_category)  # type: ignore[arg-type]
             return compose(question, [found], use=plan.need_use)
         if question.kind in ("count", "exists"):
             (ref,) = question.objects

@@ -174,10 +174,11 @@ def test_a_kinds_candidates_are_the_likeliest_vehicles_as_a_captions_are() -> No
     truck = scored(candidate("truck", "truck", 800, 3.0, 30.0), 0.6, {"van": 0.12}, "truck")
     faint = scored(candidate("car", "car", 1000, 5.0, 80.0), 0.36, {"van": 0.22})
     street = [*cars, truck, faint]
-    pool = may_be(street, "van")
+    pool = may_be(street, "van", read_kinds=True)
     assert truck in pool and faint not in pool and len(pool) == MAX_CANDIDATES
     assert of_category(pool, "van") == [truck]
-    assert may_be(street, "pedestrian") == of_category(street, "pedestrian")
+    assert may_be(street, "pedestrian", read_kinds=True) == of_category(street, "pedestrian")
+    assert may_be(street, "van", read_kinds=False) == of_category(street, "van")
 
 
 def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
@@ -201,6 +202,12 @@ def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
     assert [c.detection.label for c in plan.candidates] == ["car", "truck"]
     answer = qa.finish(plan, grounder.ground(list(plan.inputs)))
     assert answer.text.startswith("The van is about") and answer.used
+    # a need for a van is answered with the vehicle it resolves to, named as the van
+    need = dataclasses.replace(item, text="Which vehicle could move a family's furniture?")
+    plan = qa.plan(need)
+    assert plan.need_category == "van"
+    answer = qa.finish(plan, grounder.ground(list(plan.inputs)))
+    assert answer.text.startswith("The van is about") and answer.used, answer.text
 
 
 @pytest.mark.parametrize(
