@@ -11,7 +11,7 @@ forward inside `Grounder.ground`), with it run per request in the preprocessing 
 caption body (the KITTI frame, "the white car on the left"); the points interleave over
 `--rounds` rounds and each figure is the median of its rounds.
 
-    python -m bench.caption_batching --rounds 3 --seconds 6
+    python -m bench.caption_batching --rounds 2 --setups coco   # 24 s windows, 6 s warm-up
 
 Writes bench/results/caption_batching.json. On a shared machine whose other jobs hold the cores,
 the served throughput says little; `--in-process` instead measures the CPU time the serving
@@ -112,8 +112,10 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default=None)
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--seconds", type=float, default=6.0)
-    p.add_argument("--warmup", type=float, default=2.0)
+    # 16 closed-loop clients whose captions take seconds each need windows of tens of seconds
+    # (at 6 s a point completed 2 to 16 requests: noise)
+    p.add_argument("--seconds", type=float, default=24.0)
+    p.add_argument("--warmup", type=float, default=6.0)
     p.add_argument("--concurrency", type=int, nargs="+", default=[1, 16])
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--max-wait-ms", type=float, default=5.0)
