@@ -345,7 +345,10 @@ _FORMS: list[tuple[str, str]] = [
     ("distance_between", rf"(?:the )?(?:distance|space|gap) between {_O} and {_P}"),
     ("distance_between", rf"how {_FAR} apart {_BE} {_O} and {_P}"),
     ("distance_between", rf"how many {_METRES} (?:apart )?{_BE} {_O} (?:from|and) {_P}(?: apart)?"),
-    ("distance_between", rf"how {_FAR} {_BE} {_O} (?:from|to) (?!{_NOT_OBJECT}$|{_SIDE_OF}){_P}"),
+    (
+        "distance_between",
+        rf"how {_FAR} {_BE} {_O} (?:from|to) (?!{_NOT_OBJECT}(?:$| from | to )|{_SIDE_OF}){_P}",
+    ),
     (
         "distance_between",
         rf"what {_BE} the distance (?:from|of) {_O} to (?!{_NOT_OBJECT}$|{_SIDE_OF}){_P}",

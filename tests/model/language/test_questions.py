@@ -27,6 +27,11 @@ def captions(q: Question) -> list[str | None]:
         ("Is the van left of the truck or right of it?", "left_of", ["the van", "the truck"]),
         ("Looking at the picture, is the van left of the bus?", "left_of", ["the van", "the bus"]),
         ("Would the van be left of the bus from where I stand?", "left_of", ["the van", "the bus"]),
+        (
+            "How far is the second car from the left from the van?",
+            "distance_between",
+            ["the second car from the left", "the van"],
+        ),
         ("Where can I find something to read?", "need", []),
         ("Where is a place to sit?", "need", []),
         ("how many meters away is the closest pedestrian", "distance", ["the closest pedestrian"]),
