@@ -300,7 +300,9 @@ def load_nanodet(folder: Path) -> NanoDet:
         with torch.no_grad():
             conv.weight.copy_(kernel)
             conv.bias.copy_(torch.from_numpy(tensors[bias]))
-    return model.eval()
+    # channels-last: the CPU convolutions and the stem's max pool run faster on it, the outputs
+    # equal but for float rounding (bench/detector_layout.py)
+    return model.eval().to(memory_format=torch.channels_last)
 
 
 def cell_centres(height: int, width: int, stride: int) -> torch.Tensor:
@@ -441,7 +443,7 @@ class CocoDetector:
         with torch.inference_mode(), _restore_threads(threads):
             for start in range(0, len(batch), chunk):
                 x = torch.from_numpy(batch[start : start + chunk]).permute(0, 3, 1, 2)
-                outputs = self.model(x.contiguous())
+                outputs = self.model(x.contiguous(memory_format=torch.channels_last))
                 scores.append(torch.cat([s for s, _ in outputs], dim=1))
                 boxes.append(
                     torch.cat(
