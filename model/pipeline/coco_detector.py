@@ -86,6 +86,7 @@ WEIGHTS_SHA256 = "5d0e4f8c4eded666287330be03017d494787d35f523fd77ca23f59db984a4a
 ENV_PATH = "LLMI3D_COCO_DETECTOR_DIR"  # the folder holding both files; empty: no detector
 
 INPUT_SIDE = 416
+REFINE_SIDE = INPUT_SIDE  # the square input a zoomed re-read (`refine_batch`) is read at
 STRIDES = (8, 16, 32)
 BINS = 11  # reg_max + 1 distance bins per side
 LEAKY = 0.1
@@ -544,7 +545,7 @@ class CocoDetector:
         `Detector.refine`): the box of that window's detection of the same class overlapping the
         found one most (IoU ≥ NMS_IOU) at the highest score; the found one itself when there is
         none. The score stays the found one's."""
-        square = (INPUT_SIDE, INPUT_SIDE)
+        square = (REFINE_SIDE, REFINE_SIDE)
         reads = []
         for k, (image, detection) in enumerate(found):
             height, width = image.shape[:2]
