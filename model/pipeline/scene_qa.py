@@ -291,13 +291,14 @@ def may_be(
     to be read (`read_kinds`), the MAX_CANDIDATES highest-scoring vehicles whose detection may
     be one (`detection_categories`: a van is detected as a car or a truck), as a caption's are
     (`keep_candidates`); else those `of_category` gives. In order."""
+    if not read_kinds or category not in READ_KINDS_FOR:
+        return of_category(candidates, category)
     vehicles = [
         c for c in candidates if c.vehicle and category in detection_categories(c.detection)
     ]
-    if not read_kinds or category not in READ_KINDS_FOR or not vehicles:
+    if not vehicles:
         return of_category(candidates, category)
-    vehicles.sort(key=lambda c: -c.detection.score)
-    likeliest = {id(c) for c in vehicles[:MAX_CANDIDATES]}
+    likeliest = {id(c) for c in sorted(vehicles, key=lambda c: -c.detection.score)[:MAX_CANDIDATES]}
     return [c for c in candidates if id(c) in likeliest]
 
 
