@@ -244,14 +244,7 @@ def prepare_input(
     wanted = box is None or (box_estimate and estimable)
     if detector is not None and item.task == "ground" and wanted:
         detections = detector.detect(item.image)  # read once: the box and the ground
-        if estimable:
-            estimate = ground_from_detections(
-                detections,
-                check_K(item.K),
-                height,
-                ground_least_score(detector),
-                known_height=known,
-            )
+        estimate = image_ground(detections, check_K(item.K), height, plane, detector)
         if box is None:
             if item.point_2d is None:
                 found, plan = _caption_candidates(
@@ -612,14 +605,46 @@ def caption_candidates(
         return [memo[id(d)] for d in found]
 
     def read(d: Detection, text: str) -> PreparedInput:
-        boxed = dataclasses.replace(item, text=text, box_2d=d.box, point_2d=None, history=())
-        prepared = prepare_input(boxed, config, tokenizer)
-        return dataclasses.replace(prepared, detected=True, ground_estimate=estimate)
+        return detected_read(item, d.box, text, config, tokenizer, estimate)
 
     expression = parse_caption(item.text) if expression is None else expression
     plan = plan_caption(expression, detections, item.image, refine_all, read)
     found = None if top is None else refine_all([top])[0]
     return found, plan
+
+
+def detected_read(
+    item: GroundingInput,
+    box: tuple[float, float, float, float],
+    text: str,
+    config: LLMI3DConfig,
+    tokenizer: Tokenizer,
+    estimate: GroundEstimate | None,
+) -> PreparedInput:
+    """A detection's `box` of `item`'s image read as a box prompt for `text`, as every caption
+    and question candidate is read: the detector's box (`detected`: no client box for the
+    network's prompt), on the image's estimated ground (`image_ground`), if any."""
+    boxed = dataclasses.replace(item, text=text, box_2d=box, point_2d=None, history=())
+    prepared = prepare_input(boxed, config, tokenizer)
+    return dataclasses.replace(prepared, detected=True, ground_estimate=estimate)
+
+
+def image_ground(
+    detections: Sequence[Detection],
+    K: np.ndarray,
+    image_height: int,
+    plane: np.ndarray | None,
+    detector: Any,
+) -> GroundEstimate | None:
+    """The ground an image's `detections` give a request whose plane is `plane`
+    (`ground_from_detections`, at the detector's caption score): the whole plane where it
+    gives none, a rig's plane's pitch (its height held, `_rig_height`), and None for a rolled
+    plane, which a pitch alone cannot describe."""
+    known = None if plane is None else _rig_height(plane)
+    if plane is not None and known is None:
+        return None
+    least = ground_least_score(detector)
+    return ground_from_detections(detections, K, image_height, least, known_height=known)
 
 
 def _prompt_geometry(

@@ -59,7 +59,7 @@ from model.pipeline.detector import (
 )
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
-from model.pipeline.processor import GroundingInput
+from model.pipeline.processor import GroundingInput, check_K, detected_read, image_ground
 from model.pipeline.referring import (
     MAX_CANDIDATES,
     READ_KINDS_FOR,
@@ -383,7 +383,8 @@ class SceneQA:
         # Every object of a named category is a candidate, resolved by where it is, as a point
         # prompt says where: the point prompt's least score (chosen on synthetic scenes).
         least = prompt_least_score(detector, "point")
-        found = [d for d in detector.detect(item.image) if d.score >= least]
+        detections = detector.detect(item.image)
+        found = [d for d in detections if d.score >= least]
         wanted: set[str | None] = {c for t in turns for c in t.categories}
         is_need = turns[-1].question.kind == "need"
         region = self.grounder.region
@@ -426,15 +427,15 @@ class SceneQA:
             named[id(k)] or c.category or c.detection.label.lower()
             for k, c in zip(kept, keep, strict=True)
         ]
+        # Each candidate read as a caption's is (`detected_read`), on the ground its image's
+        # detections give, as a caption's candidates stand on it (`image_ground`).
+        scene = GroundingInput(image=item.image, K=item.K, text="", ground_plane=item.ground_plane)
+        plane = None if item.ground_plane is None else np.asarray(item.ground_plane, np.float64)
+        estimate = image_ground(detections, check_K(item.K), height, plane, detector)
+        grounder = self.grounder
         inputs = tuple(
-            self.grounder.prepare(
-                GroundingInput(
-                    image=item.image,
-                    K=item.K,
-                    text=text,
-                    box_2d=c.detection.box,
-                    ground_plane=item.ground_plane,
-                )
+            detected_read(
+                scene, c.detection.box, text, grounder.config, grounder.tokenizer, estimate
             )
             for c, text in zip(keep, texts, strict=True)
         )

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import re
 from collections.abc import Iterator
 from typing import Any
@@ -100,6 +101,27 @@ def test_the_same_question_gets_the_same_answer_over_every_transport(
     centre = ground["detections"][0]["box_3d"]["center"]
     for detections in (openai_ext["detections"], streamed_ext["detections"], ws["detections"]):
         assert detections[0]["box_3d"]["center"] == pytest.approx(centre)
+
+
+def test_a_question_about_an_object_uses_the_box_its_caption_grounds(
+    server: LiveServer, kitti_url: str
+) -> None:
+    """One reading of a candidate: the question's nearest car is the caption's, read as the
+    detector's box on the ground the frame's detections give (`depth_sources`), at the same
+    3D centre; the answer's distance is that box's."""
+    caption = {"image": kitti_url, "camera": KITTI_K, "prompt": {"text": "the nearest car"}}
+    with server.client() as client:
+        r = client.post("/ground", json=caption)
+    assert r.status_code == 200, r.text
+    grounded = r.json()["detections"][0]["box_3d"]
+    answered = ground_vqa(server, kitti_url, QUESTION)
+    box = answered["detections"][0]["box_3d"]
+    assert box["center"] == pytest.approx(grounded["center"], rel=1e-4, abs=1e-4)
+    assert box["size"] == pytest.approx(grounded["size"], rel=1e-4, abs=1e-4)
+    sources = answered["detections"][0]["depth_sources"]
+    assert {"detector", "ground_plane_estimated"} <= set(sources)
+    metres = float(re.search(r"(\d+\.\d) m", answered["answer"]).group(1))  # type: ignore[union-attr]
+    assert metres == pytest.approx(math.dist((0.0, 0.0, 0.0), box["center"]), abs=0.051)
 
 
 def test_a_follow_up_refers_to_the_earlier_turns_object_over_ws_and_openai(
