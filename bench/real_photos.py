@@ -363,7 +363,6 @@ def referring(grounder: Any, samples: Sequence[GroundingSample]) -> dict[str, An
     """The `--prompt referring` rows (module docstring) for captioned `samples`."""
     import dataclasses
 
-    from model.pipeline.referring import resolve_plan
     from model.training.evaluate import grounding_input
 
     if grounder.detector is None:
@@ -379,18 +378,19 @@ def referring(grounder: Any, samples: Sequence[GroundingSample]) -> dict[str, An
         today.append(old)
         today_right.append(_iou_2d(item.box_2d, truth) >= 0.5)
         plan = item.referring
-        reads = list(plan.reads) if plan is not None else []
-        predictions = grounder.ground(reads) if reads else []
-        resolution, order = resolve_plan(plan, predictions)
-        chosen.append(predictions[order[0]] if order else None)
-        box = plan.detections[order[0]].box if order else None
+        (pred,) = grounder.ground([item])
+        resolution = dict(pred.resolution or {})
+        chosen.append(pred if pred.found else None)
+        box = resolution.pop("box_2d", None) if pred.found else None  # the chosen one's 2D box
         rows_right.append(_iou_2d(box, truth) >= 0.5)
-        recall.append(any(_iou_2d(d.box, truth) >= 0.5 for d in plan.detections))
+        recall.append(
+            plan is not None and any(_iou_2d(d.box, truth) >= 0.5 for d in plan.detections)
+        )
         explained.append(
             {
                 "caption": s.text,
                 "image": s.scene.image_id,
-                **resolution.as_dict(),
+                **resolution,
                 "right_object": rows_right[-1],
             }
         )

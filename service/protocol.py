@@ -259,6 +259,9 @@ class Resolution(BaseModel):
     n_candidates: int  # how many of the category were found and grounded
     reason: str | None = None  # why nothing was chosen (then `detections` is empty)
     note: str | None = None  # how a tie or an unread colour was settled
+    # The 2D box (x1, y1, x2, y2, image pixels) the chosen object's 3D box was fitted to: the
+    # detector's, read again zoomed around it.
+    box_2d: tuple[float, float, float, float] | None = None
 
     @model_serializer(mode="wrap")
     def _drop_none(self, handler: SerializerFunctionWrapHandler) -> dict[str, Any]:

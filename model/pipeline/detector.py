@@ -382,6 +382,8 @@ class Detector:
         side = max(1, min(round(REFINE_ZOOM * max(x2 - x1, y2 - y1)), width, height))
         x = int(np.clip(round((x1 + x2 - side) / 2), 0, width - side))
         y = int(np.clip(round((y1 + y2 - side) / 2), 0, height - side))
+        if found.label not in LABELS:  # a composed one (`riders`) or another's: as it is
+            return found
         boxes, classes, scores = self._read(image, (x, y, side, side))
         same = classes == LABELS.index(found.label)  # (N,)
         overlap = box_iou_2d(
@@ -473,13 +475,18 @@ def prompted_box(
 
 
 def refine_all(detector: Any, image: np.ndarray, found: Sequence[Detection]) -> list[Detection]:
-    """Each of `found` (detections in `image`) read again zoomed (`refine`): in one
-    `refine_batch` where the detector reads in batches (the COCO one), else one by one."""
-    if not found:
+    """Each of `found` (detections in `image`) read again zoomed (`refine_pairs`)."""
+    return refine_pairs(detector, [(image, d) for d in found])
+
+
+def refine_pairs(detector: Any, pairs: Sequence[tuple[np.ndarray, Detection]]) -> list[Detection]:
+    """Each (image, detection) read again zoomed (`refine`): all in one `refine_batch` where
+    the detector reads in batches (the COCO one), else one by one."""
+    if not pairs:
         return []
     if hasattr(detector, "refine_batch"):
-        return list(detector.refine_batch([(image, d) for d in found]))
-    return [detector.refine(image, d) for d in found]
+        return list(detector.refine_batch(pairs))
+    return [detector.refine(image, d) for image, d in pairs]
 
 
 def prompt_least_score(detector: Any, kind: str) -> float:

@@ -58,7 +58,7 @@ from model.network.inputs import PreparedInput
 from model.network.llmi3d import LLMI3D
 from model.network.lora import merge_lora
 from model.network.tokenizer import Tokenizer
-from model.pipeline.detector import Detector, batch_detection
+from model.pipeline.detector import Detection, Detector, batch_detection, refine_pairs
 from model.pipeline.detectors import load_detector
 from model.pipeline.generation import GenerationMixin
 from model.pipeline.imagenet_kinds import classify
@@ -68,13 +68,32 @@ from model.pipeline.processor import (
     ESTIMATE_GROUND_FOR_BOXES,
     GroundingInput,
     detect_pending,
+    detected_read,
+    moved_to,
     prepare_input,
     share_ground,
 )
-from model.pipeline.referring import ReferringPlan, resolve_plan
+from model.pipeline.referring import (
+    SAME_OBJECT_IOU,
+    ReferringPlan,
+    Resolution,
+    box_overlap,
+    resolve_plan,
+)
 from model.pipeline.region_reader import BINS, RegionModel, load_region, yaw_hypotheses
 
 logger = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class CaptionChoice:
+    """A caption resolved among its candidates (`Grounder.choose`)."""
+
+    resolution: Resolution
+    order: list[int]  # the candidates to return, the chosen first (empty: none is)
+    predictions: list[Box3DPrediction]  # each candidate's box, the chosen one's read again
+    detection: Detection | None  # the chosen candidate's 2D box, read again zoomed
+
 
 # Config fields that change no weight and may differ from the card at inference time.
 INFERENCE_SETTINGS = ("dense_window", "query_region")
@@ -264,13 +283,110 @@ class Grounder(GenerationMixin):
                 )
             spans.append((len(rows), len(reads) or 1))
             rows += reads or (item,)
-        predictions = self._ground_rows(rows)
+        heads = self._heads(rows)
+        predictions = self._ground_text(rows) if heads is None else self._geometry(rows, heads)
+        captions = [i for i, item in enumerate(batch) if item.referring is not None]
+        choices = iter(
+            self._choose(
+                [batch[i].referring for i in captions],  # type: ignore[misc]
+                [rows[spans[i][0] : sum(spans[i])] for i in captions],
+                [predictions[spans[i][0] : sum(spans[i])] for i in captions],
+                None if heads is None else [heads[spans[i][0] : sum(spans[i])] for i in captions],
+            )
+        )
         return [
-            self._resolved(item, predictions[start : start + n])
+            self._resolved(item, next(choices))
             if item.referring is not None
             else predictions[start]
-            for item, (start, n) in zip(batch, spans, strict=True)
+            for item, (start, _) in zip(batch, spans, strict=True)
         ]
+
+    def _choose(
+        self,
+        plans: Sequence[ReferringPlan],
+        reads: Sequence[Sequence[PreparedInput]],
+        predictions: Sequence[Sequence[Box3DPrediction]],
+        heads: Sequence[Sequence[Box3DPrediction]] | None = None,
+    ) -> list[CaptionChoice]:
+        """Each caption plan resolved on its reads' boxes (`resolve_plan`: the candidates as
+        the whole image's read found them); then each chosen candidate alone read again zoomed
+        (`refine_pairs`, all of them in one detector call) and, where that moved its box, its
+        box fitted again to the zoomed box (`_refit`): the box returned is the zoomed read's,
+        the others stand as read. The choice is not revisited on the new box. `heads`: each
+        read's box from the heads before the prompt geometry (`_heads`); without them the
+        moved reads go through the network again."""
+        resolved = [
+            resolve_plan(plan, boxes if plan.reads else [])
+            for plan, boxes in zip(plans, predictions, strict=True)
+        ]
+        again = [
+            k
+            for k, (plan, (_, order)) in enumerate(zip(plans, resolved, strict=True))
+            if order and plan.image is not None and self.detector is not None
+        ]
+        found = [plans[k].detections[resolved[k][1][0]] for k in again]
+        # Requests of one image share its detections (`detect_pending`): each detection is
+        # read again once, and each distinct read of it grounded once.
+        pairs = {id(d): (plans[k].image, d) for k, d in zip(again, found, strict=True)}
+        zoomed = dict(zip(pairs, refine_pairs(self.detector, list(pairs.values())), strict=True))
+        # A re-read onto another candidate's object keeps the whole image's box: the caption
+        # chose this object, not that one.
+        refined = [
+            d if _onto_another(zoomed[id(d)], d, plans[k].detections) else zoomed[id(d)]
+            for k, d in zip(again, found, strict=True)
+        ]
+        rows: dict[tuple[object, ...], tuple[PreparedInput, Box3DPrediction | None]] = {}
+        keys: dict[int, tuple[object, ...]] = {}
+        for k, d, old in zip(again, refined, found, strict=True):
+            if d.box == old.box:
+                continue
+            index = resolved[k][1][0]
+            read = reads[k][index]
+            keys[k] = key = (id(old), *_read_key(read))
+            if key not in rows:
+                image = plans[k].image
+                assert image is not None
+                rows[key] = (
+                    (self._read_again(read, image, d), None)
+                    if heads is None
+                    else (moved_to(read, image, d.box), heads[k][index])
+                )
+        by_key = dict(zip(rows, self._refit(list(rows.values())), strict=True))
+        boxes = {k: by_key[key] for k, key in keys.items()}
+        detections = dict(zip(again, refined, strict=True))
+        out = []
+        for k, ((resolution, order), grounded) in enumerate(
+            zip(resolved, predictions, strict=True)
+        ):
+            grounded = list(grounded)
+            if k in boxes:
+                grounded[order[0]] = boxes[k]
+            out.append(CaptionChoice(resolution, order, grounded, detections.get(k)))
+        return out
+
+    def _refit(
+        self, rows: Sequence[tuple[PreparedInput, Box3DPrediction | None]]
+    ) -> list[Box3DPrediction]:
+        """Each (read, heads' box) grounded: the heads' box with the read's prompt geometry
+        (`use_prompt_geometry`), or where there is none, the read through the network."""
+        fitted = [(read, box) for read, box in rows if box is not None]
+        full = [read for read, box in rows if box is None]
+        again = iter(
+            self._geometry([r for r, _ in fitted], [b for _, b in fitted]) if fitted else []
+        )
+        forward = iter(self._ground_rows(full) if full else [])
+        return [next(again) if box is not None else next(forward) for _, box in rows]
+
+    def _read_again(
+        self, read: PreparedInput, image: np.ndarray, found: Detection
+    ) -> PreparedInput:
+        """`read` (a caption candidate's box prompt) on `found`'s box instead, its visual
+        prompt drawn again."""
+        plane = None if read.ground_plane is None else tuple(float(v) for v in read.ground_plane)
+        item = GroundingInput(image=image, K=read.K_image, text=read.label, ground_plane=plane)
+        return detected_read(
+            item, found.box, read.label, self.config, self.tokenizer, read.ground_estimate
+        )
 
     def detect_pending(self, batch: list[PreparedInput]) -> list[PreparedInput]:
         """The batch's pending prompts' 2D boxes and caption candidates
@@ -304,32 +420,42 @@ class Grounder(GenerationMixin):
         return out
 
     @staticmethod
-    def _resolved(item: PreparedInput, predictions: list[Box3DPrediction]) -> Box3DPrediction:
+    def _resolved(item: PreparedInput, choice: CaptionChoice) -> Box3DPrediction:
         """A caption's box from its candidates' boxes (or, with none, its own marked not
         found)."""
-        plan = item.referring
-        resolution, order = resolve_plan(plan, predictions if plan.reads else [])
-        explained = resolution.as_dict()
-        if not order:
+        explained = choice.resolution.as_dict()
+        if choice.detection is not None:  # the 2D box the chosen object was grounded from
+            explained["box_2d"] = choice.detection.box
+        if not choice.order:
             return dataclasses.replace(
-                predictions[0], label=item.label, resolution=explained, found=False
+                choice.predictions[0], label=item.label, resolution=explained, found=False
             )
-        chosen, *others = (predictions[i] for i in order)
+        chosen, *others = (choice.predictions[i] for i in choice.order)
         return dataclasses.replace(
             chosen, label=item.label, resolution=explained, alternatives=tuple(others)
         )
 
     def _ground_rows(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
         """One box per prepared row (the forward pass, then the prompt geometry)."""
+        heads = self._heads(batch)
+        return self._ground_text(batch) if heads is None else self._geometry(batch, heads)
+
+    def _heads(self, batch: list[PreparedInput]) -> list[Box3DPrediction] | None:
+        """Each row's box as the heads decode it (the forward pass), before the prompt
+        geometry; None where the boxes are generated as text (`_ground_text`)."""
         if self.config.box_decoding == "text":
-            return self._ground_text(batch)
+            return None
         with self._inference():
             b = self.model.collate(batch)
             heads = self.model(b)["heads"]
             boxes = self._decode(heads, b.K)
-        predictions = [self._prediction(item, boxes, i, item.label) for i, item in enumerate(batch)]
+        return [self._prediction(item, boxes, i, item.label) for i, item in enumerate(batch)]
+
+    def _geometry(
+        self, batch: list[PreparedInput], heads: list[Box3DPrediction]
+    ) -> list[Box3DPrediction]:
         with torch.inference_mode():  # float64 geometry: no autocast
-            return self.use_prompt_geometry(batch, predictions)
+            return self.use_prompt_geometry(batch, heads)
 
     def use_prompt_geometry(
         self, batch: list[PreparedInput], predictions: list[Box3DPrediction]
@@ -557,6 +683,21 @@ class Grounder(GenerationMixin):
             zeros["rotation"] = torch.tensor([[1.0, 0, 0, 0, 1, 0]])
         boxes = self._decode(zeros, torch.from_numpy(item.K)[None])
         return self._prediction(item, boxes, 0, item.label)
+
+
+def _read_key(read: PreparedInput) -> tuple[object, ...]:
+    """What a caption candidate's read depends on besides its box: its text, image,
+    intrinsics and ground."""
+    plane = None if read.ground_plane is None else read.ground_plane.tobytes()
+    return (read.label, read.image_key, read.K_image.tobytes(), plane, read.ground_estimate)
+
+
+def _onto_another(refined: Detection, found: Detection, candidates: Sequence[Detection]) -> bool:
+    """Whether `found` read again as `refined` lies on another of `candidates` (the same
+    object by SAME_OBJECT_IOU)."""
+    return any(
+        c is not found and box_overlap(refined.box, c.box) >= SAME_OBJECT_IOU for c in candidates
+    )
 
 
 def _unread_kinds(plan: ReferringPlan | None) -> bool:

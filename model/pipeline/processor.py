@@ -299,8 +299,9 @@ def detect_pending(
 ) -> list[PreparedInput]:
     """`batch` with every `pending` prompt's 2D box looked for, in two batched detector calls:
     ALL their images in one `detector.detect_batch`, then every box to read again (a point
-    prompt's chosen detection, `prompt_choice`; a caption's candidates, `keep_candidates`, and
-    its top detection) in one `refine_batch`. A caption is then planned as `prepare_input`
+    prompt's chosen detection, `prompt_choice`; a caption's top detection where it has no
+    candidates: its candidates are read again once it is resolved, `Grounder.choose`) in one
+    `refine_batch`. A caption is then planned as `prepare_input`
     plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
     `prepare_input` makes it; where the request gave no ground plane (or a rig's: its pitch),
     each image's detections
@@ -341,10 +342,10 @@ def detect_pending(
         if p.point_2d is not None:
             chosen[k] = found = prompt_choice(detector, detections[k], p.text, p.point_2d)
             wanted = [] if found is None else [found]
-        else:
+        else:  # its candidates are read again once it is resolved; only a lone pick here
             top = choose_detection(scored[k], p.text)
-            kept = keep_candidates(expressions[k], scored[k])
-            wanted = [d for d, _ in kept] + ([] if top is None else [top])
+            alone = top is not None and not keep_candidates(expressions[k], scored[k])
+            wanted = [top] if alone else []
         for d in wanted:
             if id(d) not in found_indoors:
                 to_refine[id(d)] = (p.image, d)
@@ -352,7 +353,7 @@ def detect_pending(
     refined |= found_indoors
 
     def already(found: Sequence[Detection]) -> list[Detection]:
-        return [refined[id(d)] for d in found]
+        return [refined.get(id(d), d) for d in found]
 
     ground_least = ground_least_score(detector)
     shared = prompt_boxes(batch) if share else {}
@@ -589,27 +590,22 @@ def caption_candidates(
     expression: ReferringExpression | None = None,
 ) -> tuple[Detection | None, ReferringPlan]:
     """A caption's detections (those above the caption score): the one today's rule picks
-    (`choose_detection`: the top-scoring of its category, refined) and the plan that grounds
-    every candidate as a box prompt (`model.pipeline.referring.plan_caption`); `refine` reads a
-    list of detections again (zoomed) in one call, and each detection is refined at most once.
+    (`choose_detection`: the top-scoring of its category) and the plan that grounds every
+    candidate as a box prompt (`model.pipeline.referring.plan_caption`). The candidates stand
+    as the whole image's read found them: the one the caption resolves to is read again
+    zoomed after its resolution (`Grounder.choose`). Only where the plan has no candidate
+    does today's pick stand for the caption, and then `refine` reads it again (zoomed) here.
     A detector that reads a whole batch at once gives its detections of the image here too;
     `estimate` is the image's estimated ground plane, which every candidate's box then uses;
     `expression` the caption already parsed (`parse_caption`), if it was."""
     top = choose_detection(detections, item.text)
-    memo: dict[int, Detection] = {}
-
-    def refine_all(found: Sequence[Detection]) -> list[Detection]:
-        """Refine what is not refined yet in one call, the top detection with the first."""
-        new = {id(d): d for d in (*found, *(() if top is None else (top,))) if id(d) not in memo}
-        memo.update(zip(new, refine(list(new.values())), strict=True))
-        return [memo[id(d)] for d in found]
 
     def read(d: Detection, text: str) -> PreparedInput:
         return detected_read(item, d.box, text, config, tokenizer, estimate)
 
     expression = parse_caption(item.text) if expression is None else expression
-    plan = plan_caption(expression, detections, item.image, refine_all, read)
-    found = None if top is None else refine_all([top])[0]
+    plan = plan_caption(expression, detections, item.image, read)
+    found = top if top is None or plan.reads else refine([top])[0]
     return found, plan
 
 
@@ -627,6 +623,14 @@ def detected_read(
     boxed = dataclasses.replace(item, text=text, box_2d=box, point_2d=None, history=())
     prepared = prepare_input(boxed, config, tokenizer)
     return dataclasses.replace(prepared, detected=True, ground_estimate=estimate)
+
+
+def moved_to(
+    read: PreparedInput, image: np.ndarray, box: tuple[float, float, float, float]
+) -> PreparedInput:
+    """`read` (a box prompt on `image`) with its prompt geometry on `box` instead: the box, its
+    region crop and numbers; the network's inputs (its visual prompt) as they were."""
+    return replace(read, **_prompt_geometry(image, read.K_image, box, None, read.label))
 
 
 def image_ground(

@@ -416,6 +416,9 @@ class ReferringPlan:
     kind_crops: tuple[np.ndarray | None, ...] = ()
     kinds: tuple[dict[str, float] | None, ...] = ()
     image_width: float | None = None  # pixels: the middle column a side is counted from
+    # The (H, W, 3) uint8 RGB image, where the chosen candidate is read again zoomed once the
+    # caption is resolved (`Grounder.choose`); None: the candidates' boxes stand as they are.
+    image: np.ndarray | None = None
 
 
 def keep_candidates(
@@ -445,20 +448,17 @@ def plan_caption(
     expression: ReferringExpression,
     detections: Sequence[Detection],
     image: np.ndarray,
-    refine: Callable[[Sequence[Detection]], list[Detection]],
     read: Callable[[Detection, str], PreparedInput],
 ) -> ReferringPlan:
-    """The caption's candidates (`keep_candidates`), all refined in one call (`refine`), each
-    crop's colour read when the caption names a colour, and grounded by `read(detection, text)`:
-    a box prompt on the detection's box, with the text "the <category>" it was kept for."""
-    kept = keep_candidates(expression, detections)
-    refined = distinct_objects(
-        list(zip(refine([d for d, _ in kept]), [name for _, name in kept], strict=True))
-    )
+    """The caption's candidates (`keep_candidates`), each crop's colour read when the caption
+    names a colour, and grounded by `read(detection, text)`: a box prompt on the detection's
+    box as the whole image's read found it, with the text "the <category>" it was kept for.
+    Only the candidate the caption resolves to is read again zoomed (`Grounder.choose`)."""
+    kept = keep_candidates(expression, detections)  # one per object (SAME_OBJECT_IOU)
     colours = tuple(
-        crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in refined
+        crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in kept
     )
-    found = tuple(d for d, _ in refined)
+    found = tuple(d for d, _ in kept)
     crops: tuple[np.ndarray | None, ...] = ()
     if reads_kinds(expression) and any(is_vehicle(d) for d in found):
         vehicles = iter(kind_crops(image, [d.box for d in found if is_vehicle(d)]))
@@ -466,23 +466,12 @@ def plan_caption(
     return ReferringPlan(
         expression=expression,
         detections=found,
-        reads=tuple(read(d, f"the {name}") for d, name in refined),
+        reads=tuple(read(d, f"the {name}") for d, name in kept),
         colours=colours,
         kind_crops=crops,
         image_width=float(image.shape[1]),
+        image=image,
     )
-
-
-def distinct_objects(found: list[tuple[Detection, str]]) -> list[tuple[Detection, str]]:
-    """`found` (refined detections, each with its category) less each one that overlaps a
-    higher-scoring one at SAME_OBJECT_IOU: two detections that were apart can be read again
-    (zoomed) onto the same object, which must not count twice in "the second from the left"."""
-    kept: list[tuple[Detection, str]] = []
-    for d, name in sorted(found, key=lambda f: -f[0].score):
-        if not any(box_overlap(d.box, k.box) >= SAME_OBJECT_IOU for k, _ in kept):
-            kept.append((d, name))
-    order = {id(d): i for i, (d, _) in enumerate(found)}
-    return sorted(kept, key=lambda f: order[id(f[0])])
 
 
 def reads_kinds(expression: ReferringExpression) -> bool:

@@ -36,7 +36,13 @@ from model.pipeline.coco_detector import (
     project_category,
     read_graph_weights,
 )
-from model.pipeline.detector import Detection, choose_detection, prompted_box, riders
+from model.pipeline.detector import (
+    Detection,
+    choose_detection,
+    prompt_choice,
+    prompted_box,
+    riders,
+)
 from model.pipeline.grounder import Grounder
 from model.pipeline.processor import GroundingInput, detect_pending
 from tests.model.test_inference import intrinsics
@@ -312,17 +318,19 @@ def test_a_batch_of_captions_is_detected_in_one_call_when_grounded() -> None:
     assert [i.pending is not None for i in items] == [True, True, True, False]
     assert not any(i.detected for i in items) and coco.detect_calls == []
     predictions = grounder.ground(items)
-    # One batched call each: every image read once (the three prompts' one image), every box
-    # to read again (the point's detection, the caption's candidates and its top one) zoomed
-    # in one call.
-    assert coco.detect_calls == [1] and len(coco.refine_calls) == 1 and coco.refine_calls[0] >= 2
+    # One batched call each: every image read once (the three prompts' one image), the point's
+    # detection read again zoomed before the forward, the caption's chosen candidate after it.
+    assert coco.detect_calls == [1] and coco.refine_calls == [1, 1]
     assert [p.depth_sources[-1] == "detector" for p in predictions] == [True, True, False, False]
-    # The same boxes as detecting each prompt alone (`prompted_box`, model/pipeline/detector.py).
+    # The same boxes as detecting each prompt alone (`prompted_box`, model/pipeline/detector.py;
+    # a caption with candidates keeps its top detection as the whole image's read found it).
     resolved = detect_pending(items, coco, grounder.config, grounder.tokenizer)
-    for prompt, item in zip(prompts[:2], resolved[:2], strict=True):
-        alone = prompted_box(coco, frame, prompt.text, prompt.point_2d)
-        assert alone is not None and item.detected
-        np.testing.assert_allclose(item.box_2d, alone.box, atol=1e-4)
+    point_alone = prompted_box(coco, frame, "that", point)
+    assert point_alone is not None and resolved[1].detected
+    np.testing.assert_allclose(resolved[1].box_2d, point_alone.box, atol=1e-4)
+    top = prompt_choice(coco, coco.detect(frame), "the car on the left", None)
+    assert top is not None and resolved[0].detected
+    np.testing.assert_allclose(resolved[0].box_2d, top.box, atol=1e-4)
     assert resolved[0].referring is not None and len(resolved[0].referring.reads) >= 2
     assert iou(resolved[1].box_2d, car) >= 0.5  # the point's car
     assert resolved[2].box_2d is None and not resolved[2].detected

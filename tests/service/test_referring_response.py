@@ -50,7 +50,12 @@ async def test_the_response_says_how_it_was_chosen(grounder: Grounder) -> None:
         )
     assert chosen.status_code == missing.status_code == boxed.status_code == 200, chosen.text
     body = chosen.json()
-    assert body["resolution"] == {"category": "car", "relation": "leftmost", "n_candidates": 3}
+    assert body["resolution"] == {
+        "category": "car",
+        "relation": "leftmost",
+        "n_candidates": 3,
+        "box_2d": list(LEFT),  # the 2D box its 3D box was fitted to
+    }
     assert len(body["detections"]) == 3
     first = body["detections"][0]["bbox_2d"]
     assert abs((first[0] + first[2]) / 2 - (LEFT[0] + LEFT[2]) / 2) < 20  # the leftmost first

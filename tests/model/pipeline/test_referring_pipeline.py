@@ -8,7 +8,7 @@ import pytest
 
 from model.pipeline.detector import Detection, project_category
 from model.pipeline.grounder import Grounder
-from model.pipeline.processor import GroundingInput
+from model.pipeline.processor import GroundingInput, detected_read
 from model.pipeline.referring import MAX_CANDIDATES
 from tests.model.test_inference import image, intrinsics, projected_box_iou
 
@@ -135,7 +135,40 @@ def test_candidates_are_capped() -> None:
     g.detector = FixedDetector(many)  # type: ignore[assignment]
     item = g.prepare(GroundingInput(image(480, 640, 1), K, "the leftmost car"))
     assert len(item.referring.reads) == MAX_CANDIDATES
-    assert g.detector.refined == MAX_CANDIDATES  # the top box's refinement is shared
+    assert g.detector.refined == 0  # no candidate is read again before the caption is resolved
+    g.ground([item])
+    assert g.detector.refined == 1  # the chosen one alone
+
+
+class ZoomingDetector(FixedDetector):
+    """Its zoomed read finds each object's box 10 px narrower on each side."""
+
+    def refine(self, image: np.ndarray, found: Detection) -> Detection:
+        self.refined += 1
+        x1, y1, x2, y2 = found.box
+        return Detection(
+            (x1 + 10, y1 + 5, x2 - 10, y2 - 5), found.label, found.category, found.score
+        )
+
+
+def test_only_the_chosen_candidate_is_read_again_and_its_box_is_that_reads() -> None:
+    g = Grounder.from_pretrained("tiny")
+    g.detector = ZoomingDetector(DETECTIONS)  # type: ignore[assignment]
+    item = g.prepare(GroundingInput(image(480, 640, 1), K, "the car on the far left"))
+    (pred,) = g.ground([item])
+    assert g.detector.refined == 1
+    assert pred.resolution["relation"] == "leftmost" and len(pred.alternatives) == 2
+    zoomed = (LEFT[0] + 10, LEFT[1] + 5, LEFT[2] - 10, LEFT[3] - 5)
+    caption = GroundingInput(image(480, 640, 1), K, "the car on the far left")
+    read = detected_read(caption, zoomed, "the car", g.config, g.tokenizer, item.ground_estimate)
+    (alone,) = g.ground([read])  # the zoomed box read from scratch, as a candidate is
+    # The heads' read of the whole image's box, fitted to the zoomed box: within a millimetre.
+    np.testing.assert_allclose(pred.center, alone.center, atol=1e-3)
+    np.testing.assert_allclose(pred.size, alone.size, atol=1e-3)
+    assert pred.resolution["box_2d"] == zoomed
+    first = g.ground(list(item.referring.reads))  # every candidate as the whole image's read
+    assert not np.allclose(first[1].center, pred.center)  # LEFT, moved by the re-read
+    assert [a.center for a in pred.alternatives] == [first[0].center, first[2].center]
 
 
 def test_points_and_box_prompts_make_no_plan(grounder: Grounder) -> None:
@@ -168,7 +201,7 @@ def test_one_object_under_two_labels_is_one_candidate() -> None:
 
 
 class ConvergingDetector(FixedDetector):
-    """Reads two apart detections again onto one object (as a zoomed re-read can)."""
+    """Reads a detection again onto another object (as a zoomed re-read can)."""
 
     def refine(self, image: np.ndarray, found: Detection) -> Detection:
         self.refined += 1
@@ -177,18 +210,20 @@ class ConvergingDetector(FixedDetector):
         return found
 
 
-NEAR_LEFT = (100.0, 180.0, 300.0, 320.0)  # IoU 0.45 with LEFT: apart before the re-read
+NEAR_LEFT = (100.0, 180.0, 300.0, 320.0)  # IoU 0.45 with LEFT: two objects
 
 
-def test_two_detections_read_again_onto_one_object_are_one_candidate() -> None:
+def test_a_chosen_candidate_read_again_onto_another_keeps_its_own_box() -> None:
     g = Grounder.from_pretrained("tiny")
     apart = [found(LEFT, "Car", 0.8), found(NEAR_LEFT, "Car", 0.75), found(RIGHT, "Car", 0.7)]
     g.detector = ConvergingDetector(apart)  # type: ignore[assignment]
     item = g.prepare(GroundingInput(image(480, 640, 1), K, "the second car from the left"))
-    assert [d.box for d in item.referring.detections] == [LEFT, RIGHT]
+    assert [d.box for d in item.referring.detections] == [LEFT, NEAR_LEFT, RIGHT]
     (pred,) = g.ground([item])
-    overlaps = {b: projected_box_iou(pred, K, b, WH) for b in (LEFT, RIGHT)}
-    assert max(overlaps, key=overlaps.__getitem__) == RIGHT
+    assert g.detector.refined == 1
+    assert pred.resolution["box_2d"] == NEAR_LEFT  # not read onto LEFT, which is the first
+    (alone,) = g.ground([item.referring.reads[1]])  # NEAR_LEFT's own read
+    np.testing.assert_allclose(pred.center, alone.center, atol=1e-5)
 
 
 def test_a_caption_that_names_nothing_grounds_no_candidate(grounder: Grounder) -> None:
