@@ -456,7 +456,8 @@
     const category = how.category || "object";
     if (how.reason) return ` Not found among ${how.n_candidates} ${category} candidate(s): ${how.reason}`;
     const note = how.note ? ` (${how.note})` : "";
-    return ` Chosen: #1, the ${how.relation} of ${how.n_candidates} ${category} candidate(s)${note}; the others follow.`;
+    const box = how.box_2d ? `, fitted to the 2D box (${how.box_2d.map(Math.round).join(", ")}) px` : "";
+    return ` Chosen: #1, the ${how.relation} of ${how.n_candidates} ${category} candidate(s)${box}${note}; the others follow.`;
   }
 
   function showResponse(body) {

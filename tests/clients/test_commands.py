@@ -160,6 +160,13 @@ def test_the_cli_says_how_a_caption_was_chosen_or_why_nothing_was() -> None:
     assert describe_resolution(chosen) == (
         "chosen: 1. the 2nd from the left of 4 car candidate(s) (the others follow)"
     )
+    boxed = Resolution(
+        category="car", relation="nearest", n_candidates=3, box_2d=(10.2, 20.0, 110.7, 90.0)
+    )
+    assert describe_resolution(boxed) == (
+        "chosen: 1. the nearest of 3 car candidate(s), fitted to the 2D box (10, 20, 111, 90) px"
+        " (the others follow)"
+    )
     missing = Resolution(
         category="bus", relation="nearest", n_candidates=0, reason="no bus was detected"
     )
