@@ -277,12 +277,9 @@ def describe_resolution(how: Any) -> str:
     if how.reason is not None:
         return f"not found ({how.n_candidates} {category} candidate(s)): {how.reason}"
     note = f"; {how.note}" if how.note else ""
-    box = getattr(how, "box_2d", None)
-    fitted = (
-        ""
-        if box is None
-        else ", fitted to the 2D box ({}) px".format(", ".join(f"{v:.0f}" for v in box))
-    )
+    fitted = ""
+    if how.box_2d is not None:
+        fitted = ", fitted to the 2D box ({:.0f}, {:.0f}, {:.0f}, {:.0f}) px".format(*how.box_2d)
     return (
         f"chosen: 1. the {how.relation} of {how.n_candidates} {category} candidate(s)"
         f"{fitted} (the others follow){note}"

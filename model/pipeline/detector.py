@@ -377,13 +377,13 @@ class Detector:
         where a small object fills a quarter of the model's input: the box of the window's
         detection of the same class that overlaps `found` most (IoU ≥ NMS_IOU) at the highest
         score; `found` itself when there is none. The score stays `found`'s."""
+        if found.label not in LABELS:  # a composed one (`riders`) or another's: as it is
+            return found
         height, width = image.shape[:2]
         x1, y1, x2, y2 = found.box
         side = max(1, min(round(REFINE_ZOOM * max(x2 - x1, y2 - y1)), width, height))
         x = int(np.clip(round((x1 + x2 - side) / 2), 0, width - side))
         y = int(np.clip(round((y1 + y2 - side) / 2), 0, height - side))
-        if found.label not in LABELS:  # a composed one (`riders`) or another's: as it is
-            return found
         boxes, classes, scores = self._read(image, (x, y, side, side))
         same = classes == LABELS.index(found.label)  # (N,)
         overlap = box_iou_2d(

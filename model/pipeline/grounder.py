@@ -87,7 +87,7 @@ logger = logging.getLogger(__name__)
 
 @dataclasses.dataclass(frozen=True)
 class CaptionChoice:
-    """A caption resolved among its candidates (`Grounder.choose`)."""
+    """A caption resolved among its candidates (`Grounder._choose`)."""
 
     resolution: Resolution
     order: list[int]  # the candidates to return, the chosen first (empty: none is)
@@ -283,8 +283,7 @@ class Grounder(GenerationMixin):
                 )
             spans.append((len(rows), len(reads) or 1))
             rows += reads or (item,)
-        heads = self._heads(rows)
-        predictions = self._ground_text(rows) if heads is None else self._geometry(rows, heads)
+        predictions, heads = self._grounded(rows)
         captions = [i for i, item in enumerate(batch) if item.referring is not None]
         choices = iter(
             self._choose(
@@ -313,8 +312,8 @@ class Grounder(GenerationMixin):
         (`refine_pairs`, all of them in one detector call) and, where that moved its box, its
         box fitted again to the zoomed box (`_refit`): the box returned is the zoomed read's,
         the others stand as read. The choice is not revisited on the new box. `heads`: each
-        read's box from the heads before the prompt geometry (`_heads`); without them the
-        moved reads go through the network again."""
+        read's box from the heads before the prompt geometry (`_heads`); without them (boxes
+        decoded as text) the moved reads go through the network again."""
         resolved = [
             resolve_plan(plan, boxes if plan.reads else [])
             for plan, boxes in zip(plans, predictions, strict=True)
@@ -335,23 +334,31 @@ class Grounder(GenerationMixin):
             d if _onto_another(zoomed[id(d)], d, plans[k].detections) else zoomed[id(d)]
             for k, d in zip(again, found, strict=True)
         ]
-        rows: dict[tuple[object, ...], tuple[PreparedInput, Box3DPrediction | None]] = {}
+        rows: dict[tuple[object, ...], PreparedInput] = {}
+        fitted_from: list[Box3DPrediction] = []  # each row's heads' box, where there are heads
         keys: dict[int, tuple[object, ...]] = {}
         for k, d, old in zip(again, refined, found, strict=True):
             if d.box == old.box:
                 continue
             index = resolved[k][1][0]
-            read = reads[k][index]
+            read, image = reads[k][index], plans[k].image
+            assert image is not None
             keys[k] = key = (id(old), *_read_key(read))
-            if key not in rows:
-                image = plans[k].image
-                assert image is not None
-                rows[key] = (
-                    (self._read_again(read, image, d), None)
-                    if heads is None
-                    else (moved_to(read, image, d.box), heads[k][index])
-                )
-        by_key = dict(zip(rows, self._refit(list(rows.values())), strict=True))
+            if key in rows:
+                continue
+            if heads is None:
+                rows[key] = self._read_again(read, image, d)
+            else:
+                rows[key] = moved_to(read, image, d.box)
+                fitted_from.append(heads[k][index])
+        moved = list(rows.values())
+        if not moved:
+            refits: list[Box3DPrediction] = []
+        elif heads is None:
+            refits = self._ground_rows(moved)
+        else:
+            refits = self._geometry(moved, fitted_from)
+        by_key = dict(zip(rows, refits, strict=True))
         boxes = {k: by_key[key] for k, key in keys.items()}
         detections = dict(zip(again, refined, strict=True))
         out = []
@@ -363,19 +370,6 @@ class Grounder(GenerationMixin):
                 grounded[order[0]] = boxes[k]
             out.append(CaptionChoice(resolution, order, grounded, detections.get(k)))
         return out
-
-    def _refit(
-        self, rows: Sequence[tuple[PreparedInput, Box3DPrediction | None]]
-    ) -> list[Box3DPrediction]:
-        """Each (read, heads' box) grounded: the heads' box with the read's prompt geometry
-        (`use_prompt_geometry`), or where there is none, the read through the network."""
-        fitted = [(read, box) for read, box in rows if box is not None]
-        full = [read for read, box in rows if box is None]
-        again = iter(
-            self._geometry([r for r, _ in fitted], [b for _, b in fitted]) if fitted else []
-        )
-        forward = iter(self._ground_rows(full) if full else [])
-        return [next(again) if box is not None else next(forward) for _, box in rows]
 
     def _read_again(
         self, read: PreparedInput, image: np.ndarray, found: Detection
@@ -437,8 +431,15 @@ class Grounder(GenerationMixin):
 
     def _ground_rows(self, batch: list[PreparedInput]) -> list[Box3DPrediction]:
         """One box per prepared row (the forward pass, then the prompt geometry)."""
+        return self._grounded(batch)[0]
+
+    def _grounded(
+        self, batch: list[PreparedInput]
+    ) -> tuple[list[Box3DPrediction], list[Box3DPrediction] | None]:
+        """`_ground_rows`' boxes and the heads' boxes they were fitted from (`_heads`)."""
         heads = self._heads(batch)
-        return self._ground_text(batch) if heads is None else self._geometry(batch, heads)
+        boxes = self._ground_text(batch) if heads is None else self._geometry(batch, heads)
+        return boxes, heads
 
     def _heads(self, batch: list[PreparedInput]) -> list[Box3DPrediction] | None:
         """Each row's box as the heads decode it (the forward pass), before the prompt

@@ -300,7 +300,7 @@ def detect_pending(
     """`batch` with every `pending` prompt's 2D box looked for, in two batched detector calls:
     ALL their images in one `detector.detect_batch`, then every box to read again (a point
     prompt's chosen detection, `prompt_choice`; a caption's top detection where it has no
-    candidates: its candidates are read again once it is resolved, `Grounder.choose`) in one
+    candidates: its candidates are read again once it is resolved, `Grounder._choose`) in one
     `refine_batch`. A caption is then planned as `prepare_input`
     plans it (`caption_candidates`) and each found box becomes the prompt's geometry as
     `prepare_input` makes it; where the request gave no ground plane (or a rig's: its pitch),
@@ -593,7 +593,7 @@ def caption_candidates(
     (`choose_detection`: the top-scoring of its category) and the plan that grounds every
     candidate as a box prompt (`model.pipeline.referring.plan_caption`). The candidates stand
     as the whole image's read found them: the one the caption resolves to is read again
-    zoomed after its resolution (`Grounder.choose`). Only where the plan has no candidate
+    zoomed after its resolution (`Grounder._choose`). Only where the plan has no candidate
     does today's pick stand for the caption, and then `refine` reads it again (zoomed) here.
     A detector that reads a whole batch at once gives its detections of the image here too;
     `estimate` is the image's estimated ground plane, which every candidate's box then uses;

@@ -417,7 +417,7 @@ class ReferringPlan:
     kinds: tuple[dict[str, float] | None, ...] = ()
     image_width: float | None = None  # pixels: the middle column a side is counted from
     # The (H, W, 3) uint8 RGB image, where the chosen candidate is read again zoomed once the
-    # caption is resolved (`Grounder.choose`); None: the candidates' boxes stand as they are.
+    # caption is resolved (`Grounder._choose`); None: the candidates' boxes stand as they are.
     image: np.ndarray | None = None
 
 
@@ -453,7 +453,7 @@ def plan_caption(
     """The caption's candidates (`keep_candidates`), each crop's colour read when the caption
     names a colour, and grounded by `read(detection, text)`: a box prompt on the detection's
     box as the whole image's read found it, with the text "the <category>" it was kept for.
-    Only the candidate the caption resolves to is read again zoomed (`Grounder.choose`)."""
+    Only the candidate the caption resolves to is read again zoomed (`Grounder._choose`)."""
     kept = keep_candidates(expression, detections)  # one per object (SAME_OBJECT_IOU)
     colours = tuple(
         crop_colour(image, d.box) if _colour_named(expression) else None for d, _ in kept
