@@ -282,6 +282,32 @@ def estimate_ground(
     )
 
 
+def standing_height(
+    box: Sequence[float], K: np.ndarray, estimate: GroundEstimate, image_height: int
+) -> tuple[float, float] | None:
+    """The height (metres) of an upright object standing on `estimate`'s ground whose 2D box
+    (x1, y1, x2, y2, pixels) is `box`, and its log-height standard deviation: `estimate_ground`'s
+    row equation ỹ = g η / H − t solved for H, its error from the plane's (g, t) covariance
+    and SIGMA_ROW_PX on both box rows. None where the box is cut by the image's top or bottom
+    edge (its height is not the object's) or its bottom lies at or above the plane's horizon
+    (it stands on something else, or on ground the plane does not describe)."""
+    y1, y2 = float(box[1]), float(box[3])
+    if not y2 > y1 or y1 <= BORDER_PX or y2 >= image_height - BORDER_PX:
+        return None
+    fy, cy = float(K[1, 1]), float(K[1, 2])
+    g = estimate.height / math.cos(estimate.pitch)
+    t = math.tan(estimate.pitch)
+    below = (y2 - cy) / fy + t  # the bottom row's angle below the horizon
+    if below <= 0.0:
+        return None
+    height = g * (y2 - y1) / fy / below
+    (vgg, vgt), (_, vtt) = estimate.covariance
+    jg, jt = 1.0 / g, -1.0 / below  # ∂ log H / ∂ (g, t)
+    plane = jg * jg * vgg + 2.0 * jg * jt * vgt + jt * jt * vtt
+    rows = SIGMA_ROW_PX**2 * ((1.0 / (y2 - y1) - 1.0 / (fy * below)) ** 2 + 1.0 / (y2 - y1) ** 2)
+    return height, math.sqrt(max(plane, 0.0) + rows)
+
+
 def _huber(r: np.ndarray) -> np.ndarray:
     """Huber's IRLS weights of normalised residuals r (N,) → (N,)."""
     return np.where(r <= HUBER_K, 1.0, HUBER_K / np.maximum(r, 1e-12))

@@ -43,6 +43,8 @@ import numpy as np
 import torch
 
 from model.geometry.box_fit import box_iou_2d
+from model.geometry.ground_plane import standing_height
+from model.geometry.size_priors import ALL_PRIORS, size_log_spread
 from model.language.colour import ColourReading, colour_distance, crop_colour
 from model.language.referring import ReferringExpression, ordinal_word
 from model.language.vocabulary import category_of, same_category
@@ -81,6 +83,10 @@ KIND_CONFIDENCE = 0.5
 # and a boxy, tall van is what its "truck" (large goods vehicles, delivery vans) stands
 # nearest to, so where the ImageNet head names no van, "the van" looks first among trucks.
 NEAREST_DETECTOR_CLASS = {"van": "truck"}
+# How often a road vehicle is each kind, a priori: the KITTI 3D object benchmark's training
+# labels (Car 28 742, Van 2 914, Truck 1 094). A detected "car" is a van or a truck only where
+# its height, measured standing on the image's ground (`height_kinds`), outweighs these odds.
+KIND_PRIOR = {"car": 28742, "van": 2914, "truck": 1094}
 
 
 @dataclass(frozen=True)
@@ -416,6 +422,9 @@ class ReferringPlan:
     kind_crops: tuple[np.ndarray | None, ...] = ()
     kinds: tuple[dict[str, float] | None, ...] = ()
     image_width: float | None = None  # pixels: the middle column a side is counted from
+    # Each vehicle detection's height (metres, log standard deviation) standing on the image's
+    # estimated ground (`standing_heights`); None where it cannot be measured or is no vehicle.
+    heights: tuple[tuple[float, float] | None, ...] = ()
     # The (H, W, 3) uint8 RGB image, where the chosen candidate is read again zoomed once the
     # caption is resolved (`Grounder._choose`); None: the candidates' boxes stand as they are.
     image: np.ndarray | None = None
@@ -463,15 +472,56 @@ def plan_caption(
     if reads_kinds(expression) and any(is_vehicle(d) for d in found):
         vehicles = iter(kind_crops(image, [d.box for d in found if is_vehicle(d)]))
         crops = tuple(next(vehicles) if is_vehicle(d) else None for d in found)
+    reads = tuple(read(d, f"the {name}") for d, name in kept)
     return ReferringPlan(
         expression=expression,
         detections=found,
-        reads=tuple(read(d, f"the {name}") for d, name in kept),
+        reads=reads,
         colours=colours,
         kind_crops=crops,
         image_width=float(image.shape[1]),
         image=image,
+        heights=standing_heights(found, reads),
     )
+
+
+def standing_heights(
+    detections: Sequence[Detection], reads: Sequence[PreparedInput]
+) -> tuple[tuple[float, float] | None, ...]:
+    """Each vehicle detection's height standing on the ground its read stands on
+    (`PreparedInput.ground_estimate`; `model.geometry.ground_plane.standing_height`), or None
+    (no vehicle, no ground, or a box that cannot be measured)."""
+    return tuple(
+        None
+        if r.ground_estimate is None or not is_vehicle(d)
+        else standing_height(d.box, r.K_image, r.ground_estimate, r.image_size[1])
+        for d, r in zip(detections, reads, strict=True)
+    )
+
+
+def height_kinds(height: float, log_sd: float) -> dict[str, float]:
+    """Each `KIND_PRIOR` kind's probability for a vehicle measured `height` metres tall (with
+    a log standard deviation `log_sd`): the size table's log-normal heights (`ALL_PRIORS`,
+    `size_log_spread`), each widened by the measurement's error, times the kind's prior."""
+    likelihood = {}
+    for kind, count in KIND_PRIOR.items():
+        spread = math.hypot(size_log_spread(kind)[1], log_sd)
+        z = (math.log(height) - math.log(ALL_PRIORS[kind][1])) / spread
+        likelihood[kind] = count * math.exp(-0.5 * z * z) / spread
+    total = sum(likelihood.values())
+    return {kind: value / total for kind, value in likelihood.items()}
+
+
+def measured_kinds(detection: Detection, height: tuple[float, float] | None) -> frozenset[str]:
+    """The taller kinds a detected "car" is where its measured height (`standing_heights`)
+    makes it less likely a car than a van or a truck (`height_kinds`): those at
+    PRESUPPOSED_KIND or more; empty where the height says nothing against a car."""
+    if height is None or detection.category != "car":
+        return frozenset()
+    posterior = height_kinds(*height)
+    if posterior["car"] >= 0.5:
+        return frozenset()
+    return frozenset(k for k, p in posterior.items() if k != "car" and p >= PRESUPPOSED_KIND)
 
 
 def reads_kinds(expression: ReferringExpression) -> bool:
@@ -484,12 +534,15 @@ def kind_categories(
     expression: ReferringExpression,
     detections: Sequence[Detection],
     kinds: Sequence[dict[str, float] | None],
+    heights: Sequence[tuple[float, float] | None] = (),
 ) -> list[frozenset[str]]:
     """Each detection's categories (`detection_categories`) with its vehicle kind read
-    (`kinds`, one per detection, None where unread):
+    (`kinds`, one per detection, None where unread) and its height measured on the ground
+    (`heights`, as `standing_heights` gives them; empty: none measured):
 
     - a vehicle the ImageNet head reads as one kind with KIND_CONFIDENCE or more is of that
       kind only (a van detected as a car is no "car"; a car is no "van");
+    - else a detected car too tall to be one (`measured_kinds`) is of the taller kinds only;
     - any other vehicle is of its detector's own label only ("car"), not of the kinds its label
       may hide (`ALSO_MATCHES`: "van");
     - a kind the caption names that no candidate is then of (no detector names vans): the
@@ -500,14 +553,22 @@ def kind_categories(
       read as another kind, the one likeliest to be the named kind, at PRESUPPOSED_KIND or
       more (a car read 0.6 car, 0.3 van is "the van" where nothing else can be)."""
     own = [detection_categories(d) for d in detections]
-    if not kinds:
+    taller = [
+        measured_kinds(d, h)
+        for d, h in zip(detections, heights or (None,) * len(detections), strict=True)
+    ]
+    if not kinds and not any(taller):
         return own
+    kinds = kinds or (None,) * len(detections)  # no head: every vehicle as one it left unread
     read: list[frozenset[str]] = []
     unsure: list[int] = []
     for i, (d, k) in enumerate(zip(detections, kinds, strict=True)):
         kind = None if k is None else kind_of(k)
         if k is not None and kind is not None and k[kind] >= KIND_CONFIDENCE:
             read.append((own[i] - VEHICLES) | {kind})
+            continue
+        if taller[i]:
+            read.append((own[i] - VEHICLES) | taller[i])
             continue
         read.append(frozenset(c for c in own[i] if c not in READ_KINDS_FOR or c == d.category))
         unsure.append(i)
@@ -547,7 +608,7 @@ def resolve_plan(
     the caption's category's candidates to return: the chosen first (empty when none is)."""
     if len(predictions) != len(plan.reads):
         raise ValueError(f"{len(predictions)} predictions for {len(plan.reads)} reads")
-    categories = kind_categories(plan.expression, plan.detections, plan.kinds)
+    categories = kind_categories(plan.expression, plan.detections, plan.kinds, plan.heights)
     candidates = [
         Candidate(
             box_2d=d.box,

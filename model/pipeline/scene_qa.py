@@ -70,6 +70,7 @@ from model.pipeline.referring import (
     kind_categories,
     placed,
     resolve,
+    standing_heights,
 )
 from model.pipeline.referring import Candidate as ReferringCandidate
 
@@ -94,6 +95,9 @@ class Candidate:
     box: Box3DPrediction | None = None
     # a road vehicle's ImageNet kinds (model/pipeline/imagenet_kinds.py), when they were read
     kinds: dict[str, float] | None = None
+    # a road vehicle's height (metres, log sd) standing on the image's ground, where measured
+    # (`model.pipeline.referring.standing_heights`)
+    height: tuple[float, float] | None = None
 
     @property
     def vehicle(self) -> bool:
@@ -213,12 +217,7 @@ def as_referring(
     """The grounded ones of `candidates` and each as the caption resolver reads it (its
     categories with its vehicle kind read for `expression`, `kind_categories`)."""
     grounded = [c for c in candidates if c.box is not None]
-    kinds = tuple(c.kinds for c in grounded)
-    read = kind_categories(
-        expression,
-        [c.detection for c in grounded],
-        kinds if any(k is not None for k in kinds) else (),
-    )
+    read = _kind_categories(expression, grounded)
     return grounded, [
         ReferringCandidate(
             box_2d=c.detection.box,
@@ -255,6 +254,19 @@ def counted(
     return [everyone[i] for i in kept], " and ".join(where), None
 
 
+def _kind_categories(
+    expression: ReferringExpression, candidates: Sequence[Candidate]
+) -> list[frozenset[str]]:
+    """`kind_categories` of the candidates' detections, with their kinds and heights."""
+    kinds = tuple(c.kinds for c in candidates)
+    return kind_categories(
+        expression,
+        [c.detection for c in candidates],
+        kinds if any(k is not None for k in kinds) else (),
+        tuple(c.height for c in candidates),
+    )
+
+
 def _own_category(candidate: Candidate, categories: frozenset[str]) -> frozenset[str]:
     """`categories` with this module's category for the candidate in place of its detector's,
     where they differ and it is no vehicle kind (those `kind_categories` has read)."""
@@ -271,12 +283,7 @@ def of_category(candidates: Sequence[Candidate], category: str | None) -> list[C
     if category is None:
         return list(candidates)
     expression = ReferringExpression(text=f"the {category}", category=category, noun=category)
-    kinds = tuple(c.kinds for c in candidates)
-    read = kind_categories(
-        expression,
-        [c.detection for c in candidates],
-        kinds if any(k is not None for k in kinds) else (),
-    )
+    read = _kind_categories(expression, candidates)
     return [
         c
         for c, categories in zip(candidates, read, strict=True)
@@ -439,6 +446,8 @@ class SceneQA:
             )
             for c, text in zip(keep, texts, strict=True)
         )
+        heights = standing_heights([c.detection for c in keep], inputs)
+        keep = [dataclasses.replace(c, height=h) for c, h in zip(keep, heights, strict=True)]
         return Plan(
             turns=tuple(turns),
             candidates=tuple(keep),

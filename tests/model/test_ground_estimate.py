@@ -10,7 +10,12 @@ import pytest
 import torch
 
 from model import geometry
-from model.geometry.ground_plane import GroundEstimate, estimate_ground, normalise_plane
+from model.geometry.ground_plane import (
+    GroundEstimate,
+    estimate_ground,
+    normalise_plane,
+    standing_height,
+)
 from model.geometry.size_priors import ALL_PRIORS
 from model.pipeline.detector import Detection, ground_from_detections
 
@@ -166,3 +171,25 @@ def test_prompt_boxes_stand_in_for_the_detections_they_overlap() -> None:
     # Only prompt boxes: the same estimate as from the table's categories directly.
     alone = ground_from_detections([], K, H, 0.5, given=given)
     assert alone is not None and alone.height == pytest.approx(truth.height, rel=1e-9)
+
+
+def test_a_standing_objects_height_is_measured_on_the_estimated_ground() -> None:
+    """`standing_height`: the estimate's row equation solved for an object's height. A van
+    among the street's cars measures a van's height, a far car a car's with a wider error; a
+    box cut by the image's edge or standing above the horizon is not measured."""
+    height, pitch = 1.5, math.radians(2.0)
+    boxes = [standing_box(c, x, z, yaw, height, pitch) for c, x, z, yaw in SCENE]
+    est = estimate_ground(boxes, [c for c, *_ in SCENE], K, H)
+    assert est is not None
+    van = standing_height(standing_box("van", 2.0, 20.0, 0.0, height, pitch), K, est, H)
+    near = standing_height(standing_box("car", -2.0, 12.0, 0.2, height, pitch), K, est, H)
+    far = standing_height(standing_box("car", 1.0, 50.0, 0.2, height, pitch), K, est, H)
+    assert van is not None and near is not None and far is not None
+    assert van[0] == pytest.approx(ALL_PRIORS["van"][1], rel=0.1)
+    assert near[0] == pytest.approx(ALL_PRIORS["car"][1], rel=0.1)
+    assert far[0] == pytest.approx(ALL_PRIORS["car"][1], rel=0.15)
+    assert 0.0 < near[1] < far[1]  # a far box's bottom lies nearer the horizon
+    cut = standing_box("car", -2.0, 4.0, 0.2, height, pitch)
+    assert cut[3] >= H and standing_height(cut, K, est, H) is None
+    above = standing_box("car", 1.0, 30.0, 0.2, height, pitch, lift=3.0)  # on a bridge
+    assert standing_height(above, K, est, H) is None

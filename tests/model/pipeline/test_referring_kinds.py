@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+import pytest
 import torch
 from torch import nn
 
@@ -14,7 +15,12 @@ from model.pipeline.detector import Detection, project_category
 from model.pipeline.grounder import Grounder
 from model.pipeline.imagenet_kinds import VEHICLE_CLASSES
 from model.pipeline.processor import GroundingInput
-from model.pipeline.referring import ReferringPlan, kind_categories, resolve_plan
+from model.pipeline.referring import (
+    ReferringPlan,
+    height_kinds,
+    kind_categories,
+    resolve_plan,
+)
 from tests.model.pipeline.test_referring_pipeline import FixedDetector
 from tests.model.test_inference import intrinsics
 
@@ -43,13 +49,16 @@ STREET = (CAR, VAN_AS_CAR, VAN_AS_TRUCK, FAR_CAR)
 BOXES = tuple(Box((-6.0 + 4 * i, 1.0, 10.0 + i)) for i in range(4))
 
 
-def plan(caption: str, kinds: tuple, detections: tuple = STREET) -> ReferringPlan:
+def plan(
+    caption: str, kinds: tuple, detections: tuple = STREET, heights: tuple = ()
+) -> ReferringPlan:
     return ReferringPlan(
         expression=parse_caption(caption),
         detections=detections,
         reads=(None,) * len(detections),  # type: ignore[arg-type]
         colours=(None,) * len(detections),
         kinds=kinds,
+        heights=heights,
     )
 
 
@@ -89,6 +98,36 @@ def test_no_van_read_takes_the_likeliest_van_then_the_trucks_then_every_vehicle(
     confident = (read(car=0.9), read(car=0.9), read(truck=0.9), read(car=0.9))
     resolution, order = resolve_plan(plan("the van", confident), BOXES)
     assert order == [] and resolution.reason == "no van was found"
+
+
+def test_a_car_too_tall_to_be_one_is_a_van_or_a_truck() -> None:
+    """A detected car whose height standing on the ground (`standing_heights`) is a van's is no
+    "car": "the nearest car" passes it by and "the van" takes it. A car-sized one, or one the
+    ImageNet head reads confidently as a car, stays a car; a van's height that a car could
+    still have, given the odds of cars over vans (`KIND_PRIOR`), decides nothing."""
+    street = (CAR, VAN_AS_CAR, FAR_CAR)
+    nearest_first = (Box((-6.0, 1.0, 20.0)), Box((-2.0, 1.0, 12.0)), Box((2.0, 1.0, 40.0)))
+    tall = ((1.55, 0.05), (3.0, 0.05), None)
+
+    def chosen_here(caption: str, kinds: tuple = (), heights: tuple = tall) -> Detection:
+        _, order = resolve_plan(plan(caption, kinds, street, heights), nearest_first)
+        return street[order[0]]
+
+    assert chosen_here("the nearest car", heights=()) is VAN_AS_CAR
+    assert chosen_here("the nearest car") is CAR
+    assert chosen_here("the van") is VAN_AS_CAR
+    assert (
+        chosen_here("the van", kinds=(read(car=0.8), read(car=0.2), read(car=0.01))) is VAN_AS_CAR
+    )
+    categories = kind_categories(parse_caption("the car"), street, (), tall)
+    assert categories[1] == {"van", "truck"} and "car" in categories[0] and "car" in categories[2]
+    confident = (read(car=0.8), read(car=0.7), read(car=0.01))
+    assert chosen_here("the nearest car", kinds=confident) is VAN_AS_CAR  # the head decides
+    unsure = ((1.55, 0.05), (1.9, 0.05), None)  # a tall car: the odds keep it one
+    assert chosen_here("the nearest car", heights=unsure) is VAN_AS_CAR
+    posterior = height_kinds(3.0, 0.05)
+    assert sum(posterior.values()) == pytest.approx(1.0) and posterior["car"] < 1e-3
+    assert height_kinds(1.53, 0.05)["car"] > 0.9
 
 
 class ColourBackbone(nn.Module):
@@ -137,3 +176,34 @@ def test_read_kinds_classifies_every_captions_vehicles_in_one_forward() -> None:
     (pred,) = grounder.ground([van])
     assert pred.found and pred.resolution["n_candidates"] == 1
     assert grounder.ground([replace(van, referring=items[0].referring)])[0].found
+
+
+def test_a_captions_vehicles_are_measured_on_the_ground_their_image_gives() -> None:
+    """A street of cars, people and a van the detector calls a car, 1.5 m camera: the caption's plan
+    measures each vehicle's height on the ground the detections give (`standing_heights`), so
+    "the nearest car" is the nearest car, not the nearer van, and "the van" is the van."""
+    from tests.model.test_ground_estimate import H, K, W, standing_box
+
+    def seen(category: str, x: float, z: float) -> tuple[float, ...]:
+        return tuple(float(v) for v in standing_box(category, x, z, 0.3, 1.5, 0.0))
+
+    cars = [seen("car", x, z) for x, z in ((-3.0, 12.0), (3.0, 20.0), (-2.0, 30.0))]
+    van = seen("van", 2.5, 9.0)
+    people = [seen("pedestrian", x, z) for x, z in ((-5.0, 8.0), (4.0, 15.0), (6.0, 25.0))]
+    detections = [found(b, "car", 0.9 - 0.1 * i) for i, b in enumerate([*cars, van])]
+    detections += [found(b, "person", 0.8) for b in people]
+    grounder = Grounder.from_pretrained("tiny")
+    grounder.detector = FixedDetector(detections)  # type: ignore[assignment]
+    rgb = np.zeros((H, W, 3), np.uint8)
+
+    def caption(text: str) -> tuple[ReferringPlan, tuple[float, ...]]:
+        item = grounder.prepare(GroundingInput(rgb, K, text))
+        (pred,) = grounder.ground([item])
+        assert item.referring is not None and pred.found
+        return item.referring, tuple(pred.resolution["box_2d"])
+
+    plan, box = caption("the nearest car")
+    assert box == cars[0]
+    heights = [h[0] for h in plan.heights if h is not None]
+    assert len(heights) == 4 and heights[3] > 2.0 > max(heights[:3])
+    assert caption("the van")[1] == van

@@ -155,6 +155,18 @@ def test_a_named_category_is_found_as_the_caption_resolver_reads_it() -> None:
     assert of_category(STREET, None) == STREET
 
 
+def test_a_car_measured_too_tall_to_be_one_is_found_as_a_van() -> None:
+    """A candidate's height standing on the ground (`Candidate.height`, set by `plan`) reads
+    its kind as a caption's does (`kind_categories`): a detected car 3 m tall is no "car"."""
+    car = candidate("car", "car", 300, -3.0, 10.0, height=(1.5, 0.05))
+    tall = candidate("car", "car", 600, 2.0, 9.0, height=(3.0, 0.05))
+    assert of_category([car, tall], "car") == [car]
+    assert of_category([car, tall], "van") == [tall]
+    assert resolve_caption("the nearest car", [car, tall]) is car
+    unmeasured = dataclasses.replace(tall, height=None)
+    assert resolve_caption("the nearest car", [car, unmeasured]) is unmeasured
+
+
 def test_a_kinds_candidates_are_the_likeliest_vehicles_as_a_captions_are() -> None:
     """ "The van" on a street of many cars: its candidates are the MAX_CANDIDATES highest-scoring
     vehicles that may be one (a caption's `keep_candidates`), not a faint far car whose small
