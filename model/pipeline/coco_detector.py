@@ -393,11 +393,16 @@ class CocoDetector:
         self.per_class_nms = per_class_nms
 
     def reads(
-        self, image: int, width: int, height: int, max_pixels: int = MAX_PIXELS
+        self,
+        image: int,
+        width: int,
+        height: int,
+        max_pixels: int = MAX_PIXELS,
+        mode: str | None = None,
     ) -> list[Read]:
-        """The reads of an image `width` × `height` (index `image` in its batch); a native
-        read has at most `max_pixels` input pixels."""
-        if self.mode == "native":
+        """The reads of an image `width` × `height` (index `image` in its batch) in `mode`
+        (None: the detector's); a native read has at most `max_pixels` input pixels."""
+        if (mode or self.mode) == "native":
             size = native_size(width, height, max_pixels)
             return [Read(image, (0, 0, width, height), size, size)]
         out = []
@@ -487,11 +492,13 @@ class CocoDetector:
         return out
 
     def detect_batch(
-        self, images: Sequence[np.ndarray], max_pixels: int = MAX_PIXELS
+        self, images: Sequence[np.ndarray], max_pixels: int = MAX_PIXELS, mode: str | None = None
     ) -> list[list[Detection]]:
         """Objects in each (H, W, 3) uint8 RGB image, highest score first; the reads of all
-        images go through the model together (one forward per input shape), a native read at
-        most `max_pixels` input pixels."""
+        images (in `mode`, None: the detector's) go through the model together (one forward
+        per input shape), a native read at most `max_pixels` input pixels."""
+        if mode is not None and mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         for image in images:
             if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
                 raise ValueError(
@@ -502,7 +509,7 @@ class CocoDetector:
         reads = [
             read
             for i, image in enumerate(images)
-            for read in self.reads(i, image.shape[1], image.shape[0], max_pixels)
+            for read in self.reads(i, image.shape[1], image.shape[0], max_pixels, mode)
         ]
         passes = self.read(images, reads, riders=True) if reads else []
         out: list[list[Detection]] = []
@@ -515,6 +522,13 @@ class CocoDetector:
     def detect(self, image: np.ndarray) -> list[Detection]:
         """Objects in an (H, W, 3) uint8 RGB image, highest score first."""
         return self.detect_batch([image])[0]
+
+    def detect_closely(self, images: Sequence[np.ndarray]) -> list[list[Detection]]:
+        """`detect_batch` in tiles mode: each image whole and in square tiles of its short
+        side, where a small far object keeps its pixels (bench/detector_recall.py: real_dev's
+        cars 37 → 41 of 43 over the native read), at about 2.7 times its compute: the second
+        look of a caption whose object the native read did not find."""
+        return self.detect_batch(images, mode="tiles")
 
     def _merge(
         self, boxes: np.ndarray, classes: np.ndarray, scores: np.ndarray, width: int, height: int

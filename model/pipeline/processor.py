@@ -31,6 +31,7 @@ from model.network.config import LLMI3DConfig
 from model.network.inputs import PendingDetection, PreparedInput, Task
 from model.network.tokenizer import Tokenizer
 from model.pipeline.detector import (
+    ALSO_MATCHES,
     Detection,
     Detector,
     choose_detection,
@@ -335,6 +336,7 @@ def detect_pending(
         if p.find_box and p.point_2d is None:
             scored[k] = [d for d in detections[k] if d.score >= least]
             expressions[k] = parse_caption(p.text)
+    _look_closer(detector, prompts, scored, expressions, least, keys)
     found_indoors = _find_indoors(finder, prompts, scored, expressions)
     for k, p in enumerate(prompts):
         if not p.find_box:  # a box prompt: its own box stands
@@ -412,6 +414,48 @@ def detect_pending(
             **geometry_,
         )
     return out
+
+
+def looks_closer_for(detector: Any, category: str | None) -> bool:
+    """Whether `detector` has a close read (`detect_closely`) and a class that may be of
+    `category` (its own, or one that hides it, `ALSO_MATCHES`: a van under "car")."""
+    if category is None or getattr(detector, "detect_closely", None) is None:
+        return False
+    known = set(detector.categories())
+    return category in known or any(category in ALSO_MATCHES.get(c, ()) for c in known)
+
+
+def _look_closer(
+    detector: Any,
+    prompts: Sequence[PendingDetection],
+    scored: dict[int, list[Detection]],
+    expressions: dict[int, ReferringExpression],
+    least: float,
+    keys: Sequence[str] | None = None,
+) -> None:
+    """Each caption whose category the detector has a class for (or may hide under one,
+    `ALSO_MATCHES`: a van under "car") but whose image's read found no candidate of
+    (`keep_candidates`) looked for again in the detector's close read (`detect_closely`: the
+    image whole and in tiles, where a small far car keeps its pixels), every such image
+    (one per `keys` entry, default one per prompt) in one call; its detections at `least` or
+    more then stand for that caption's, in `scored` in place. A detector without a close
+    read leaves them as they are, and so does a close read that finds nothing of it."""
+    asks = [
+        k
+        for k, expression in expressions.items()
+        if looks_closer_for(detector, expression.category)
+        and not keep_candidates(expression, scored[k])
+    ]
+    if not asks:
+        return
+    closely = detector.detect_closely
+    key_of = {k: (keys[k] if keys is not None else f"#{k}") for k in asks}
+    images = {key_of[k]: prompts[k].image for k in asks}
+    seen = dict(zip(images, closely(list(images.values())), strict=True))
+    for k in asks:
+        again = [d for d in seen[key_of[k]] if d.score >= least]
+        if keep_candidates(expressions[k], again):
+            scored[k] = again
 
 
 def _find_indoors(
@@ -570,6 +614,7 @@ def _caption_candidates(
     expression = parse_caption(item.text)
     scored = {0: [d for d in found_in if d.score >= least]}
     pending = PendingDetection(item.image, item.text, None)
+    _look_closer(detector, [pending], scored, {0: expression}, least)
     indoors = _find_indoors(finder, [pending], scored, {0: expression})
 
     def refine(found: Sequence[Detection]) -> list[Detection]:

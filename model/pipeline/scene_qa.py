@@ -29,7 +29,7 @@ import dataclasses
 import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -59,7 +59,13 @@ from model.pipeline.detector import (
 )
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
 from model.pipeline.prediction import Box3DPrediction
-from model.pipeline.processor import GroundingInput, check_K, detected_read, image_ground
+from model.pipeline.processor import (
+    GroundingInput,
+    check_K,
+    detected_read,
+    image_ground,
+    looks_closer_for,
+)
 from model.pipeline.referring import (
     MAX_CANDIDATES,
     READ_KINDS_FOR,
@@ -162,6 +168,27 @@ def is_category(candidate: Candidate, category: str | None) -> bool:
     ):
         return True  # with no kinds read, the detector does not tell a car from a van or a bus
     return same_category(candidate.category, category)
+
+
+def _looked_closer(
+    detector: Any,
+    image: np.ndarray,
+    detections: list[Detection],
+    wanted: set[str | None],
+    least: float,
+) -> list[Detection]:
+    """`detections`, or the detector's close read of `image` where a named category the
+    detector may find (`looks_closer_for`) has no candidate at `least` among them and the close
+    read has one: a question's objects are looked for again as a caption's are."""
+
+    def lacks(found: Sequence[Detection], category: str | None) -> bool:
+        return not of_category(candidates_of([d for d in found if d.score >= least]), category)
+
+    missing = [c for c in wanted if looks_closer_for(detector, c) and lacks(detections, c)]
+    if not missing:
+        return detections
+    closer = detector.detect_closely([image])[0]
+    return closer if any(not lacks(closer, c) for c in missing) else detections
 
 
 def candidates_of(detections: Sequence[Detection]) -> list[Candidate]:
@@ -390,9 +417,11 @@ class SceneQA:
         # Every object of a named category is a candidate, resolved by where it is, as a point
         # prompt says where: the point prompt's least score (chosen on synthetic scenes).
         least = prompt_least_score(detector, "point")
-        detections = detector.detect(item.image)
-        found = [d for d in detections if d.score >= least]
         wanted: set[str | None] = {c for t in turns for c in t.categories}
+        detections = _looked_closer(
+            detector, item.image, detector.detect(item.image), wanted, least
+        )
+        found = [d for d in detections if d.score >= least]
         is_need = turns[-1].question.kind == "need"
         region = self.grounder.region
         read_kinds = region is not None and bool(wanted & {None, *VEHICLES} or is_need)

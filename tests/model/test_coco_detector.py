@@ -288,10 +288,15 @@ class CountingCoco(CocoDetector):
         super().__init__(model_dir())
         self.detect_calls: list[int] = []
         self.refine_calls: list[int] = []
+        self.close_calls: list[int] = []
 
-    def detect_batch(self, images, *args):  # type: ignore[no-untyped-def]
+    def detect_batch(self, images, *args, **kwargs):  # type: ignore[no-untyped-def]
         self.detect_calls.append(len(images))
-        return super().detect_batch(images, *args)
+        return super().detect_batch(images, *args, **kwargs)
+
+    def detect_closely(self, images):  # type: ignore[no-untyped-def]
+        self.close_calls.append(len(images))
+        return super().detect_closely(images)
 
     def refine_batch(self, found):  # type: ignore[no-untyped-def]
         self.refine_calls.append(len(found))
@@ -335,6 +340,28 @@ def test_a_batch_of_captions_is_detected_in_one_call_when_grounded() -> None:
     assert iou(resolved[1].box_2d, car) >= 0.5  # the point's car
     assert resolved[2].box_2d is None and not resolved[2].detected
     assert resolved[3].box_2d == (10.0, 10.0, 60.0, 40.0)
+
+
+def test_a_car_the_native_read_misses_is_looked_for_closely() -> None:
+    """real_dev kitti_000029: the whole frame's read finds no car at the caption score, its
+    tiles do (`detect_closely`); "the car" is grounded on that car, its image read closely
+    once for the batch's two captions of it."""
+    spec = json.loads((REAL_DEV / "annotations.json").read_text())
+    entry = next(e for e in spec["images"] if e["file"] == "kitti_000029.png")
+    frame = rgb(REAL_DEV / entry["file"])
+    K = np.array(entry["K"], dtype=np.float64)
+    (truth,) = [tuple(o["bbox_2d"]) for o in entry["objects"] if o["category"] == "car"]
+    coco = CountingCoco()
+    native = [d for d in coco.detect(frame) if d.category == "car" and d.score >= 0.35]
+    assert all(iou(d.box, truth) < 0.5 for d in native)
+    assert any(iou(d.box, truth) >= 0.5 for d in coco.detect_closely([frame])[0])
+    grounder = Grounder.from_pretrained("tiny")
+    grounder.detector = coco  # type: ignore[assignment]
+    coco.close_calls.clear()
+    items = [grounder.prepare(GroundingInput(frame, K, c)) for c in ("the car", "the vehicle")]
+    for prediction in grounder.ground(items):
+        assert prediction.found and iou(prediction.resolution["box_2d"], truth) >= 0.5
+    assert coco.close_calls == [1]
 
 
 def test_a_van_caption_takes_a_car_or_truck_detection() -> None:

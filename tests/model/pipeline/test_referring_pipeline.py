@@ -267,3 +267,62 @@ def test_a_batched_detector_gives_the_same_resolution_in_ground() -> None:
         assert got.resolution == want.resolution and got.found == want.found, caption
         np.testing.assert_allclose(got.center, want.center, atol=1e-4)
     assert out[3].found and out[3].resolution["n_candidates"] == 3  # a car may be a van
+
+
+class CloseDetector(FixedDetector):
+    """A detector whose whole-image read misses what its close read finds."""
+
+    def __init__(self, native: list[Detection], close: list[Detection]) -> None:
+        super().__init__(native)
+        self.prompt_min_score = {"caption": 0.35, "point": 0.35}
+        self.close = close
+        self.close_calls: list[int] = []
+
+    @staticmethod
+    def categories() -> frozenset[str]:
+        return frozenset({"car", "pedestrian", "truck"})
+
+    def detect_closely(self, images: list[np.ndarray]) -> list[list[Detection]]:
+        self.close_calls.append(len(images))
+        return [list(self.close) for _ in images]
+
+
+class BatchCloseDetector(CloseDetector, BatchDetector):
+    """The same, reading whole batches."""
+
+    def __init__(self, native: list[Detection], close: list[Detection]) -> None:
+        CloseDetector.__init__(self, native, close)
+        self.batches = []
+
+
+def test_a_caption_whose_object_the_read_missed_is_looked_for_closely() -> None:
+    """No car in the whole image's read: the close read's car is the caption's, one close read
+    per image for the batch; a category the detector has no class for, or one already found,
+    is not looked for again; a close read that finds nothing leaves the caption not found."""
+    person = found(PERSON, "Person", 0.8)
+    far_car = found(RIGHT, "Car", 0.5)
+    detector = BatchCloseDetector([person], [person, far_car])
+    grounder = Grounder.from_pretrained("tiny")
+    grounder.detector = detector  # type: ignore[assignment]
+    frame = image(480, 640, 1)
+
+    def ground_all(*captions: str):  # type: ignore[no-untyped-def]
+        return grounder.ground([grounder.prepare(GroundingInput(frame, K, c)) for c in captions])
+
+    car, leftmost = ground_all("the car", "the leftmost car")
+    assert detector.close_calls == [1]
+    assert car.found and car.resolution["box_2d"] == RIGHT and leftmost.found
+    detector.close_calls.clear()
+    (lamp,) = ground_all("the lamp")  # no detector class: the indoor finder's, not a close read
+    (someone,) = ground_all("the person")
+    assert detector.close_calls == [] and not lamp.found and someone.found
+    detector.close = [person]
+    (truck,) = ground_all("the truck")
+    assert detector.close_calls == [1] and not truck.found
+    assert truck.resolution["reason"] == "no truck was found"
+    inline = Grounder.from_pretrained("tiny")  # detected in `prepare`: the same second look
+    inline.detector = CloseDetector([person], [person, far_car])  # type: ignore[assignment]
+    assert not inline.detects_in_batches
+    item = inline.prepare(GroundingInput(frame, K, "the car"))
+    assert item.pending is None and item.referring is not None
+    assert [d.box for d in item.referring.detections] == [RIGHT]

@@ -222,6 +222,33 @@ def test_a_vehicle_is_read_as_the_kind_the_question_names_it_by() -> None:
     assert answer.text.startswith("The van is about") and answer.used, answer.text
 
 
+def test_a_question_whose_object_the_read_missed_is_looked_for_closely() -> None:
+    """ "How far away is the car?" where the whole image's read has no car: the close read's
+    car answers it, as a caption's is found (`looks_closer_for`); an object the read found is
+    not looked for again."""
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.processor import GroundingInput
+    from tests.model.pipeline.test_referring_pipeline import CloseDetector
+    from tests.model.test_inference import image, intrinsics
+
+    person = Detection(box=(400, 150, 440, 300), label="person", category="pedestrian", score=0.8)
+    car = Detection(box=(100, 200, 220, 280), label="car", category="car", score=0.5)
+    detector = CloseDetector([person], [person, car])
+    grounder = Grounder.from_pretrained("tiny")
+    grounder.detector = detector  # type: ignore[assignment]
+    qa = SceneQA(grounder)
+
+    def ask(question: str) -> str:
+        item = GroundingInput(image(480, 640, 1), intrinsics(640, 480, 500.0), question, task="vqa")
+        plan = qa.plan(item)
+        return qa.finish(plan, grounder.ground(list(plan.inputs))).text
+
+    assert ask("How far away is the car?").startswith("The car is about")
+    assert detector.close_calls == [1]
+    assert ask("How far away is the person?").startswith("The person is about")
+    assert detector.close_calls == [1]
+
+
 @pytest.mark.parametrize(
     ("question", "answer"),
     [
