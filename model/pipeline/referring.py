@@ -87,6 +87,9 @@ NEAREST_DETECTOR_CLASS = {"van": "truck"}
 # labels (Car 28 742, Van 2 914, Truck 1 094). A detected "car" is a van or a truck only where
 # its height, measured standing on the image's ground (`height_kinds`), outweighs these odds.
 KIND_PRIOR = {"car": 28742, "van": 2914, "truck": 1094}
+# The least objects an estimated ground must stand on to measure heights with: two fit it
+# exactly, and their plane's covariance then knows nothing of its own error (a priori).
+MEASURING_CONTACTS = 3
 
 
 @dataclass(frozen=True)
@@ -490,10 +493,13 @@ def standing_heights(
 ) -> tuple[tuple[float, float] | None, ...]:
     """Each vehicle detection's height standing on the ground its read stands on
     (`PreparedInput.ground_estimate`; `model.geometry.ground_plane.standing_height`), or None
-    (no vehicle, no ground, or a box that cannot be measured)."""
+    (no vehicle, no ground, a ground fitted to fewer than MEASURING_CONTACTS objects, or a
+    box that cannot be measured)."""
     return tuple(
         None
-        if r.ground_estimate is None or not is_vehicle(d)
+        if r.ground_estimate is None
+        or r.ground_estimate.n_used < MEASURING_CONTACTS
+        or not is_vehicle(d)
         else standing_height(d.box, r.K_image, r.ground_estimate, r.image_size[1])
         for d, r in zip(detections, reads, strict=True)
     )

@@ -207,3 +207,8 @@ def test_a_captions_vehicles_are_measured_on_the_ground_their_image_gives() -> N
     heights = [h[0] for h in plan.heights if h is not None]
     assert len(heights) == 4 and heights[3] > 2.0 > max(heights[:3])
     assert caption("the van")[1] == van
+    # A ground two objects stand on fits them exactly: it measures nothing (MEASURING_CONTACTS).
+    grounder.detector = FixedDetector(detections[:1] + detections[3:4])  # type: ignore[assignment]
+    plan, _ = caption("the nearest car")
+    estimate = plan.reads[0].ground_estimate
+    assert estimate is not None and estimate.n_used == 2 and plan.heights == (None, None)
