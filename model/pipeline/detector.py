@@ -229,17 +229,24 @@ def non_max_suppression(
     return order[np.asarray(kept, dtype=np.int64)]
 
 
+# The most square tiles `tiles` cuts an image into (KITTI's 1242×375 takes 6).
+MAX_TILES = 8
+
+
 def tiles(width: int, height: int) -> list[tuple[int, int, int, int]]:
     """Windows (x, y, w, h) the detector reads: the whole image, then square tiles of the short
-    side along the long side with at least half a tile of overlap (none for a square image)."""
+    side along the long side with at least half a tile of overlap (none for a square image);
+    at most MAX_TILES of them: a longer strip's tiles are stretched along it to cover it (each
+    window is one input of the detector, so an image's cost stays bounded)."""
     out = [(0, 0, width, height)]
     side, length = min(width, height), max(width, height)
     if length == side:
         return out
-    n = math.ceil((length - side) / (side / 2)) + 1
+    n = min(math.ceil((length - side) / (side / 2)) + 1, MAX_TILES)
+    along = max(side, math.ceil(2 * length / (n + 1)))  # n windows overlapping by half cover it
     for k in range(n):
-        start = round(k * (length - side) / (n - 1))
-        out.append((start, 0, side, side) if width > height else (0, start, side, side))
+        start = round(k * (length - along) / (n - 1))
+        out.append((start, 0, along, side) if width > height else (0, start, side, along))
     return out
 
 

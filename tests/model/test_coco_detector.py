@@ -214,6 +214,8 @@ def test_bad_images_are_refused(detector: CocoDetector) -> None:
     assert detector.detect_batch([]) == []
     with pytest.raises(ValueError, match="mode"):
         CocoDetector(model_dir(), mode="zoom")
+    with pytest.raises(ValueError, match="mode"):
+        detector.detect_batch([np.zeros((40, 40, 3), np.uint8)], mode="zoom")
 
 
 def kitti_cars() -> list[tuple[float, float, float, float]]:

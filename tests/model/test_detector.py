@@ -5,6 +5,7 @@ Grounder (model/pipeline/grounder.py `prepare_input`)."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import math
@@ -21,6 +22,7 @@ from model.pipeline.detector import (
     ASSETS_LOADER,
     LABELMAP_FILE,
     LABELS,
+    MAX_TILES,
     MODEL_FILE,
     Detection,
     Detector,
@@ -119,6 +121,20 @@ def test_tiles_cover_a_wide_image_with_half_a_tile_of_overlap() -> None:
     assert max(np.diff(starts)) <= 375 / 2
     assert [(x, y) for x, y, *_ in tiles(300, 900)[1:]][-1] == (0, 600)  # portrait: down
     assert tiles(256, 256) == [(0, 0, 256, 256)]
+
+
+@pytest.mark.parametrize(("width", "height"), [(4096, 16), (16, 4096), (3000, 200)])
+def test_a_long_strip_takes_at_most_max_tiles_windows_that_still_cover_it(
+    width: int, height: int
+) -> None:
+    """A panorama strip would take a forward per square tile: its tiles stretch along it."""
+    windows = tiles(width, height)[1:]
+    assert len(windows) == MAX_TILES
+    along = [(x, w) if width > height else (y, h) for x, y, w, h in windows]
+    assert along[0][0] == 0 and sum(along[-1]) == max(width, height)
+    steps = [b[0] - a[0] <= a[1] / 2 + 1 for a, b in itertools.pairwise(along)]
+    assert all(steps)  # at least half a window of overlap
+    assert all(min(w, h) == min(width, height) for _, _, w, h in windows)
 
 
 def test_boxes_cut_by_an_inner_tile_edge_are_flagged() -> None:
