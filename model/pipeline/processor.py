@@ -245,13 +245,6 @@ def prepare_input(
     wanted = box is None or (box_estimate and estimable)
     if detector is not None and item.task == "ground" and wanted:
         detections = detector.detect(item.image)  # read once: the box and the ground
-        if box is None and item.point_2d is not None:  # a point the read missed: look closer
-            point = (float(item.point_2d[0]), float(item.point_2d[1]))
-            found_in = [detections]
-            _look_closer(
-                detector, [PendingDetection(item.image, item.text, point)], found_in, {}, {}
-            )
-            detections = found_in[0]
         estimate = image_ground(detections, check_K(item.K), height, plane, detector)
         if box is None:
             if item.point_2d is None:
@@ -343,7 +336,7 @@ def detect_pending(
         if p.find_box and p.point_2d is None:
             scored[k] = [d for d in detections[k] if d.score >= least]
             expressions[k] = parse_caption(p.text)
-    _look_closer(detector, prompts, detections, scored, expressions, keys)
+    _look_closer(detector, prompts, scored, expressions, least, keys)
     found_indoors = _find_indoors(finder, prompts, scored, expressions)
     for k, p in enumerate(prompts):
         if not p.find_box:  # a box prompt: its own box stands
@@ -435,54 +428,34 @@ def looks_closer_for(detector: Any, category: str | None) -> bool:
 def _look_closer(
     detector: Any,
     prompts: Sequence[PendingDetection],
-    detections: list[list[Detection]],
     scored: dict[int, list[Detection]],
     expressions: dict[int, ReferringExpression],
+    least: float,
     keys: Sequence[str] | None = None,
 ) -> None:
-    """The prompts whose object the image's read (`detections`, one list per prompt) missed,
-    looked for again in the detector's close read (`detect_closely`: the image whole and in
-    tiles, where a small far car keeps its pixels), every such image (one per `keys` entry,
-    default one per prompt) in one call:
-
-    - a caption (`expressions`, its detections at the caption score in `scored`) whose
-      category the detector may find (`looks_closer_for`) but which has no candidate
-      (`keep_candidates`): the close read's detections at that score stand for its `scored`;
-    - a point prompt no detection is chosen for (`prompt_choice`): the close read stands for
-      its `detections`.
-
-    Both in place, and only where the close read finds what the first read did not. A
-    detector without a close read leaves every prompt as it is."""
-    if getattr(detector, "detect_closely", None) is None:
-        return
-    captions = [
+    """Each caption whose category the detector has a class for (or may hide under one,
+    `ALSO_MATCHES`: a van under "car") but whose image's read found no candidate of
+    (`keep_candidates`) looked for again in the detector's close read (`detect_closely`: the
+    image whole and in tiles, where a small far car keeps its pixels), every such image
+    (one per `keys` entry, default one per prompt) in one call; its detections at `least` or
+    more then stand for that caption's, in `scored` in place. A detector without a close
+    read leaves them as they are, and so does a close read that finds nothing of it."""
+    asks = [
         k
         for k, expression in expressions.items()
         if looks_closer_for(detector, expression.category)
         and not keep_candidates(expression, scored[k])
     ]
-    points = [
-        k
-        for k, p in enumerate(prompts)
-        if p.find_box
-        and p.point_2d is not None
-        and prompt_choice(detector, detections[k], p.text, p.point_2d) is None
-    ]
-    asks = captions + points
     if not asks:
         return
+    closely = detector.detect_closely
     key_of = {k: (keys[k] if keys is not None else f"#{k}") for k in asks}
     images = {key_of[k]: prompts[k].image for k in asks}
-    seen = dict(zip(images, detector.detect_closely(list(images.values())), strict=True))
-    least = prompt_least_score(detector, "caption")
-    for k in captions:
+    seen = dict(zip(images, closely(list(images.values())), strict=True))
+    for k in asks:
         again = [d for d in seen[key_of[k]] if d.score >= least]
         if keep_candidates(expressions[k], again):
             scored[k] = again
-    for k in points:
-        p = prompts[k]
-        if prompt_choice(detector, seen[key_of[k]], p.text, p.point_2d) is not None:
-            detections[k] = seen[key_of[k]]
 
 
 def _find_indoors(
@@ -641,7 +614,7 @@ def _caption_candidates(
     expression = parse_caption(item.text)
     scored = {0: [d for d in found_in if d.score >= least]}
     pending = PendingDetection(item.image, item.text, None)
-    _look_closer(detector, [pending], [list(found_in)], scored, {0: expression})
+    _look_closer(detector, [pending], scored, {0: expression}, least)
     indoors = _find_indoors(finder, [pending], scored, {0: expression})
 
     def refine(found: Sequence[Detection]) -> list[Detection]:

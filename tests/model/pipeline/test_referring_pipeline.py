@@ -326,27 +326,3 @@ def test_a_caption_whose_object_the_read_missed_is_looked_for_closely() -> None:
     item = inline.prepare(GroundingInput(frame, K, "the car"))
     assert item.pending is None and item.referring is not None
     assert [d.box for d in item.referring.detections] == [RIGHT]
-
-
-def test_a_point_no_detection_contains_is_looked_for_closely() -> None:
-    """A point on a car the whole image's read missed takes the close read's car (batched or
-    detected in `prepare` alike); a point on a found object is not looked for again."""
-    person = found(PERSON, "Person", 0.8)
-    far_car = found(RIGHT, "Car", 0.5)
-    on_car = ((RIGHT[0] + RIGHT[2]) / 2, (RIGHT[1] + RIGHT[3]) / 2)
-    on_person = ((PERSON[0] + PERSON[2]) / 2, (PERSON[1] + PERSON[3]) / 2)
-    frame = image(480, 640, 1)
-    for detector in (
-        BatchCloseDetector([person], [person, far_car]),
-        CloseDetector([person], [person, far_car]),
-    ):
-        grounder = Grounder.from_pretrained("tiny")
-        grounder.detector = detector  # type: ignore[assignment]
-        items = [
-            grounder.prepare(GroundingInput(frame, K, "that", None, point))
-            for point in (on_car, on_person)
-        ]
-        resolved = grounder.detect_pending(items)
-        assert [i.box_2d for i in resolved] == [RIGHT, PERSON]
-        assert all(i.detected and not i.point_region for i in resolved)
-        assert detector.close_calls == [1]
