@@ -20,7 +20,7 @@ import functools
 import logging
 import time
 import uuid
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 import anyio
@@ -264,15 +264,28 @@ class GroundingService:
         request_id: str,
     ) -> Result:
         """A structured VQA answer: every candidate's box prompt through the batcher (batched
-        with other requests), then the answer written from the boxes, sent as one text delta."""
-        assert self.scene_qa is not None
+        with other requests), the answer written from the boxes, the objects it used read
+        again zoomed (`SceneQA.read_again`, the detector in a worker thread) and their box
+        prompts through the batcher again, the answer settled on those (`SceneQA.settle`),
+        sent as one text delta."""
+        qa = self.scene_qa
+        assert qa is not None
         started = time.perf_counter()
-        futures = [
-            self.worker.submit_ground(item, deadline, is_cancelled, request_id=request_id)
-            for item in plan.inputs
-        ]
-        outcomes: list[Outcome] = [await self._await(f, deadline) for f in futures]
-        answer = self.scene_qa.finish(plan, [o.value for o in outcomes])
+
+        async def ground(items: Sequence[PreparedInput]) -> list[Outcome]:
+            futures = [
+                self.worker.submit_ground(item, deadline, is_cancelled, request_id=request_id)
+                for item in items
+            ]
+            return [await self._await(f, deadline) for f in futures]
+
+        outcomes = await ground(plan.inputs)
+        boxes = [o.value for o in outcomes]
+        answer = qa.finish(plan, boxes)
+        again = await anyio.to_thread.run_sync(qa.read_again, plan, answer, boxes)
+        regrounded = await ground(list(again.values()))
+        answer = qa.settle(plan, answer, boxes, again, [o.value for o in regrounded])
+        outcomes += regrounded
         if on_text is not None:
             await on_text(answer.text)
         queue_s = max((o.queue_s for o in outcomes), default=0.0)

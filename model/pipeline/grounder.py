@@ -74,10 +74,9 @@ from model.pipeline.processor import (
     share_ground,
 )
 from model.pipeline.referring import (
-    SAME_OBJECT_IOU,
     ReferringPlan,
     Resolution,
-    box_overlap,
+    lands_on_another,
     resolve_plan,
 )
 from model.pipeline.region_reader import BINS, RegionModel, load_region, yaw_hypotheses
@@ -331,7 +330,7 @@ class Grounder(GenerationMixin):
         # A re-read onto another candidate's object keeps the whole image's box: the caption
         # chose this object, not that one.
         refined = [
-            d if _onto_another(zoomed[id(d)], d, plans[k].detections) else zoomed[id(d)]
+            d if lands_on_another(zoomed[id(d)], d, plans[k].detections) else zoomed[id(d)]
             for k, d in zip(again, found, strict=True)
         ]
         rows: dict[tuple[object, ...], PreparedInput] = {}
@@ -691,14 +690,6 @@ def _read_key(read: PreparedInput) -> tuple[object, ...]:
     intrinsics and ground."""
     plane = None if read.ground_plane is None else read.ground_plane.tobytes()
     return (read.label, read.image_key, read.K_image.tobytes(), plane, read.ground_estimate)
-
-
-def _onto_another(refined: Detection, found: Detection, candidates: Sequence[Detection]) -> bool:
-    """Whether `found` read again as `refined` lies on another of `candidates` (the same
-    object by SAME_OBJECT_IOU)."""
-    return any(
-        c is not found and box_overlap(refined.box, c.box) >= SAME_OBJECT_IOU for c in candidates
-    )
 
 
 def _unread_kinds(plan: ReferringPlan | None) -> bool:

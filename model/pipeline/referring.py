@@ -607,6 +607,14 @@ def box_overlap(a: Sequence[float], b: Sequence[float]) -> float:
     )
 
 
+def lands_on_another(refined: Detection, found: Detection, candidates: Sequence[Detection]) -> bool:
+    """Whether `found` read again as `refined` lies on another of `candidates` (the same
+    object by SAME_OBJECT_IOU): the zoomed read found a neighbour, not this object."""
+    return any(
+        c is not found and box_overlap(refined.box, c.box) >= SAME_OBJECT_IOU for c in candidates
+    )
+
+
 def resolve_plan(
     plan: ReferringPlan, predictions: Sequence[Grounded]
 ) -> tuple[Resolution, list[int]]:

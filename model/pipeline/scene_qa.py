@@ -54,7 +54,7 @@ from model.pipeline.detector import (
     Detector,
     is_vehicle,
     prompt_least_score,
-    refine_all,
+    refine_pairs,
     rides,
 )
 from model.pipeline.imagenet_kinds import INDOOR_CLASSES, kind_of, kinds
@@ -65,6 +65,7 @@ from model.pipeline.processor import (
     detected_read,
     image_ground,
     looks_closer_for,
+    moved_to,
 )
 from model.pipeline.referring import (
     MAX_CANDIDATES,
@@ -74,6 +75,7 @@ from model.pipeline.referring import (
     counted_side,
     detection_categories,
     kind_categories,
+    lands_on_another,
     placed,
     resolve,
     standing_heights,
@@ -135,6 +137,9 @@ class Plan:
     need_use: str | None = None  # for a need: what the chosen category is for
     need_category: str | None = None
     reason: str | None = None  # set when the question cannot be answered at all
+    # The (H, W, 3) uint8 RGB image, where the objects an answer used are read again zoomed
+    # once it is written (`SceneQA.read_again`); None: the candidates stand as read.
+    image: np.ndarray | None = None
 
     @property
     def question(self) -> Question:
@@ -189,6 +194,13 @@ def _looked_closer(
         return detections
     closer = detector.detect_closely([image])[0]
     return closer if any(not lacks(closer, c) for c in missing) else detections
+
+
+def _used(answer: Answer, boxes: Sequence[Box3DPrediction]) -> list[int]:
+    """The indices of the candidates' `boxes` that `answer` used (`Answer.used` holds them,
+    relabelled), in order."""
+    centres = {tuple(b.center) for b in answer.used}
+    return [i for i, b in enumerate(boxes) if tuple(b.center) in centres]
 
 
 def candidates_of(detections: Sequence[Detection]) -> list[Candidate]:
@@ -443,19 +455,19 @@ class SceneQA:
                     break
             else:
                 reason = not_found(matches[0].category) if matches else UNANSWERABLE
-        # Each kept box read again around itself, as a caption's box is (`Detector.refine`).
+        # Each candidate stands as the whole image's read found it, as a caption's does: the
+        # objects the answer uses are read again zoomed once it is written (`read_again`).
         # Each candidate read as the category the conversation names it by ("the van" detected
         # as a car is read with the van's size), as a caption's candidates are (`plan_caption`).
         # A vehicle kind's candidates are the vehicles that may be one (`may_be`), as a
-        # caption's are (`keep_candidates`), their kinds read on the refined boxes, as a
-        # caption's are: which of them is "the van" is decided on those (`finish`).
+        # caption's are (`keep_candidates`), their kinds read on those boxes, as a caption's
+        # are: which of them is "the van" is decided on those (`finish`).
         named: dict[int, str | None] = {}
         for w in sorted(wanted, key=lambda w: (w is None, w or "")):
             for c in may_be(candidates, w, read_kinds):
                 named.setdefault(id(c), w)
         kept = one_vehicle_per_object([c for c in candidates if id(c) in named])
-        refined = refine_all(detector, item.image, [c.detection for c in kept])
-        keep = [dataclasses.replace(c, detection=d) for c, d in zip(kept, refined, strict=True)]
+        keep = list(kept)
         if read_kinds and region is not None:
             vehicles = [c.detection.box for c in keep if c.vehicle]
             keep = with_kinds(keep, kinds(region.backbone, item.image, vehicles))
@@ -485,6 +497,7 @@ class SceneQA:
             need_use=need_use,
             need_category=need_category,
             reason=reason,
+            image=item.image,
         )
 
     @staticmethod
@@ -627,10 +640,67 @@ class SceneQA:
             return NotFound("that one", f"I could not find anything {where} it in the image.")
         return NotFound(ref.caption or "it", not_found(noun_as_said(ref.caption)))
 
-    # ---- all three ----
+    # ---- 4. the used objects read again (the detector, then the batcher) ----
+
+    def read_again(
+        self, plan: Plan, answer: Answer, boxes: Sequence[Box3DPrediction]
+    ) -> dict[int, PreparedInput]:
+        """The candidates `answer` is about (its `used` boxes among `boxes`, one per
+        candidate), each read again zoomed (`refine_pairs`, all in one detector call), as a
+        caption's chosen candidate is (`Grounder._choose`): candidate index → its input moved
+        onto the zoomed box (`processor.moved_to`: the network's inputs as they were), where
+        the zoomed read moved it and did not land on another candidate
+        (`lands_on_another`). Counts and existence keep their boxes as read."""
+        detector = self.grounder.detector
+        if plan.image is None or detector is None or not answer.used:
+            return {}
+        if plan.question.kind in ("count", "exists"):
+            return {}
+        used = _used(answer, boxes)
+        found = [plan.candidates[i].detection for i in used]
+        zoomed = refine_pairs(detector, [(plan.image, d) for d in found])
+        everyone = [c.detection for c in plan.candidates]
+        return {
+            i: moved_to(plan.inputs[i], plan.image, d.box)
+            for i, old, d in zip(used, found, zoomed, strict=True)
+            if d.box != old.box and not lands_on_another(d, old, everyone)
+        }
+
+    def settle(
+        self,
+        plan: Plan,
+        answer: Answer,
+        boxes: Sequence[Box3DPrediction],
+        again: dict[int, PreparedInput],
+        regrounded: Sequence[Box3DPrediction],
+    ) -> Answer:
+        """The answer written again on the used candidates' boxes read again (`read_again`,
+        grounded as `regrounded`, in order), their detections on the zoomed boxes. The choice
+        is not revisited: where those boxes would make it about other objects, the first
+        answer stands."""
+        if not again:
+            return answer
+        if len(regrounded) != len(again):
+            raise ValueError(f"{len(regrounded)} boxes for {len(again)} inputs read again")
+        moved = list(boxes)
+        candidates = list(plan.candidates)
+        for i, box in zip(again, regrounded, strict=True):
+            moved[i] = box
+            zoomed = again[i].box_2d
+            assert zoomed is not None
+            detection = dataclasses.replace(candidates[i].detection, box=zoomed)
+            candidates[i] = dataclasses.replace(candidates[i], detection=detection)
+        settled = self.finish(dataclasses.replace(plan, candidates=tuple(candidates)), moved)
+        return settled if _used(settled, moved) == _used(answer, boxes) else answer
+
+    # ---- all four ----
 
     def answer(self, item: GroundingInput) -> Answer:
-        """`plan`, the grounder's batched box prompts, `finish`, in this thread."""
+        """`plan`, the grounder's batched box prompts, `finish`, the used objects read again
+        (`read_again`, `settle`), in this thread."""
         plan = self.plan(item)
         boxes = self.grounder.ground(list(plan.inputs)) if plan.inputs else []
-        return self.finish(plan, boxes)
+        answer = self.finish(plan, boxes)
+        again = self.read_again(plan, answer, boxes)
+        regrounded = self.grounder.ground(list(again.values())) if again else []
+        return self.settle(plan, answer, boxes, again, regrounded)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from model.pipeline.answers import UNANSWERABLE
@@ -269,3 +270,68 @@ def test_a_question_whose_object_the_read_missed_is_looked_for_closely() -> None
 def test_a_count_counts_where_its_caption_places_the_objects(question: str, answer: str) -> None:
     got = finish([question])
     assert got.text.startswith(answer) or answer in got.text, got.text
+
+
+def test_only_the_objects_an_answer_uses_are_read_again() -> None:
+    """ "How far away is the leftmost car?" with three cars: the plan reads none again; the
+    answer's car alone is read again zoomed (`read_again`) and the answer is the caption's box
+    for it, the zoomed box's; a count reads none again."""
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.processor import GroundingInput
+    from tests.model.pipeline.test_referring_pipeline import (
+        DETECTIONS,
+        LEFT,
+        ZoomingDetector,
+    )
+    from tests.model.test_inference import image, intrinsics
+
+    grounder = Grounder.from_pretrained("tiny")
+    detector = ZoomingDetector(DETECTIONS)
+    grounder.detector = detector  # type: ignore[assignment]
+    qa = SceneQA(grounder)
+    K = intrinsics(640, 480, 500.0)
+    frame = image(480, 640, 1)
+    question = GroundingInput(frame, K, "How far away is the leftmost car?", task="vqa")
+    plan = qa.plan(question)
+    assert detector.refined == 0 and len(plan.candidates) == 3
+    answer = qa.answer(question)
+    assert detector.refined == 1 and answer.text.startswith("The leftmost car is about")
+    (caption,) = grounder.ground([grounder.prepare(GroundingInput(frame, K, "the leftmost car"))])
+    assert caption.resolution["box_2d"] == (LEFT[0] + 10, LEFT[1] + 5, LEFT[2] - 10, LEFT[3] - 5)
+    (used,) = answer.used
+    np.testing.assert_allclose(used.center, caption.center, atol=1e-3)  # batch-size numerics
+    detector.refined = 0
+    counted = qa.answer(dataclasses.replace(question, text="How many cars are there?"))
+    assert counted.text.startswith("There are 3") and detector.refined == 0
+
+
+def test_an_answer_read_again_onto_other_objects_stands_as_first_written() -> None:
+    """Two cars at nearly one depth: "the nearest car" is the one in front; its zoomed read
+    (10 px shorter) would put it behind the other. The choice is not revisited (`settle`):
+    the first answer stands, as a caption keeps its choice."""
+    from model.pipeline.grounder import Grounder
+    from model.pipeline.processor import GroundingInput
+    from tests.model.pipeline.test_referring_pipeline import ZoomingDetector, found
+    from tests.model.test_inference import image, intrinsics
+
+    near = found((100.0, 200.0, 200.0, 262.0), "car", 0.9)
+    other = found((400.0, 200.0, 498.0, 260.0), "car", 0.8)
+    grounder = Grounder.from_pretrained("tiny")
+    grounder.detector = ZoomingDetector([near, other])  # type: ignore[assignment]
+    qa = SceneQA(grounder)
+    item = GroundingInput(
+        image(480, 640, 1),
+        intrinsics(640, 480, 500.0),
+        "How far away is the nearest car?",
+        task="vqa",
+    )
+    plan = qa.plan(item)
+    boxes = grounder.ground(list(plan.inputs))
+    first = qa.finish(plan, boxes)
+    assert [c.detection for c in plan.candidates] == [near, other]
+    assert first.used[0].center == boxes[0].center  # the near car
+    again = qa.read_again(plan, first, boxes)
+    assert list(again) == [0]
+    regrounded = grounder.ground(list(again.values()))
+    assert regrounded[0].center[2] > boxes[1].center[2]  # read again, it stands behind
+    assert qa.settle(plan, first, boxes, again, regrounded) is first
