@@ -336,7 +336,7 @@ def detect_pending(
         if p.find_box and p.point_2d is None:
             scored[k] = [d for d in detections[k] if d.score >= least]
             expressions[k] = parse_caption(p.text)
-    _look_closer(detector, prompts, scored, expressions, least, keys)
+    closer = _look_closer(detector, prompts, scored, expressions, least, keys)
     found_indoors = _find_indoors(finder, prompts, scored, expressions)
     for k, p in enumerate(prompts):
         if not p.find_box:  # a box prompt: its own box stands
@@ -390,7 +390,14 @@ def detect_pending(
                 ground_plane=None if item.ground_plane is None else tuple(item.ground_plane),
             )
             top, plan = caption_candidates(
-                caption, scored[k], already, config, tokenizer, estimate, expressions[k]
+                caption,
+                scored[k],
+                already,
+                config,
+                tokenizer,
+                estimate,
+                expressions[k],
+                looked_closer=k in closer,
             )
             box = None if top is None else top.box
         elif (found := chosen[k]) is not None:
@@ -432,14 +439,15 @@ def _look_closer(
     expressions: dict[int, ReferringExpression],
     least: float,
     keys: Sequence[str] | None = None,
-) -> None:
+) -> set[int]:
     """Each caption whose category the detector has a class for (or may hide under one,
     `ALSO_MATCHES`: a van under "car") but whose image's read found no candidate of
     (`keep_candidates`) looked for again in the detector's close read (`detect_closely`: the
     image whole and in tiles, where a small far car keeps its pixels), every such image
     (one per `keys` entry, default one per prompt) in one call; its detections at `least` or
-    more then stand for that caption's, in `scored` in place. A detector without a close
-    read leaves them as they are, and so does a close read that finds nothing of it."""
+    more then stand for that caption's, in `scored` in place; → the captions they stand for.
+    A detector without a close read leaves them as they are, and so does a close read that
+    finds nothing of it."""
     asks = [
         k
         for k, expression in expressions.items()
@@ -447,15 +455,18 @@ def _look_closer(
         and not keep_candidates(expression, scored[k])
     ]
     if not asks:
-        return
+        return set()
     closely = detector.detect_closely
     key_of = {k: (keys[k] if keys is not None else f"#{k}") for k in asks}
     images = {key_of[k]: prompts[k].image for k in asks}
     seen = dict(zip(images, closely(list(images.values())), strict=True))
+    closer = set()
     for k in asks:
         again = [d for d in seen[key_of[k]] if d.score >= least]
         if keep_candidates(expressions[k], again):
             scored[k] = again
+            closer.add(k)
+    return closer
 
 
 def _find_indoors(
@@ -614,7 +625,7 @@ def _caption_candidates(
     expression = parse_caption(item.text)
     scored = {0: [d for d in found_in if d.score >= least]}
     pending = PendingDetection(item.image, item.text, None)
-    _look_closer(detector, [pending], scored, {0: expression}, least)
+    closer = _look_closer(detector, [pending], scored, {0: expression}, least)
     indoors = _find_indoors(finder, [pending], scored, {0: expression})
 
     def refine(found: Sequence[Detection]) -> list[Detection]:
@@ -622,7 +633,9 @@ def _caption_candidates(
         read = iter(again)
         return [indoors[id(d)] if id(d) in indoors else next(read) for d in found]
 
-    return caption_candidates(item, scored[0], refine, config, tokenizer, estimate, expression)
+    return caption_candidates(
+        item, scored[0], refine, config, tokenizer, estimate, expression, bool(closer)
+    )
 
 
 def caption_candidates(
@@ -633,6 +646,7 @@ def caption_candidates(
     tokenizer: Tokenizer,
     estimate: GroundEstimate | None = None,
     expression: ReferringExpression | None = None,
+    looked_closer: bool = False,
 ) -> tuple[Detection | None, ReferringPlan]:
     """A caption's detections (those above the caption score): the one today's rule picks
     (`choose_detection`: the top-scoring of its category) and the plan that grounds every
@@ -642,14 +656,15 @@ def caption_candidates(
     does today's pick stand for the caption, and then `refine` reads it again (zoomed) here.
     A detector that reads a whole batch at once gives its detections of the image here too;
     `estimate` is the image's estimated ground plane, which every candidate's box then uses;
-    `expression` the caption already parsed (`parse_caption`), if it was."""
+    `expression` the caption already parsed (`parse_caption`), if it was; `looked_closer`:
+    the detections are the detector's close read (`_look_closer`)."""
     top = choose_detection(detections, item.text)
 
     def read(d: Detection, text: str) -> PreparedInput:
         return detected_read(item, d.box, text, config, tokenizer, estimate)
 
     expression = parse_caption(item.text) if expression is None else expression
-    plan = plan_caption(expression, detections, item.image, read)
+    plan = plan_caption(expression, detections, item.image, read, looked_closer)
     found = top if top is None or plan.reads else refine([top])[0]
     return found, plan
 

@@ -34,6 +34,7 @@ category after it and the explanation.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -90,6 +91,8 @@ KIND_PRIOR = {"car": 28742, "van": 2914, "truck": 1094}
 # The least objects an estimated ground must stand on to measure heights with: two fit it
 # exactly, and their plane's covariance then knows nothing of its own error (a priori).
 MEASURING_CONTACTS = 3
+# What a resolution's note says of candidates found by the detector's close read.
+CLOSER_NOTE = "found in a second, closer read of the image (its tiles)"
 
 
 @dataclass(frozen=True)
@@ -428,6 +431,9 @@ class ReferringPlan:
     # Each vehicle detection's height (metres, log standard deviation) standing on the image's
     # estimated ground (`standing_heights`); None where it cannot be measured or is no vehicle.
     heights: tuple[tuple[float, float] | None, ...] = ()
+    # The candidates come from the detector's close read (`processor._look_closer`): the whole
+    # image's read had none of the caption's category; the resolution says so (CLOSER_NOTE).
+    looked_closer: bool = False
     # The (H, W, 3) uint8 RGB image, where the chosen candidate is read again zoomed once the
     # caption is resolved (`Grounder._choose`); None: the candidates' boxes stand as they are.
     image: np.ndarray | None = None
@@ -461,6 +467,7 @@ def plan_caption(
     detections: Sequence[Detection],
     image: np.ndarray,
     read: Callable[[Detection, str], PreparedInput],
+    looked_closer: bool = False,
 ) -> ReferringPlan:
     """The caption's candidates (`keep_candidates`), each crop's colour read when the caption
     names a colour, and grounded by `read(detection, text)`: a box prompt on the detection's
@@ -485,6 +492,7 @@ def plan_caption(
         image_width=float(image.shape[1]),
         image=image,
         heights=standing_heights(found, reads),
+        looked_closer=looked_closer,
     )
 
 
@@ -637,6 +645,9 @@ def resolve_plan(
         )
     ]
     resolution = resolve(plan.expression, candidates, plan.image_width)
+    if plan.looked_closer:
+        note = "; ".join(n for n in (resolution.note, CLOSER_NOTE) if n)
+        resolution = dataclasses.replace(resolution, note=note)
     if resolution.index is None:
         return resolution, []
     category = plan.expression.category

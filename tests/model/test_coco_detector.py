@@ -45,6 +45,7 @@ from model.pipeline.detector import (
 )
 from model.pipeline.grounder import Grounder
 from model.pipeline.processor import GroundingInput, detect_pending
+from model.pipeline.referring import CLOSER_NOTE
 from tests.model.test_inference import intrinsics
 from tests.shared_data import shared_data_dir
 
@@ -363,6 +364,7 @@ def test_a_car_the_native_read_misses_is_looked_for_closely() -> None:
     items = [grounder.prepare(GroundingInput(frame, K, c)) for c in ("the car", "the vehicle")]
     for prediction in grounder.ground(items):
         assert prediction.found and iou(prediction.resolution["box_2d"], truth) >= 0.5
+        assert CLOSER_NOTE in prediction.resolution["note"]
     assert coco.close_calls == [1]
 
 

@@ -9,7 +9,7 @@ import pytest
 from model.pipeline.detector import Detection, project_category
 from model.pipeline.grounder import Grounder
 from model.pipeline.processor import GroundingInput, detected_read
-from model.pipeline.referring import MAX_CANDIDATES
+from model.pipeline.referring import CLOSER_NOTE, MAX_CANDIDATES
 from tests.model.test_inference import image, intrinsics, projected_box_iou
 
 
@@ -312,10 +312,12 @@ def test_a_caption_whose_object_the_read_missed_is_looked_for_closely() -> None:
     car, leftmost = ground_all("the car", "the leftmost car")
     assert detector.close_calls == [1]
     assert car.found and car.resolution["box_2d"] == RIGHT and leftmost.found
+    assert car.resolution["note"] == CLOSER_NOTE  # the response says where it was found
     detector.close_calls.clear()
     (lamp,) = ground_all("the lamp")  # no detector class: the indoor finder's, not a close read
     (someone,) = ground_all("the person")
     assert detector.close_calls == [] and not lamp.found and someone.found
+    assert "note" not in someone.resolution
     detector.close = [person]
     (truck,) = ground_all("the truck")
     assert detector.close_calls == [1] and not truck.found
@@ -326,3 +328,4 @@ def test_a_caption_whose_object_the_read_missed_is_looked_for_closely() -> None:
     item = inline.prepare(GroundingInput(frame, K, "the car"))
     assert item.pending is None and item.referring is not None
     assert [d.box for d in item.referring.detections] == [RIGHT]
+    assert item.referring.looked_closer
