@@ -282,7 +282,9 @@ class GroundingService:
         outcomes = await ground(plan.inputs)
         boxes = [o.value for o in outcomes]
         answer = qa.finish(plan, boxes)
-        again = await anyio.to_thread.run_sync(qa.read_again, plan, answer, boxes)
+        again: dict[int, PreparedInput] = {}
+        if answer.used:  # the detector's re-read off the event loop
+            again = await anyio.to_thread.run_sync(qa.read_again, plan, answer, boxes)
         regrounded = await ground(list(again.values()))
         answer = qa.settle(plan, answer, boxes, again, [o.value for o in regrounded])
         outcomes += regrounded

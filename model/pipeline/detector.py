@@ -481,11 +481,6 @@ def prompted_box(
     return None if found is None else detector.refine(image, found)
 
 
-def refine_all(detector: Any, image: np.ndarray, found: Sequence[Detection]) -> list[Detection]:
-    """Each of `found` (detections in `image`) read again zoomed (`refine_pairs`)."""
-    return refine_pairs(detector, [(image, d) for d in found])
-
-
 def refine_pairs(detector: Any, pairs: Sequence[tuple[np.ndarray, Detection]]) -> list[Detection]:
     """Each (image, detection) read again zoomed (`refine`): all in one `refine_batch` where
     the detector reads in batches (the COCO one), else one by one."""

@@ -40,7 +40,7 @@ from model.pipeline.detector import (
     prompt_choice,
     prompt_least_score,
     prompted_box,
-    refine_all,
+    refine_pairs,
 )
 from model.pipeline.indoor_finder import FindRequest, IndoorFinder, missing_categories
 from model.pipeline.referring import ReferringPlan, keep_candidates, plan_caption
@@ -629,7 +629,7 @@ def _caption_candidates(
     indoors = _find_indoors(finder, [pending], scored, {0: expression})
 
     def refine(found: Sequence[Detection]) -> list[Detection]:
-        again = refine_all(detector, item.image, [d for d in found if id(d) not in indoors])
+        again = refine_pairs(detector, [(item.image, d) for d in found if id(d) not in indoors])
         read = iter(again)
         return [indoors[id(d)] if id(d) in indoors else next(read) for d in found]
 

@@ -652,9 +652,8 @@ class SceneQA:
         the zoomed read moved it and did not land on another candidate
         (`lands_on_another`). Counts and existence keep their boxes as read."""
         detector = self.grounder.detector
-        if plan.image is None or detector is None or not answer.used:
-            return {}
-        if plan.question.kind in ("count", "exists"):
+        kept_as_read = plan.question.kind in ("count", "exists")
+        if plan.image is None or detector is None or not answer.used or kept_as_read:
             return {}
         used = _used(answer, boxes)
         found = [plan.candidates[i].detection for i in used]
